@@ -1,0 +1,52 @@
+"""The nms topic contract: names, wire types, QoS, units and field meaning of every topic.
+
+Custom .msg packages cannot be built from PyPI, so every data topic carries a
+``std_msgs/msg/Float64MultiArray`` whose ``layout.dim[0].label`` names a :class:`Layout`
+(for example ``nms/stick_state/1``) and whose ``data`` holds the layout's fields in order.
+Every record starts with ``tick`` (sample counter, exact in a double up to 2**53) and ``t``
+(sample time in s, ``tick * dt``), so a lost or reordered message is detected from the tick.
+
+This module imports no ROS code: offline tools and tests use it with rclpy absent.
+"""
+
+from nms_msgs_py.contract import (
+    ARM_STATE,
+    CONTROL_TOPIC,
+    CONTROLLER_STATE,
+    DATA_TOPICS,
+    DISPLAY_STATE,
+    EXPORT_COLUMNS,
+    Field,
+    Layout,
+    LAYOUTS,
+    PILOT_COMMAND,
+    QosSpec,
+    STATUS_TOPIC,
+    STICK_STATE,
+    Topic,
+    TOPICS,
+    topic_by_name,
+)
+from nms_msgs_py.convert import from_data, records_to_arrays, to_data
+
+__all__ = [
+    'ARM_STATE',
+    'CONTROL_TOPIC',
+    'CONTROLLER_STATE',
+    'DATA_TOPICS',
+    'DISPLAY_STATE',
+    'EXPORT_COLUMNS',
+    'Field',
+    'Layout',
+    'LAYOUTS',
+    'PILOT_COMMAND',
+    'QosSpec',
+    'STATUS_TOPIC',
+    'STICK_STATE',
+    'Topic',
+    'TOPICS',
+    'from_data',
+    'records_to_arrays',
+    'to_data',
+    'topic_by_name',
+]

@@ -1,0 +1,186 @@
+"""Topic and record definitions (see the package docstring for the wire format)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+FLOAT64_MULTI_ARRAY = 'std_msgs/msg/Float64MultiArray'
+STRING = 'std_msgs/msg/String'
+
+
+@dataclass(frozen=True)
+class Field:
+    """One double in a record: name, SI unit and meaning."""
+
+    name: str
+    unit: str
+    doc: str
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Ordered fields of a record; ``label`` goes into ``layout.dim[0].label``."""
+
+    label: str
+    fields: tuple[Field, ...]
+    doc: str = ''
+    index: dict[str, int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        names = [f.name for f in self.fields]
+        if len(set(names)) != len(names):
+            raise ValueError(f'duplicate field names in layout {self.label}')
+        if names[:2] != ['tick', 't']:
+            raise ValueError(f'layout {self.label} must start with tick, t')
+        object.__setattr__(self, 'index', {n: i for i, n in enumerate(names)})
+
+    @property
+    def size(self) -> int:
+        return len(self.fields)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.fields)
+
+    def slice(self, prefix: str) -> slice:
+        """Slice of the consecutive fields ``prefix1..prefixN`` (RK4 stage values)."""
+        idx = [i for i, f in enumerate(self.fields) if f.name.rstrip('1234') == prefix
+               and f.name != prefix and f.name[len(prefix):].isdigit()]
+        if not idx or idx != list(range(idx[0], idx[-1] + 1)):
+            raise KeyError(f'no stage block {prefix!r} in {self.label}')
+        return slice(idx[0], idx[-1] + 1)
+
+
+def _head():
+    return (Field('tick', '1', 'sample counter k; the record describes t = k dt'),
+            Field('t', 's', 'sample time k dt of the run (simulation time)'))
+
+
+def _stages(prefix: str, unit: str, what: str, step: str):
+    # RK4 stage values c = 0, 1/2, 1/2, 1 of a step: exchanging them makes the split graph
+    # compute exactly the coupled (monolithic) RK4 step, see nms_nodes.science.linear.
+    return tuple(Field(f'{prefix}{i}', unit, f'{what} at RK4 stage {i} of {step}')
+                 for i in range(1, 5))
+
+
+STICK_STATE = Layout('nms/stick_state/1', _head() + (
+    Field('x_s', 'rad', 'stick position as lower-arm rotation about the elbow'),
+    Field('xd_s', 'rad/s', 'stick velocity'),
+    Field('i_1', 'Nm', 'disturbance moment on the stick, m_ws'),
+    Field('mode', '1', 'servo mode: 0 admittance, 1 position'),
+    Field('a0', '1/s^2', 'advertised servo model xdd = a0 x + a1 xd + b_m m_s + b_u u'),
+    Field('a1', '1/s', 'advertised servo model, velocity coefficient'),
+    Field('b_m', '1/(kg m^2)', 'advertised servo model, pilot-moment coefficient'),
+    Field('b_u', 'varies', 'advertised servo model, exogenous-input coefficient'),
+) + _stages('u', 'Nm | rad', 'exogenous servo input (i_1 or x_cmd)', 'step k')
+  + _stages('xs', 'rad', 'stick position', 'step k-1 (for the controlled system)') + (
+    Field('status', '1', 'bit flags: 1 position limit, 2 velocity limit, 4 moment limit'),
+), doc='Published by stick_servo once per tick k, before step k.')
+
+ARM_STATE = Layout('nms/arm_state/1', _head() + (
+    Field('x_l', 'rad', 'limb position'),
+    Field('xd_l', 'rad/s', 'limb velocity'),
+    Field('x_m', 'rad', 'contractile/series-element junction position'),
+    Field('m_s', 'Nm', 'moment of the pilot on the stick at t'),
+) + _stages('ms', 'Nm', 'pilot moment on the stick', 'step k'),
+    doc='Published by arm_plant after computing step k from stick state k.')
+
+CONTROLLER_STATE = Layout('nms/controller_state/1', _head() + (
+    Field('q_m', '1', 'muscle activation command q_f + q_n'),
+    Field('q_f', '1', 'feedforward activation from the internal model loop'),
+    Field('q_n', '1', 'neural feedback activation'),
+    Field('x_li', 'rad', 'limb position predicted by the internal model'),
+    Field('xd_li', 'rad/s', 'predicted limb velocity'),
+) + _stages('qm', '1', 'activation command', 'step k'),
+    doc='Published by nms_controller for step k (runs ahead of the arm by dt_n).')
+
+PILOT_COMMAND = Layout('nms/pilot_command/1', _head() + (
+    Field('x_t', 'rad', 'intended limb position (pilot output, remnant included)'),
+    Field('r', 'rad', 'remnant part of x_t'),
+) + _stages('xt', 'rad', 'intended limb position', 'step k'),
+    doc='Published by pilot_display for step k (runs ahead of the stick by dt_p).')
+
+DISPLAY_STATE = Layout('nms/display_state/1', _head() + (
+    Field('phi', 'rad', 'roll angle of the controlled system'),
+    Field('phid', 'rad/s', 'roll rate'),
+    Field('e', 'rad', 'displayed error u_p = -phi (target wings level)'),
+    Field('i_2', 'rad', 'disturbance at the controlled-system input'),
+), doc='Published by pilot_display for tick k once the stick has reached t_k.')
+
+LAYOUTS = {lay.label: lay for lay in
+           (STICK_STATE, ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, DISPLAY_STATE)}
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """QoS as plain data; ``nms_nodes.nodes.common.qos_profile`` makes the rclpy profile."""
+
+    reliability: str = 'reliable'
+    durability: str = 'volatile'
+    depth: int = 4000
+
+
+@dataclass(frozen=True)
+class Topic:
+    """A topic: name, wire type, record layout, QoS, publisher, consumers and rate."""
+
+    name: str
+    msg_type: str
+    layout: Layout | None
+    qos: QosSpec
+    publisher: str
+    consumers: tuple[str, ...]
+    rate: str
+    doc: str = ''
+
+
+# Lock-step depth: the pilot runs up to dt_p / dt ticks ahead of the stick (dt_p <= 2 s)
+# and KEEP_LAST drops when a reader falls behind, so depth must exceed the lead.
+DATA_QOS = QosSpec(depth=4000)
+
+TOPICS = (
+    Topic('/nms/stick/state', FLOAT64_MULTI_ARRAY, STICK_STATE, DATA_QOS, 'stick_servo',
+          ('arm_plant', 'pilot_display'), 'servo rate (500 Hz)', STICK_STATE.doc),
+    Topic('/nms/arm/state', FLOAT64_MULTI_ARRAY, ARM_STATE, DATA_QOS, 'arm_plant',
+          ('stick_servo', 'nms_controller'), 'servo rate', ARM_STATE.doc),
+    Topic('/nms/controller/state', FLOAT64_MULTI_ARRAY, CONTROLLER_STATE, DATA_QOS,
+          'nms_controller', ('arm_plant',), 'servo rate', CONTROLLER_STATE.doc),
+    Topic('/nms/pilot/command', FLOAT64_MULTI_ARRAY, PILOT_COMMAND, DATA_QOS,
+          'pilot_display', ('nms_controller',), 'servo rate', PILOT_COMMAND.doc),
+    Topic('/nms/display/state', FLOAT64_MULTI_ARRAY, DISPLAY_STATE, DATA_QOS,
+          'pilot_display', (), 'servo rate', DISPLAY_STATE.doc),
+)
+DATA_TOPICS = TOPICS
+
+CONTROL_TOPIC = Topic(
+    '/nms/control', STRING, None, QosSpec('reliable', 'transient_local', 10), 'orchestrator',
+    ('*',), 'per run', 'JSON commands: {"cmd": "start"|"stop"|"shutdown", "run": ...}')
+STATUS_TOPIC = Topic(
+    '/nms/status', STRING, None, QosSpec('reliable', 'volatile', 200), '*',
+    ('orchestrator',), '2 Hz + events', 'JSON node status: {"node", "state", "run", ...}')
+
+
+def topic_by_name(name: str) -> Topic:
+    for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC):
+        if tp.name == name:
+            return tp
+    raise KeyError(name)
+
+
+# Columns of `nms bag export`: (column, topic, field); one row per servo tick.
+EXPORT_COLUMNS = (
+    ('t', '/nms/stick/state', 't'),
+    ('x_s', '/nms/stick/state', 'x_s'),
+    ('xd_s', '/nms/stick/state', 'xd_s'),
+    ('m_s', '/nms/arm/state', 'm_s'),
+    ('x_l', '/nms/arm/state', 'x_l'),
+    ('x_t', '/nms/pilot/command', 'x_t'),
+    ('x_li', '/nms/controller/state', 'x_li'),
+    ('q_f', '/nms/controller/state', 'q_f'),
+    ('q_n', '/nms/controller/state', 'q_n'),
+    ('q_m', '/nms/controller/state', 'q_m'),
+    ('phi', '/nms/display/state', 'phi'),
+    ('e', '/nms/display/state', 'e'),
+    ('i_1', '/nms/stick/state', 'i_1'),
+    ('i_2', '/nms/display/state', 'i_2'),
+)

@@ -1,0 +1,31 @@
+"""Converters between record arrays and ``Float64MultiArray.data``."""
+
+from __future__ import annotations
+
+import array
+
+import numpy as np
+
+from nms_msgs_py.contract import Layout
+
+
+def to_data(record: np.ndarray) -> array.array:
+    """Record (float64, shape (layout.size,)) -> ``array('d')`` accepted by rclpy without copy-checks."""
+    out = array.array('d')
+    out.frombytes(np.ascontiguousarray(record, dtype=np.float64).tobytes())
+    return out
+
+
+def from_data(layout: Layout, data) -> np.ndarray:
+    """``msg.data`` (array('d') or sequence) -> float64 record; checks the size."""
+    rec = np.frombuffer(data, dtype=np.float64) if isinstance(data, array.array) \
+        else np.asarray(data, dtype=np.float64)
+    if rec.shape != (layout.size,):
+        raise ValueError(f'{layout.label}: expected {layout.size} values, got {rec.size}')
+    return rec
+
+
+def records_to_arrays(layout: Layout, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Stack of records (n, layout.size) -> {field name: (n,) array}."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, layout.size)
+    return {name: rows[:, i] for i, name in enumerate(layout.names)}

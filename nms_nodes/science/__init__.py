@@ -1,0 +1,1 @@
+"""ROS-free science layer: models, signals, estimators and reference simulations."""

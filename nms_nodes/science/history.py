@@ -1,0 +1,62 @@
+"""Sample history with cubic Hermite interpolation, for delays exact to well under a sample.
+
+A delayed signal is needed at RK4 stage times, between samples. Holding samples adds half a
+sample of delay (6 % error in SPEC A6); cubic Hermite on value and derivative is 4th-order
+accurate, matching RK4. Before the first sample the system is at rest: value 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class HermiteHistory:
+    """Values and derivatives of ``width`` signals at ticks 0..n-1 (step h).
+
+    ``at(q)`` interpolates at q ticks (q may be fractional and negative).
+    """
+
+    def __init__(self, n: int, width: int, h: float):
+        self.h = h
+        self.val = np.zeros((n, width))
+        self.der = np.zeros((n, width))
+        self.count = 0  # samples 0..count-1 are set
+
+    def push(self, k: int, value, deriv):
+        if k != self.count:
+            raise ValueError(f'history: sample {k} pushed, expected {self.count}')
+        self.val[k] = value
+        self.der[k] = deriv
+        self.count += 1
+
+    @staticmethod
+    def needed(q: float) -> int:
+        """Highest sample index needed to evaluate at q ticks (-1: none)."""
+        if q <= 0.0:
+            return -1 if q < 0.0 else 0
+        j = math.floor(q)
+        return j if q == j else j + 1
+
+    def at(self, q: float) -> tuple[np.ndarray, np.ndarray]:
+        """Value and derivative at q ticks; zero before tick 0."""
+        if q < 0.0:
+            z = np.zeros(self.val.shape[1])
+            return z, z
+        j = math.floor(q)
+        s = q - j
+        if s == 0.0:
+            if j >= self.count:
+                raise IndexError(f'history: sample {j} not yet available')
+            return self.val[j], self.der[j]
+        if j + 1 >= self.count:
+            raise IndexError(f'history: sample {j + 1} not yet available')
+        h = self.h
+        y0, y1, d0, d1 = self.val[j], self.val[j + 1], self.der[j] * h, self.der[j + 1] * h
+        s2, s3 = s * s, s * s * s
+        value = ((2 * s3 - 3 * s2 + 1) * y0 + (s3 - 2 * s2 + s) * d0
+                 + (-2 * s3 + 3 * s2) * y1 + (s3 - s2) * d1)
+        deriv = ((6 * s2 - 6 * s) * y0 + (3 * s2 - 4 * s + 1) * d0
+                 + (-6 * s2 + 6 * s) * y1 + (3 * s2 - 2 * s) * d1) / h
+        return value, deriv

@@ -1,0 +1,82 @@
+"""Continuous linear state-space blocks and RK4 with stage-value exchange.
+
+Every model of Study A is linear between its limits, ``x' = A x + B u, y = C x + D u``.
+One RK4 step evaluates the derivative at four stages (c = 0, 1/2, 1/2, 1). A block that
+receives the *stage values* of its inputs from another block, and returns the stage values
+of its outputs, computes exactly what one RK4 step of the coupled system would: splitting
+the model across processes then costs no accuracy (SPEC A6, "Numerical accuracy").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: RK4 stage times as fractions of the step.
+STAGE_C = (0.0, 0.5, 0.5, 1.0)
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """``x' = A x + B u``, ``y = C x + D u``; shapes (n,n), (n,m), (p,n), (p,m)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+    def __post_init__(self):
+        n, m, p = self.A.shape[0], self.B.shape[1], self.C.shape[0]
+        if (self.A.shape != (n, n) or self.B.shape != (n, m) or self.C.shape != (p, n)
+                or self.D.shape != (p, m)):
+            raise ValueError('inconsistent state-space shapes')
+
+    def freqresp(self, w: np.ndarray) -> np.ndarray:
+        """Frequency response at w (rad/s): complex array (len(w), p, m)."""
+        n = self.A.shape[0]
+        out = np.empty((len(w), self.C.shape[0], self.B.shape[1]), dtype=complex)
+        for i, wi in enumerate(np.atleast_1d(w)):
+            out[i] = self.C @ np.linalg.solve(1j * wi * np.eye(n) - self.A, self.B) + self.D
+        return out
+
+
+def rk4_stages(ss: StateSpace, x: np.ndarray, u_stages: np.ndarray, h: float):
+    """One RK4 step with given input stage values.
+
+    Parameters
+    ----------
+    ss : StateSpace
+    x : (n,) state at the start of the step.
+    u_stages : (4, m) inputs at the four RK4 stages.
+    h : step (s).
+
+    Returns
+    -------
+    x_next : (n,) state at the end of the step.
+    y_stages : (4, p) outputs at the four stages (y_stages[0] is the output at the start).
+    x_stages : (4, n) the stage states.
+    """
+    A, B = ss.A, ss.B
+    xs = np.empty((4, x.shape[0]))
+    xs[0] = x
+    k1 = A @ x + B @ u_stages[0]
+    xs[1] = x + 0.5 * h * k1
+    k2 = A @ xs[1] + B @ u_stages[1]
+    xs[2] = x + 0.5 * h * k2
+    k3 = A @ xs[2] + B @ u_stages[2]
+    xs[3] = x + h * k3
+    k4 = A @ xs[3] + B @ u_stages[3]
+    x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    y = xs @ ss.C.T + u_stages @ ss.D.T
+    return x_next, y, xs
+
+
+def lead_lag(gain: float, tau_l: float, tau_i: float):
+    """``gain (1 + tau_l s)/(1 + tau_i s)`` as (a, b, c, d) of ``z' = a z + b u, y = c z + d u``.
+
+    With tau_i = 0 the block must be a pure gain (tau_l = 0); the caller checks.
+    """
+    if tau_i <= 0.0:
+        return -1.0, 0.0, 0.0, gain
+    return -1.0 / tau_i, 1.0 / tau_i, gain * (1.0 - tau_l / tau_i), gain * tau_l / tau_i

@@ -1,0 +1,341 @@
+"""Roll-tracking experiment (SPEC A6) as data-driven cores, one per node, and their wiring.
+
+Each core owns one node's model and state. It is fed records (numpy arrays in the
+``nms_msgs_py`` layouts) and returns the records it can now produce, as (topic, record)
+pairs. A node is a thin shell around its core; :func:`simulate` wires the same cores
+in-process into the reference simulation. Both compute exactly the same numbers.
+
+Coupling (why the split costs no accuracy): every signal crossing a node boundary inside a
+step travels as its four RK4 stage values, and the stick advertises its servo model so the
+arm plant integrates the stiff stick-skin-arm coupling as one RK4 step; signals crossing a
+delay are interpolated (cubic Hermite) from history. Per tick only stick <-> arm is a tight
+exchange; the pilot runs up to dt_p and the controller up to dt_n ahead.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, DISPLAY_STATE, PILOT_COMMAND, STICK_STATE
+from nms_nodes.science.history import HermiteHistory
+from nms_nodes.science.linear import rk4_stages, STAGE_C
+from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,
+                                      roll_ss, ServoModel, stick_ss)
+from nms_nodes.science.multisine import Multisine
+from nms_nodes.science.params import (ArmParams, ControllerParams, PilotParams, RollParams,
+                                      StickParams, Subject)
+
+STICK_T, ARM_T, CTRL_T = '/nms/stick/state', '/nms/arm/state', '/nms/controller/state'
+CMD_T, DISP_T = '/nms/pilot/command', '/nms/display/state'
+
+POSITION_LIMIT, VELOCITY_LIMIT, MOMENT_LIMIT = 1, 2, 4
+
+
+class SequenceError(RuntimeError):
+    """A record arrived out of order or was lost (tick gap)."""
+
+
+def _stage_times(n: int, h: float) -> np.ndarray:
+    """(n, 4) stage times (k + c) h for k = 0..n-1."""
+    return (np.arange(n)[:, None] + np.array(STAGE_C)[None, :]) * h
+
+
+def _expect(topic: str, rec: np.ndarray, expected: int) -> int:
+    k = int(rec[0])
+    if k != expected:
+        raise SequenceError(f'{topic}: got tick {k}, expected {expected}')
+    return k
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: ticks, step, seed and the disturbances (None: off)."""
+
+    n_ticks: int
+    h: float = 1.0 / 500.0
+    seed: int = 0
+    i_1: Multisine | None = None
+    i_2: Multisine | None = None
+
+    def rng(self, stream: int) -> np.random.Generator:
+        return np.random.Generator(np.random.PCG64(np.random.SeedSequence([self.seed, stream])))
+
+
+class StickCore:
+    """Stick servo (SPEC A1): admittance or position mode, with limits.
+
+    In admittance mode the exogenous servo input u is the disturbance moment i_1; in
+    position mode it is the commanded position (``x_cmd``, a function of time).
+    """
+
+    inputs = (ARM_T,)
+
+    def __init__(self, stick: StickParams, run: RunSpec, mode: int = ADMITTANCE,
+                 x_cmd=None):
+        self.p, self.run, self.mode = stick, run, mode
+        self.servo = ServoModel.of(stick, mode)
+        self.ss = stick_ss(self.servo)
+        n, h = run.n_ticks + 1, run.h
+        st = _stage_times(n, h)
+        self.i1 = run.i_1(st) if run.i_1 is not None else np.zeros((n, 4))
+        if mode == ADMITTANCE:
+            self.u = self.i1
+        else:
+            if x_cmd is None:
+                raise ValueError('position mode needs x_cmd')
+            self.u = np.asarray(x_cmd(st), dtype=float).reshape(n, 4)
+        self.x = np.zeros(2)
+        self.k = 0
+        self.xs_prev = np.zeros(4)
+        self.status = 0
+        self.limit_events = 0
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.run.n_ticks
+
+    def _record(self) -> np.ndarray:
+        k, s = self.k, self.servo
+        return np.concatenate((
+            [k, k * self.run.h, self.x[0], self.x[1], self.i1[k, 0], self.mode,
+             s.a0, s.a1, s.b_m, s.b_u], self.u[k], self.xs_prev, [self.status]))
+
+    def start(self):
+        return [(STICK_T, self._record())]
+
+    def offer(self, topic: str, rec: np.ndarray):
+        _expect(topic, rec, self.k)
+        ms = rec[ARM_STATE.slice('ms')]
+        lim = self.p.moment_limit
+        self.status = 0
+        if np.any(np.abs(ms) > lim):
+            ms = np.clip(ms, -lim, lim)
+            self.status |= MOMENT_LIMIT
+        u = np.column_stack((ms, self.u[self.k]))
+        x, _, xs = rk4_stages(self.ss, self.x, u, self.run.h)
+        self.x = self._limit(x)
+        self.xs_prev = xs[:, 0]
+        self.k += 1
+        return [(STICK_T, self._record())]
+
+    def _limit(self, x: np.ndarray) -> np.ndarray:
+        # Hard end stops and a rate limit: the servo never leaves its envelope, whatever the
+        # model computed; the arm plant re-synchronises from the published state next tick.
+        xl, vl = self.p.position_limit, self.p.velocity_limit
+        if abs(x[0]) > xl:
+            x = np.array([math.copysign(xl, x[0]), 0.0 if x[0] * x[1] > 0 else x[1]])
+            self.status |= POSITION_LIMIT
+        if abs(x[1]) > vl:
+            x = np.array([x[0], math.copysign(vl, x[1])])
+            self.status |= VELOCITY_LIMIT
+        if self.status:
+            self.limit_events += 1
+        return x
+
+
+class ArmCore:
+    """Arm hardware plant (SPEC A2), integrated together with the advertised stick model."""
+
+    inputs = (STICK_T, CTRL_T)
+
+    def __init__(self, arm: ArmParams, run: RunSpec):
+        self.p, self.run = arm, run
+        self.x = np.zeros(3)
+        self.k = 0
+        self.stick: deque = deque()
+        self.ctrl: deque = deque()
+        self._n_stick = self._n_ctrl = 0
+        self._ss_cache: dict = {}
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.run.n_ticks
+
+    def _ss(self, servo: ServoModel):
+        ss = self._ss_cache.get(servo)
+        if ss is None:
+            ss = self._ss_cache[servo] = arm_stick_ss(self.p, servo)
+        return ss
+
+    def offer(self, topic: str, rec: np.ndarray):
+        if topic == STICK_T:
+            _expect(topic, rec, self._n_stick)
+            self._n_stick += 1
+            self.stick.append(rec)
+        else:
+            _expect(topic, rec, self._n_ctrl)
+            self._n_ctrl += 1
+            self.ctrl.append(rec)
+        out = []
+        while self.stick and self.ctrl and not self.done:
+            out.append((ARM_T, self._step(self.stick.popleft(), self.ctrl.popleft())))
+        return out
+
+    def _step(self, srec: np.ndarray, crec: np.ndarray) -> np.ndarray:
+        S = STICK_STATE.index
+        servo = ServoModel(srec[S['a0']], srec[S['a1']], srec[S['b_m']], srec[S['b_u']])
+        x5 = np.concatenate((self.x, srec[S['x_s']:S['xd_s'] + 1]))
+        u = np.column_stack((crec[CONTROLLER_STATE.slice('qm')], np.zeros(4),
+                             srec[STICK_STATE.slice('u')]))
+        x5n, y, _ = rk4_stages(self._ss(servo), x5, u, self.run.h)
+        k = self.k
+        rec = np.concatenate(([k, k * self.run.h, self.x[1], self.x[2], self.x[0], y[0, 0]],
+                              y[:, 0]))
+        self.x = x5n[:3]  # the stick's part is the servo's to integrate
+        self.k += 1
+        return rec
+
+
+class ControllerCore:
+    """Neuromuscular controller (SPEC A3) with internal model and delayed neural feedback."""
+
+    inputs = (CMD_T, ARM_T)
+
+    def __init__(self, ctrl: ControllerParams, arm: ArmParams, stick: StickParams,
+                 run: RunSpec, motor_noise_std: float = 0.0):
+        self.p, self.run = ctrl, run
+        self.ss = controller_ss(ctrl, arm, ServoModel.of(stick, ADMITTANCE))
+        n = run.n_ticks + 1
+        self.arm_hist = HermiteHistory(n, 1, run.h)   # x_l
+        self.own_hist = HermiteHistory(n, 1, run.h)   # x_li
+        self.lag = ctrl.dt_n / run.h
+        self.noise = motor_noise_std * run.rng(2).standard_normal(n)
+        self.x = np.zeros(7)
+        self.k = 0
+        self.cmd: deque = deque()
+        self._n_cmd = 0
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.run.n_ticks
+
+    def offer(self, topic: str, rec: np.ndarray):
+        if topic == CMD_T:
+            _expect(topic, rec, self._n_cmd)
+            self._n_cmd += 1
+            self.cmd.append(rec)
+        else:
+            A = ARM_STATE.index
+            _expect(topic, rec, self.arm_hist.count)
+            self.arm_hist.push(int(rec[0]), rec[A['x_l']], rec[A['xd_l']])
+        out = []
+        while (self.cmd and not self.done
+               and self.arm_hist.count > HermiteHistory.needed(self.k + 1 - self.lag)):
+            out.append((CTRL_T, self._step(self.cmd.popleft())))
+        return out
+
+    def _step(self, cmd: np.ndarray) -> np.ndarray:
+        k, x = self.k, self.x
+        self.own_hist.push(k, x[1], x[2])
+        u = np.empty((4, 3))
+        for i, c in enumerate(STAGE_C):
+            q = k + c - self.lag
+            u[i, 1] = self.own_hist.at(q)[0][0] - self.arm_hist.at(q)[0][0]
+        u[:, 0] = cmd[PILOT_COMMAND.slice('xt')]
+        u[:, 2] = self.noise[k]
+        self.x, y, _ = rk4_stages(self.ss, x, u, self.run.h)
+        self.k += 1
+        return np.concatenate(([k, k * self.run.h], y[0], y[:, 0]))
+
+
+class PilotCore:
+    """Pilot (McRuer-Jex, remnant) and the controlled roll system with its display error."""
+
+    inputs = (STICK_T,)
+
+    def __init__(self, pilot: PilotParams, roll: RollParams, run: RunSpec):
+        self.p, self.run = pilot, run
+        self.pss, self.rss = pilot_ss(pilot), roll_ss(roll)
+        n, h = run.n_ticks + 1, run.h
+        st = _stage_times(n, h)
+        self.i2 = run.i_2(st) if run.i_2 is not None else np.zeros((n, 4))
+        self.noise = run.rng(1).standard_normal(n)
+        self.e_hist = HermiteHistory(n, 1, h)
+        self.lag = pilot.dt_p / h
+        self.xr = np.zeros(2)   # roll [phi, phid]
+        self.xp = np.zeros(2)   # pilot [z_p, r]
+        self.j = 0              # next display tick
+        self.k = 0              # next command tick
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.run.n_ticks and self.j > self.run.n_ticks
+
+    def start(self):
+        return self._commands()
+
+    def offer(self, topic: str, rec: np.ndarray):
+        j = _expect(topic, rec, self.j)
+        if j > 0:
+            u = np.column_stack((rec[STICK_STATE.slice('xs')], self.i2[j - 1]))
+            self.xr, _, _ = rk4_stages(self.rss, self.xr, u, self.run.h)
+        phi, phid = self.xr
+        self.e_hist.push(j, -phi, -phid)
+        self.j += 1
+        out = [(DISP_T, np.array([j, j * self.run.h, phi, phid, -phi, self.i2[j, 0]]))]
+        return out + self._commands()
+
+    def _commands(self):
+        out = []
+        while (self.k < self.run.n_ticks
+               and self.e_hist.count > HermiteHistory.needed(self.k + 1 - self.lag)):
+            k = self.k
+            u = np.empty((4, 3))
+            for i, c in enumerate(STAGE_C):
+                val, der = self.e_hist.at(k + c - self.lag)
+                u[i, 0], u[i, 1] = val[0], der[0]
+            u[:, 2] = self.noise[k]
+            self.xp, y, _ = rk4_stages(self.pss, self.xp, u, self.run.h)
+            self.k += 1
+            out.append((CMD_T, np.concatenate(([k, k * self.run.h], y[0], y[:, 0]))))
+        return out
+
+
+@dataclass
+class Cores:
+    """The four cores of one roll-tracking run, by node name."""
+
+    stick_servo: StickCore
+    arm_plant: ArmCore
+    nms_controller: ControllerCore
+    pilot_display: PilotCore
+    consumers: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display'):
+            for tp in getattr(self, name).inputs:
+                self.consumers.setdefault(tp, []).append(getattr(self, name))
+
+
+def make_cores(subject: Subject, stick: StickParams, run: RunSpec,
+               roll: RollParams = RollParams()) -> Cores:
+    """Cores for one run; the controller's internal model uses the configured stick."""
+    return Cores(
+        StickCore(stick, run),
+        ArmCore(subject.arm, run),
+        ControllerCore(subject.controller, subject.arm, stick, run,
+                       subject.pilot.motor_noise_std if subject.pilot.remnant else 0.0),
+        PilotCore(subject.pilot, roll, run),
+    )
+
+
+def simulate(cores: Cores) -> dict[str, np.ndarray]:
+    """In-process reference simulation: deliver records between cores until all are done.
+
+    Returns {topic: (n_records, layout size) array} in publication order.
+    """
+    queue = deque(cores.stick_servo.start() + cores.pilot_display.start())
+    recs: dict[str, list] = {}
+    while queue:
+        topic, rec = queue.popleft()
+        recs.setdefault(topic, []).append(rec)
+        for core in cores.consumers.get(topic, ()):
+            queue.extend(core.offer(topic, rec))
+    if not all(getattr(cores, n).done for n in
+               ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display')):
+        raise RuntimeError('reference simulation stalled')  # a wiring error, never data
+    return {tp: np.array(v) for tp, v in recs.items()}

@@ -1,0 +1,45 @@
+"""ament_python package for nms: nodes, the topic contract and the user CLI."""
+
+from glob import glob
+import os
+
+from setuptools import setup
+
+package_name = 'nms_nodes'
+
+
+def _requirements():
+    here = os.path.dirname(os.path.abspath(__file__))
+    with open(os.path.join(here, 'requirements.txt')) as f:
+        return [ln.strip() for ln in f if ln.strip() and not ln.startswith('#')]
+
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=[package_name, package_name + '.science', package_name + '.nodes', 'nms_msgs_py'],
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config/experiments', glob('config/experiments/*.yaml')),
+        ('share/' + package_name + '/config/subjects', glob('config/subjects/*.yaml')),
+        ('share/' + package_name + '/config/nodes', glob('config/nodes/*.yaml')),
+    ],
+    install_requires=_requirements(),
+    extras_require={'test': ['pytest==9.2.0', 'hypothesis']},
+    zip_safe=True,
+    maintainer='nms maintainers',
+    maintainer_email='maintainers@users.noreply.nms.example',
+    description='Human-in-the-loop neuromuscular experiments on ROS 2 Jazzy',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'stick_servo = nms_nodes.nodes.stick_servo:main',
+            'arm_plant = nms_nodes.nodes.arm_plant:main',
+            'nms_controller = nms_nodes.nodes.nms_controller:main',
+            'pilot_display = nms_nodes.nodes.pilot_display:main',
+            'recorder = nms_nodes.nodes.recorder:main',
+            'nms = nms_nodes.cli:main',
+        ],
+    },
+)
