@@ -132,6 +132,10 @@ class Topic:
     consumers: tuple[str, ...]
     rate: str
     doc: str = ''
+    final_record: bool = False  # also publishes the state after the last step (tick N)
+
+    def records_per_run(self, n_ticks: int) -> int:
+        return n_ticks + 1 if self.final_record else n_ticks
 
 
 # Lock-step depth: the pilot runs up to dt_p / dt ticks ahead of the stick (dt_p <= 2 s)
@@ -140,7 +144,7 @@ DATA_QOS = QosSpec(depth=4000)
 
 TOPICS = (
     Topic('/nms/stick/state', FLOAT64_MULTI_ARRAY, STICK_STATE, DATA_QOS, 'stick_servo',
-          ('arm_plant', 'pilot_display'), 'servo rate (500 Hz)', STICK_STATE.doc),
+          ('arm_plant', 'pilot_display'), 'servo rate (500 Hz)', STICK_STATE.doc, True),
     Topic('/nms/arm/state', FLOAT64_MULTI_ARRAY, ARM_STATE, DATA_QOS, 'arm_plant',
           ('stick_servo', 'nms_controller'), 'servo rate', ARM_STATE.doc),
     Topic('/nms/controller/state', FLOAT64_MULTI_ARRAY, CONTROLLER_STATE, DATA_QOS,
@@ -148,7 +152,7 @@ TOPICS = (
     Topic('/nms/pilot/command', FLOAT64_MULTI_ARRAY, PILOT_COMMAND, DATA_QOS,
           'pilot_display', ('nms_controller',), 'servo rate', PILOT_COMMAND.doc),
     Topic('/nms/display/state', FLOAT64_MULTI_ARRAY, DISPLAY_STATE, DATA_QOS,
-          'pilot_display', (), 'servo rate', DISPLAY_STATE.doc),
+          'pilot_display', (), 'servo rate', DISPLAY_STATE.doc, True),
 )
 DATA_TOPICS = TOPICS
 

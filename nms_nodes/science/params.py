@@ -95,7 +95,7 @@ class PilotParams:
     tau_pL: float = 0.0
     tau_pI: float = 0.0
     remnant: bool = True
-    remnant_std: float = 0.0046     # rad, std of the remnant added to x_t [choice, README]
+    remnant_std: float = 0.025      # rad, std of the remnant added to x_t [choice, README]
     remnant_corner: float = 10.0    # rad/s, first-order low-pass corner (SPEC A4)
     motor_noise_std: float = 0.0    # std of white noise added to q_m (per 500 Hz sample)
 

@@ -1,0 +1,22 @@
+# Subject 2, stick 1: flat form (exactly the SPEC keys + remnant). SI units.
+I_a: 0.0656
+B_m: 0.32
+K_pec: 7.57
+B_c: 10.54
+K_e: 30.0
+K_c: 3000.0
+K_p: 0.256
+tau_pL: 0.0
+tau_pI: 0.0
+dt_p: 0.247
+K_n: 1.2
+tau_nL: 0.2
+tau_nI: 0.491
+dt_n: 0.02
+K_f: 1.546
+tau_fL: 0.1
+tau_fI: 0.3
+remnant: true
+remnant_std: 0.025
+remnant_corner: 10.0
+motor_noise_std: 0.0

@@ -1,0 +1,22 @@
+# Subject 3, stick 3: flat form (exactly the SPEC keys + remnant). SI units.
+I_a: 0.0417
+B_m: 0.538
+K_pec: 9.14
+B_c: 7.01
+K_e: 30.0
+K_c: 300.0
+K_p: 0.489
+tau_pL: 0.0
+tau_pI: 0.0
+dt_p: 0.213
+K_n: 1.259
+tau_nL: 0.1
+tau_nI: 0.104
+dt_n: 0.02
+K_f: 1.566
+tau_fL: 0.1
+tau_fI: 0.3
+remnant: true
+remnant_std: 0.025
+remnant_corner: 10.0
+motor_noise_std: 0.0

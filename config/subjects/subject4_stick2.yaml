@@ -1,0 +1,22 @@
+# Subject 4, stick 2: flat form (exactly the SPEC keys + remnant). SI units.
+I_a: 0.0906
+B_m: 0.292
+K_pec: 8.67
+B_c: 13.56
+K_e: 30.0
+K_c: 300.0
+K_p: 0.769
+tau_pL: 0.0
+tau_pI: 0.0
+dt_p: 0.267
+K_n: 5.443
+tau_nL: 0.1
+tau_nI: 0.312
+dt_n: 0.02
+K_f: 7.846
+tau_fL: 0.1
+tau_fI: 0.5
+remnant: true
+remnant_std: 0.025
+remnant_corner: 10.0
+motor_noise_std: 0.0

@@ -1,0 +1,135 @@
+"""Reading nms bags: records per topic, aligned signals, export and summary (no ROS import)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS, records_to_arrays, topic_by_name
+from nms_msgs_py.cdr import CdrError, multiarray_data
+
+
+class BagError(ValueError):
+    """A bag that is missing, unreadable, not an nms bag or incomplete (one-line message)."""
+
+
+def _reader(path: Path):
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2.errors import ReaderError
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'{path}: no such bag')
+    if not (path / 'metadata.yaml').is_file():
+        raise BagError(f'{path}: no metadata.yaml (not a rosbag2 bag, or not closed)')
+    try:
+        reader = Reader(path)
+        reader.open()
+    except (ReaderError, OSError, KeyError, ValueError) as exc:
+        raise BagError(f'{path}: cannot open bag: {exc}')
+    return reader
+
+
+def read_records(path: Path) -> dict[str, np.ndarray]:
+    """{topic: (n, layout size) records sorted by tick} for every nms data topic in the bag."""
+    reader = _reader(path)
+    rows: dict[str, list] = {}
+    try:
+        for conn, _, raw in reader.messages():
+            if conn.msgtype != 'std_msgs/msg/Float64MultiArray':
+                continue
+            try:
+                label, data = multiarray_data(raw)
+            except CdrError as exc:
+                raise BagError(f'{path}: {conn.topic}: corrupt message: {exc}')
+            if label not in LAYOUTS or data.size != LAYOUTS[label].size:
+                raise BagError(f'{path}: {conn.topic}: not an nms record ({label!r})')
+            rows.setdefault(conn.topic, []).append(data)
+    except BagError:
+        raise
+    except Exception as exc:  # storage-level corruption surfaces as various errors
+        raise BagError(f'{path}: cannot read messages: {exc}')
+    finally:
+        reader.close()
+    out = {}
+    for topic, recs in rows.items():
+        arr = np.array(recs)
+        out[topic] = arr[np.argsort(arr[:, 0], kind='stable')]
+    return out
+
+
+def signals(path: Path) -> dict[str, np.ndarray]:
+    """The export columns (SI units), one row per servo tick 0..N-1."""
+    recs = read_records(path)
+    if not recs:
+        raise BagError(f'{path}: no nms data topics in this bag')
+    cols = {}
+    n = None
+    for topic in {tp for _, tp, _ in EXPORT_COLUMNS}:
+        if topic not in recs:
+            raise BagError(f'{path}: topic {topic} missing')
+    n = min(len(recs[tp]) for _, tp, _ in EXPORT_COLUMNS) if recs else 0
+    for col, topic, fld in EXPORT_COLUMNS:
+        layout = topic_by_name(topic).layout
+        arr = records_to_arrays(layout, recs[topic][:n])
+        ticks = arr['tick']
+        if not np.array_equal(ticks, np.arange(n)):
+            missing = int(np.setdiff1d(np.arange(n), ticks).size) or 'reordered'
+            raise BagError(f'{path}: {topic}: ticks not contiguous ({missing} missing)')
+        cols[col] = arr[fld]
+    return cols
+
+
+def export(path: Path, out: Path) -> Path:
+    """Write the signals as .npz (arrays by name) or .csv (header row)."""
+    sig = signals(path)
+    out = Path(out)
+    if out.suffix == '.npz':
+        np.savez(out, **sig)
+    elif out.suffix == '.csv':
+        names = [c for c, _, _ in EXPORT_COLUMNS]
+        np.savetxt(out, np.column_stack([sig[c] for c in names]), delimiter=',',
+                   header=','.join(names), comments='', fmt='%.17g')
+    else:
+        raise BagError(f'{out}: output must end in .npz or .csv')
+    return out
+
+
+def manifest(path: Path) -> dict | None:
+    mf = Path(path) / 'manifest.json'
+    if not mf.is_file():
+        return None
+    try:
+        return json.loads(mf.read_text())
+    except ValueError as exc:
+        raise BagError(f'{mf}: not valid JSON: {exc}')
+
+
+def info(path: Path) -> str:
+    """Human-readable summary: topics, counts, time span, and the manifest's key facts."""
+    reader = _reader(path)
+    try:
+        lines = [f'bag:      {path}',
+                 f'duration: {reader.duration * 1e-9:.3f} s (wall clock of recording)',
+                 f'messages: {reader.message_count}', 'topics:']
+        for conn in sorted(reader.connections, key=lambda c: c.topic):
+            lines.append(f'  {conn.topic:28s} {conn.msgtype:34s} {conn.msgcount:8d}')
+    finally:
+        reader.close()
+    m = manifest(path)
+    if m:
+        lines += [f'run:      {m["run_name"]} (seed {m["seed"]}, clock {m["clock"]}, '
+                  f'{m["n_ticks"]} ticks at {m["rate_hz"]:g} Hz)',
+                  f'subject:  {m["config"]["subject_file"]}, stick {m["config"]["experiment"]["stick"]}',
+                  f'lost:     {m["lost_messages"]} messages',
+                  f'speed:    {m["realtime_factor"]:.2f}x real time' if m.get('realtime_factor')
+                  else 'speed:    n/a']
+        if m.get('loop_timing'):
+            lt = m['loop_timing']
+            lines.append(f'timing:   period jitter p50 {lt["jitter_p50_ms"]:.3f} ms, '
+                         f'p99 {lt["jitter_p99_ms"]:.3f} ms, max {lt["jitter_max_ms"]:.3f} ms, '
+                         f'{lt["missed_cycles"]} missed cycles')
+        if m.get('aborted'):
+            lines.append(f'ABORTED:  {m["aborted"]}')
+    return '\n'.join(lines)

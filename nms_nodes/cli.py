@@ -1,0 +1,73 @@
+"""``nms``: the user CLI (experiments, bags). Errors: one line on stderr, exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import sys
+
+
+def _experiment(args) -> int:
+    from nms_nodes.orchestrator import run_experiment
+    path = args.file
+    if path is None:
+        from nms_nodes.config import config_dir
+        path = config_dir() / 'experiments' / 'roll_tracking.yaml'
+    bags = run_experiment(path, Path(args.out), args.set)
+    print(f'{len(bags)} run(s) recorded in {args.out}: ' + ', '.join(b.name for b in bags))
+    return 0
+
+
+def _bag_export(args) -> int:
+    from nms_nodes.bag import export
+    out = export(Path(args.bag), Path(args.out))
+    print(f'wrote {out}')
+    return 0
+
+
+def _bag_info(args) -> int:
+    from nms_nodes.bag import info
+    print(info(Path(args.bag)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest='command', required=True)
+    e = sub.add_parser('experiment', help='run an experiment file through the node graph')
+    e.add_argument('file', nargs='?', help='experiment YAML (default: the shipped '
+                   'roll_tracking.yaml)')
+    e.add_argument('--out', required=True, help='output directory (one bag per run)')
+    e.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                   help='override a key, e.g. runs=2, stick=3, clock=realtime, '
+                   'nodes.stick_servo.position_limit_deg=20')
+    e.set_defaults(func=_experiment)
+    b = sub.add_parser('bag', help='inspect and export recorded bags')
+    bsub = b.add_subparsers(dest='bag_command', required=True)
+    x = bsub.add_parser('export', help='signals as .npz or .csv (SI, one row per tick)')
+    x.add_argument('bag')
+    x.add_argument('--out', required=True)
+    x.set_defaults(func=_bag_export)
+    i = bsub.add_parser('info', help='topics, counts and the run manifest')
+    i.add_argument('bag')
+    i.set_defaults(func=_bag_info)
+    return p
+
+
+def main(argv=None) -> int:
+    from nms_nodes.bag import BagError
+    from nms_nodes.config import ConfigError
+    from nms_nodes.orchestrator import ExperimentError
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, BagError, ExperimentError) as exc:
+        print(f'nms: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('nms: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,359 @@
+"""Experiment and subject files: loading, overrides and validation (no ROS import).
+
+Every error is a :class:`ConfigError` with a one-line message naming the file, the key and
+the value; nothing is started before the whole configuration has been validated.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+import math
+import os
+from pathlib import Path
+import random
+
+import yaml
+
+from nms_nodes.science import params as P
+from nms_nodes.science.multisine import SPEC_A6, WINDOW_S
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message is one line meant for the user."""
+
+
+def config_dir() -> Path:
+    """The shipped config/: $NMS_CONFIG_DIR, the source checkout, or <prefix>/share/nms_nodes."""
+    env = os.environ.get('NMS_CONFIG_DIR')
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent.parent / 'config'
+    if here.is_dir():
+        return here
+    for prefix in [os.sys.prefix] + os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        cand = Path(prefix) / 'share' / 'nms_nodes' / 'config'
+        if prefix and cand.is_dir():
+            return cand
+    raise ConfigError('cannot find the nms config directory; set NMS_CONFIG_DIR')
+
+
+def load_yaml(path: Path | str) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f'{path}: no such file')
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' (line {mark.line + 1})' if mark else ''
+        raise ConfigError(f'{path}: not valid YAML{where}: {getattr(exc, "problem", exc)}')
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f'{path}: cannot read: {exc}')
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f'{path}: expected a mapping at the top level, got '
+                          f'{type(data).__name__}')
+    return data
+
+
+def _number(where: str, key: str, value, lo=None, hi=None, integer=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f'{where}: {key} must be a number, got {value!r}')
+    if integer and (isinstance(value, float) and not value.is_integer()):
+        raise ConfigError(f'{where}: {key} must be an integer, got {value!r}')
+    if not math.isfinite(value):
+        raise ConfigError(f'{where}: {key} must be finite, got {value!r}')
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f'{where}: {key}={value!r} is out of range [{lo}, {hi}]')
+    return int(value) if integer else float(value)
+
+
+def _bool(where: str, key: str, value) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f'{where}: {key} must be true or false, got {value!r}')
+    return value
+
+
+# ----------------------------------------------------------------------------- subjects
+def _subject_values(where: str, flat: dict, require_all: bool = True) -> dict:
+    """Validate a flat mapping of SUBJECT_KEYS (+ REMNANT_KEYS)."""
+    allowed = set(P.SUBJECT_KEYS) | set(P.REMNANT_KEYS)
+    for key in flat:
+        if key not in allowed:
+            raise ConfigError(f'{where}: unknown key {key!r} (allowed: '
+                              f'{", ".join(list(P.SUBJECT_KEYS) + list(P.REMNANT_KEYS))})')
+    missing = [k for k in P.SUBJECT_KEYS if k not in flat]
+    if missing and require_all:
+        raise ConfigError(f'{where}: missing key(s) {", ".join(missing)}')
+    out = {}
+    for key, value in flat.items():
+        lo, hi, _ = {**P.SUBJECT_KEYS, **P.REMNANT_KEYS}[key]
+        out[key] = (_bool(where, key, value) if key == 'remnant'
+                    else _number(where, key, value, lo, hi))
+    return out
+
+
+def resolve_subject_path(subject: str, stick: int) -> Path:
+    """A subject name (looked up in config/subjects) or a path to a subject YAML."""
+    if subject.endswith(('.yaml', '.yml')) or os.sep in subject:
+        return Path(subject)
+    d = config_dir() / 'subjects'
+    for cand in (d / f'{subject}_stick{stick}.yaml', d / f'{subject}.yaml'):
+        if cand.is_file():
+            return cand
+    names = sorted(p.stem for p in d.glob('*.yaml'))
+    raise ConfigError(f'subject {subject!r}: not found in {d} (have: {", ".join(names)})')
+
+
+def load_subject(subject: str, stick: int) -> tuple[P.Subject, dict, Path]:
+    """Load a subject for a stick. Forms accepted:
+
+    - flat: exactly the SPEC keys (I_a ... tau_fI), optionally with remnant keys;
+    - rich: ``hardware:`` (arm keys), ``software:`` (either flat, or ``stick1:`` ...
+      ``stick3:`` sections), optional ``remnant:``, ``name:`` and ``description:``.
+    Returns (subject, flat values, path).
+    """
+    path = resolve_subject_path(subject, stick)
+    data = load_yaml(path)
+    where = str(path)
+    if 'hardware' in data or 'software' in data:
+        extra = set(data) - {'name', 'description', 'hardware', 'software', 'remnant'}
+        if extra:
+            raise ConfigError(f'{where}: unknown key {sorted(extra)[0]!r}')
+        hw, sw = data.get('hardware') or {}, data.get('software') or {}
+        if not isinstance(hw, dict) or not isinstance(sw, dict):
+            raise ConfigError(f'{where}: hardware and software must be mappings')
+        if any(str(k).startswith('stick') for k in sw):
+            sec = sw.get(f'stick{stick}')
+            if not isinstance(sec, dict):
+                raise ConfigError(f'{where}: no software values for stick {stick}')
+            sw = sec
+        flat = {**hw, **sw, **(data.get('remnant') or {})}
+        name = str(data.get('name', path.stem))
+    else:
+        flat, name = dict(data), path.stem
+    values = _subject_values(where, flat)
+    try:
+        subj = P.subject_from_values(name, values)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f'{where}: {exc}')
+    return subj, values, path
+
+
+# -------------------------------------------------------------------------- experiments
+#: Top-level experiment keys: (type, default, range/choices, doc).
+EXPERIMENT_KEYS = {
+    'experiment': (str, 'roll_tracking', ('roll_tracking',), 'protocol to run'),
+    'description': (str, '', None, 'free text'),
+    'subject': (str, 'subject3', None, 'subject name in config/subjects or a path'),
+    'stick': (int, 1, (1, 3), 'stick of SPEC A1 (1 standard, 2 no spring, 3 high mass)'),
+    'runs': (int, 8, (1, 1000), 'runs per configuration'),
+    'run_in_s': (float, 15.0, (0.0, 600.0), 'run-in before the measurement window (s)'),
+    'measure_s': (float, WINDOW_S, (0.02, 3600.0), 'measurement window (s)'),
+    'rate_hz': (float, P.RATE_HZ, (100.0, 2000.0), 'servo/simulation rate (Hz)'),
+    'clock': (str, 'lockstep', ('lockstep', 'realtime'), 'lockstep: deterministic, fast'),
+    'seed': (int, 1, (0, 2 ** 31 - 1), 'base seed; run r uses seed + r'),
+    'remnant': (bool, True, None, 'pilot remnant (and motor noise) on'),
+    'disturbance_i1': (bool, True, None, 'multisine moment on the stick (SPEC A6)'),
+    'disturbance_i2': (bool, True, None, 'multisine at the controlled-system input'),
+    'lever_m': (float, P.LEVER_M, (0.05, 1.0), 'elbow-to-grip lever r (m) [choice]'),
+    'domain_id': (int, -1, (-1, 232), 'ROS domain; -1: pick a free one'),
+    'connect_timeout_s': (float, 30.0, (1.0, 600.0), 'wait for the graph to connect (s)'),
+    'stall_timeout_s': (float, 20.0, (0.5, 600.0), 'abort a run with no progress (s)'),
+    'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
+}
+NODE_NAMES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A resolved, validated experiment."""
+
+    values: dict
+    subject: P.Subject
+    subject_values: dict
+    subject_path: Path
+    stick: P.StickParams
+    source: Path | None
+
+    @property
+    def n_ticks(self) -> int:
+        return int(round((self.values['run_in_s'] + self.values['measure_s'])
+                         * self.values['rate_hz']))
+
+    @property
+    def h(self) -> float:
+        return 1.0 / self.values['rate_hz']
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with VALUE parsed as YAML (so ``runs=2``, ``remnant=false``)."""
+    if '=' not in text:
+        raise ConfigError(f'--set {text!r}: expected KEY=VALUE')
+    key, raw = text.split('=', 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ''
+    except yaml.YAMLError:
+        value = raw
+    return key, value
+
+
+def _apply_override(values: dict, key: str, value) -> None:
+    parts = key.split('.')
+    if parts[0] not in EXPERIMENT_KEYS:
+        raise ConfigError(f'--set {key}: unknown key {parts[0]!r} (allowed: '
+                          f'{", ".join(EXPERIMENT_KEYS)})')
+    if len(parts) == 1:
+        if parts[0] == 'subject' and not isinstance(value, str):
+            value = str(value)
+        values[key] = value
+        return
+    if parts[0] != 'nodes' or len(parts) != 3:
+        raise ConfigError(f'--set {key}: nested keys are nodes.<node>.<parameter>')
+    node = values.setdefault('nodes', {}).setdefault(parts[1], {'ros__parameters': {}})
+    node.setdefault('ros__parameters', {})[parts[2]] = value
+
+
+def _validate_values(where: str, data: dict) -> dict:
+    out = {}
+    for key in data:
+        if key not in EXPERIMENT_KEYS:
+            raise ConfigError(f'{where}: unknown key {key!r} (allowed: '
+                              f'{", ".join(EXPERIMENT_KEYS)})')
+    for key, (typ, default, rng, _) in EXPERIMENT_KEYS.items():
+        value = data.get(key, copy.deepcopy(default))
+        if typ is bool:
+            value = _bool(where, key, value)
+        elif typ in (int, float):
+            lo, hi = rng
+            value = _number(where, key, value, lo, hi, integer=typ is int)
+        elif typ is str:
+            if not isinstance(value, str):
+                raise ConfigError(f'{where}: {key} must be a string, got {value!r}')
+            if rng is not None and value not in rng:
+                raise ConfigError(f'{where}: {key}={value!r} must be one of {", ".join(rng)}')
+        elif typ is dict:
+            if not isinstance(value, dict):
+                raise ConfigError(f'{where}: {key} must be a mapping, got {value!r}')
+        out[key] = value
+    for node, sec in out['nodes'].items():
+        if node not in NODE_NAMES:
+            raise ConfigError(f'{where}: nodes: unknown node {node!r} (nodes: '
+                              f'{", ".join(NODE_NAMES)})')
+        if not isinstance(sec, dict) or set(sec) != {'ros__parameters'} \
+                or not isinstance(sec['ros__parameters'], dict):
+            raise ConfigError(f'{where}: nodes.{node} must be a mapping with only '
+                              f'ros__parameters:')
+    rate = out['rate_hz']
+    for key in ('run_in_s', 'measure_s'):
+        ticks = out[key] * rate
+        if abs(ticks - round(ticks)) > 1e-6:
+            raise ConfigError(f'{where}: {key}={out[key]} is not a whole number of '
+                              f'{rate:g} Hz samples')
+    return out
+
+
+def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
+    """Load (or default), apply ``--set`` overrides, validate everything."""
+    data = load_yaml(path) if path is not None else {}
+    where = str(path) if path is not None else 'defaults'
+    for text in overrides:
+        key, value = parse_override(text) if isinstance(text, str) else text
+        _apply_override(data, key, value)
+    values = _validate_values(where, data)
+    if values['domain_id'] < 0:
+        values['domain_id'] = pick_domain_id()
+    stick = P.StickParams.from_table(values['stick'], lever=values['lever_m'])
+    subject, sub_values, sub_path = load_subject(values['subject'], values['stick'])
+    if not values['remnant']:
+        sub_values = {**sub_values, 'remnant': False}
+        subject = P.subject_from_values(subject.name, sub_values)
+    h = 1.0 / values['rate_hz']
+    for key in ('dt_p', 'dt_n'):
+        if sub_values[key] < h:
+            raise ConfigError(f'{sub_path}: {key}={sub_values[key]} is shorter than one '
+                              f'sample (1/{values["rate_hz"]:g} s)')
+    return Experiment(values, subject, sub_values, sub_path, stick,
+                      Path(path) if path is not None else None)
+
+
+def pick_domain_id() -> int:
+    """A ROS domain for one experiment: random in 1..101 (Fast DDS port range on localhost)."""
+    return random.SystemRandom().randint(1, 101)
+
+
+# ------------------------------------------------------------------- node parameter files
+def node_parameters(exp: Experiment) -> dict[str, dict]:
+    """ROS parameters of every node (``node: ros__parameters:`` content), overrides applied."""
+    v, s, st = exp.values, exp.subject_values, exp.stick
+    tab = SPEC_A6
+    arm_keys = ('I_a', 'B_m', 'K_pec', 'B_c', 'K_e', 'K_c')
+    stick_keys = {'mass_kg': st.mass, 'spring_N_m': st.spring, 'damping_Ns_m': st.damping,
+                  'lever_m': st.lever}
+    params = {
+        'stick_servo': {
+            'rate_hz': v['rate_hz'], 'mode': 'admittance', **stick_keys,
+            'position_limit_deg': math.degrees(st.position_limit),
+            'velocity_limit_deg_s': math.degrees(st.velocity_limit),
+            'moment_limit_Nm': st.moment_limit,
+            'servo_bandwidth_hz': st.servo_bandwidth / (2 * math.pi),
+            'servo_zeta': st.servo_zeta,
+            'i1_enabled': v['disturbance_i1'], 'i1_window_s': WINDOW_S,
+            'i1_k': [int(r[0]) for r in tab], 'i1_phase_rad': [r[1] for r in tab],
+            'i1_amp_N': [r[2] for r in tab],
+        },
+        'arm_plant': {'rate_hz': v['rate_hz'], **{k: s[k] for k in arm_keys}, 'm_max': 40.0},
+        'nms_controller': {
+            'rate_hz': v['rate_hz'],
+            **{k: s[k] for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL', 'tau_nI', 'dt_n')},
+            **{f'im_{k}': s[k] for k in arm_keys}, 'im_m_max': 40.0,
+            **{f'im_{k}': val for k, val in stick_keys.items()},
+            'motor_noise_std': s.get('motor_noise_std', 0.0) if v['remnant'] else 0.0,
+        },
+        'pilot_display': {
+            'rate_hz': v['rate_hz'],
+            **{k: s[k] for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p')},
+            'remnant': bool(exp.subject.pilot.remnant),
+            'remnant_std': exp.subject.pilot.remnant_std,
+            'remnant_corner': exp.subject.pilot.remnant_corner,
+            'K_a': 2.0, 'tau_a': 0.5,
+            'i2_enabled': v['disturbance_i2'], 'i2_window_s': WINDOW_S,
+            'i2_k': [int(r[3]) for r in tab], 'i2_phase_rad': [r[4] for r in tab],
+            'i2_amp_deg': [r[5] for r in tab],
+        },
+        'recorder': {'storage': 'mcap'},
+    }
+    for node, sec in v['nodes'].items():
+        for key, value in sec['ros__parameters'].items():
+            if key not in params[node]:
+                raise ConfigError(f'nodes.{node}: unknown parameter {key!r} (have: '
+                                  f'{", ".join(params[node])})')
+            params[node][key] = value
+    from nms_nodes import node_params as NP
+    for node, values in params.items():
+        try:
+            params[node] = NP.validate(node, values)
+        except NP.ParamError as exc:
+            raise ConfigError(str(exc))
+    return params
+
+
+def write_params_file(path: Path, node: str, parameters: dict) -> None:
+    with open(path, 'w') as f:
+        yaml.safe_dump({node: {'ros__parameters': parameters}}, f, sort_keys=False)
+
+
+def default_node_parameters() -> dict[str, dict]:
+    """Embedded defaults of every node: subject 3, stick 1 from the SPEC tables in code, so a
+    node started on its own (``ros2 run nms_nodes stick_servo``) runs the default experiment."""
+    values = _validate_values('defaults', {'domain_id': 0})
+    sv = dict(P.HARDWARE[3], **P.SOFTWARE[(3, 1)], remnant=True,
+              remnant_std=P.PilotParams.remnant_std,
+              remnant_corner=P.PilotParams.remnant_corner, motor_noise_std=0.0)
+    exp = Experiment(values, P.subject_from_values('subject3', sv), sv, Path('<builtin>'),
+                     P.StickParams.from_table(1), None)
+    return node_parameters(exp)

@@ -1,0 +1,1 @@
+"""Thin rclpy nodes: convert messages, call the science core, publish (one process each)."""

@@ -1,0 +1,17 @@
+"""``arm_plant``: see :mod:`nms_nodes.science.roll_tracking` for the model it runs."""
+
+import sys
+
+from nms_nodes.nodes.common import CoreNode, run
+
+
+class ArmPlantNode(CoreNode):
+    NODE = 'arm_plant'
+
+
+def main(args=None):
+    sys.exit(run(ArmPlantNode, args))
+
+
+if __name__ == '__main__':
+    main()

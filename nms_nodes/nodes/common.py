@@ -1,0 +1,240 @@
+"""Shared node shell: parameters from descriptors, run control, status, message conversion.
+
+Run control (``/nms/control``, JSON): ``prepare`` builds the core for a run (ticks, seed,
+clock), each node answers ``armed``; ``go`` starts the data flow; ``stop`` drops the run;
+``shutdown`` ends the process. Status (``/nms/status``) is published at 2 Hz and on events.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+from nms_msgs_py import CONTROL_TOPIC, from_data, STATUS_TOPIC, to_data, TOPICS
+from nms_msgs_py.contract import QosSpec
+from nms_nodes import node_params as NP
+
+_TYPES = {
+    'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
+    'bool': ParameterType.PARAMETER_BOOL, 'string': ParameterType.PARAMETER_STRING,
+    'double[]': ParameterType.PARAMETER_DOUBLE_ARRAY,
+    'int[]': ParameterType.PARAMETER_INTEGER_ARRAY,
+}
+
+
+def qos_profile(spec: QosSpec) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=spec.depth,
+        reliability=(ReliabilityPolicy.RELIABLE if spec.reliability == 'reliable'
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == 'transient_local'
+                    else DurabilityPolicy.VOLATILE))
+
+
+def descriptor(spec: NP.Spec) -> ParameterDescriptor:
+    d = ParameterDescriptor(type=_TYPES[spec.type], description=spec.doc, read_only=True)
+    if spec.type == 'double' and spec.lo is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo),
+                                                     to_value=float(spec.hi), step=0.0)]
+    elif spec.type == 'int' and spec.lo is not None:
+        d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=1)]
+    if spec.choices:
+        d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    return d
+
+
+class _Stats:
+    """Running statistics of per-step compute time (s)."""
+
+    def __init__(self):
+        self.n, self.total, self.max = 0, 0.0, 0.0
+
+    def add(self, dt: float):
+        self.n += 1
+        self.total += dt
+        self.max = max(self.max, dt)
+
+    def as_dict(self):
+        return {'steps': self.n, 'compute_mean_us': 1e6 * self.total / max(self.n, 1),
+                'compute_max_us': 1e6 * self.max}
+
+
+class CoreNode(Node):
+    """A node that runs one science core per run; subclasses set NODE and may pace output."""
+
+    NODE = ''
+
+    def __init__(self):
+        super().__init__(self.NODE)
+        self.values = self._declare()
+        self.published = [tp for tp in TOPICS if tp.publisher == self.NODE]
+        self.inputs = [tp for tp in TOPICS if self.NODE in tp.consumers]
+        self.pubs = {tp.name: self.create_publisher(Float64MultiArray, tp.name,
+                                                    qos_profile(tp.qos))
+                     for tp in self.published}
+        self.layouts = {tp.name: tp.layout for tp in TOPICS}
+        self._dims = {tp.name: [MultiArrayDimension(label=tp.layout.label, size=tp.layout.size,
+                                                    stride=tp.layout.size)]
+                      for tp in self.published}
+        self.subs = [self.create_subscription(
+            Float64MultiArray, tp.name, self._data_cb(tp.name), qos_profile(tp.qos))
+            for tp in self.inputs]
+        self.status_pub = self.create_publisher(String, STATUS_TOPIC.name,
+                                                qos_profile(STATUS_TOPIC.qos))
+        self.control_sub = self.create_subscription(String, CONTROL_TOPIC.name, self._control,
+                                                    qos_profile(CONTROL_TOPIC.qos))
+        self.core = None
+        self.run = None
+        self.state = 'connecting'
+        self.finished = False
+        self.exit_code = 0
+        self.stats = _Stats()
+        self.counts: dict[str, int] = {}
+        self.t_go = 0.0
+        self.t_done = 0.0
+        self.heartbeat = self.create_timer(0.5, self._heartbeat)
+
+    # ------------------------------------------------------------------ parameters
+    def _declare(self) -> dict:
+        from nms_nodes.config import default_node_parameters
+        specs = NP.SPECS[self.NODE]
+        defaults = default_node_parameters()[self.NODE]
+        values = {}
+        for key, spec in specs.items():
+            self.declare_parameter(key, defaults[key], descriptor=descriptor(spec))
+            values[key] = self.get_parameter(key).value
+        return NP.validate(self.NODE, {k: (list(v) if isinstance(v, (list, tuple))
+                                              or hasattr(v, 'tolist') else v)
+                                       for k, v in values.items()})
+
+    # ------------------------------------------------------------------ status
+    def _matched(self) -> bool:
+        ok = all(self.pubs[tp.name].get_subscription_count() >= len(tp.consumers) + 1
+                 for tp in self.published)
+        ok = ok and all(s.get_publisher_count() >= 1 for s in self.subs)
+        return ok and self.control_sub.get_publisher_count() >= 1 \
+            and self.status_pub.get_subscription_count() >= 1
+
+    def status(self, state: str | None = None, **extra):
+        if state:
+            self.state = state
+        body = {'node': self.NODE, 'state': self.state, 'pid': os.getpid(),
+                'run': self.run['run'] if self.run else None,
+                'tick': getattr(self.core, 'k', None), **extra}
+        self.status_pub.publish(String(data=json.dumps(body)))
+
+    def _heartbeat(self):
+        if self.state == 'connecting' and self._matched():
+            self.state = 'ready'
+        self.status()
+
+    # ------------------------------------------------------------------ run control
+    def _control(self, msg: String):
+        try:
+            cmd = json.loads(msg.data)
+        except ValueError:
+            self.get_logger().error(f'bad control message {msg.data!r}')
+            return
+        op = cmd.get('cmd')
+        if op == 'prepare':
+            self.run = cmd
+            self.core = NP.make_core(self.NODE, self.values, int(cmd['n_ticks']),
+                                     int(cmd['seed']))
+            self.stats = _Stats()
+            self.counts = {tp.name: 0 for tp in self.published}
+            self.prepare(cmd)
+            self.status('armed')
+        elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
+            self.t_go = time.monotonic()
+            self.status('running')
+            self.go(cmd)
+            self._check_done()
+        elif op == 'stop':
+            self.core, self.run = None, None
+            self.status('ready')
+        elif op == 'shutdown':
+            self.finished = True
+
+    def prepare(self, cmd: dict):
+        """Hook: per-run set-up beyond the core (e.g. pacing)."""
+
+    def go(self, cmd: dict):
+        if hasattr(self.core, 'start'):
+            self.emit(self.core.start())
+
+    def _data_cb(self, topic: str):
+        layout = self.layouts[topic]
+
+        def cb(msg: Float64MultiArray):
+            if self.core is None:
+                return
+            t0 = time.perf_counter()
+            try:
+                out = self.core.offer(topic, from_data(layout, msg.data))
+            except Exception as exc:  # a lost/reordered sample or a model fault ends the run
+                self.status('error', reason=f'{self.NODE}: {exc}')
+                self.core = None
+                return
+            self.stats.add(time.perf_counter() - t0)
+            self.emit(out)
+            self._check_done()
+        return cb
+
+    def emit(self, out):
+        for topic, rec in out:
+            self.publish(topic, rec)
+
+    def publish(self, topic: str, rec: np.ndarray):
+        msg = Float64MultiArray()
+        msg.layout.dim = self._dims[topic]
+        msg.data = to_data(rec)
+        self.pubs[topic].publish(msg)
+        self.counts[topic] += 1
+
+    def done_stats(self) -> dict:
+        wall = max(self.t_done - self.t_go, 1e-9)
+        return {**self.stats.as_dict(), 'wall_s': wall, 'published': dict(self.counts)}
+
+    def _check_done(self):
+        if self.core is not None and self.core.done and self.state == 'running' \
+                and self.output_flushed():
+            self.t_done = time.monotonic()
+            self.status('done', stats=self.done_stats())
+
+    def output_flushed(self) -> bool:
+        return True
+
+
+def run(node_cls, args=None) -> int:
+    """Process entry: init, build the node (parameter errors: one line, exit 2), spin."""
+    rclpy.init(args=args)
+    try:
+        node = node_cls()
+    except Exception as exc:  # rclpy raises its own types for bad parameter overrides
+        print(f'{node_cls.NODE}: {exc}'.splitlines()[0], file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    from rclpy.experimental import EventsExecutor
+    executor = EventsExecutor()
+    executor.add_node(node)
+    try:
+        # EventsExecutor.spin() without timeout ignores SIGINT (ROS2_NOTES): spin_once loop.
+        while rclpy.ok() and not node.finished:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return node.exit_code

@@ -1,0 +1,17 @@
+"""``nms_controller``: see :mod:`nms_nodes.science.roll_tracking` for the model it runs."""
+
+import sys
+
+from nms_nodes.nodes.common import CoreNode, run
+
+
+class NmsControllerNode(CoreNode):
+    NODE = 'nms_controller'
+
+
+def main(args=None):
+    sys.exit(run(NmsControllerNode, args))
+
+
+if __name__ == '__main__':
+    main()

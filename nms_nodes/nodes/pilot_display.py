@@ -1,0 +1,17 @@
+"""``pilot_display``: see :mod:`nms_nodes.science.roll_tracking` for the model it runs."""
+
+import sys
+
+from nms_nodes.nodes.common import CoreNode, run
+
+
+class PilotDisplayNode(CoreNode):
+    NODE = 'pilot_display'
+
+
+def main(args=None):
+    sys.exit(run(PilotDisplayNode, args))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,192 @@
+"""``recorder``: writes every nms topic of a run into a rosbag2 bag (MCAP storage).
+
+Raw CDR from the subscriptions goes straight into ``rosbags``' writer (no deserialisation);
+(tick, t) are read from the bytes to count lost, duplicated and reordered samples. The bag
+is closed (metadata.yaml written) when every data topic has delivered its records, or on
+``stop``. MCAP chunks are kept small so a killed recorder loses little (see ROS2_NOTES).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+from std_msgs.msg import Float64MultiArray, String
+
+from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
+from nms_msgs_py.cdr import CdrError, multiarray_data
+from nms_nodes.nodes.common import descriptor, qos_profile
+from nms_nodes import node_params as NP
+
+
+class _TopicLog:
+    def __init__(self, expected: int):
+        self.expected = expected
+        self.count = 0
+        self.next_tick = 0
+        self.gaps = 0          # ticks never received (lost)
+        self.reordered = 0     # ticks older than one already seen
+        self.bytes = 0
+        self.first_ns = None
+        self.last_ns = None
+
+    def add(self, tick: int, size: int, now: int):
+        self.count += 1
+        self.bytes += size
+        self.first_ns = self.first_ns or now
+        self.last_ns = now
+        if tick >= self.next_tick:
+            self.gaps += tick - self.next_tick
+            self.next_tick = tick + 1
+        else:
+            self.reordered += 1
+            self.gaps -= 1  # it was counted as lost when the gap opened
+
+    def as_dict(self):
+        wall = ((self.last_ns or 0) - (self.first_ns or 0)) * 1e-9
+        return {'count': self.count, 'expected': self.expected,
+                'lost': max(self.expected - self.count, 0), 'gaps': self.gaps,
+                'reordered': self.reordered, 'bytes': self.bytes,
+                'wall_rate_hz': (self.count - 1) / wall if wall > 0 else None}
+
+
+class RecorderNode(Node):
+    NODE = 'recorder'
+
+    def __init__(self):
+        super().__init__(self.NODE)
+        for key, spec in NP.SPECS[self.NODE].items():
+            self.declare_parameter(key, 'mcap', descriptor=descriptor(spec))
+        NP.validate(self.NODE, {k: self.get_parameter(k).value for k in NP.SPECS[self.NODE]})
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self.status_pub = self.create_publisher(String, STATUS_TOPIC.name,
+                                                qos_profile(STATUS_TOPIC.qos))
+        self.subs = []
+        for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC):
+            msg_cls = Float64MultiArray if tp.layout is not None else String
+            self.subs.append(self.create_subscription(
+                msg_cls, tp.name, self._cb(tp), qos_profile(tp.qos), raw=True))
+        self.writer = None
+        self.conns = {}
+        self.logs: dict[str, _TopicLog] = {}
+        self.run = None
+        self.state = 'connecting'
+        self.finished = False
+        self.exit_code = 0
+        self.create_timer(0.5, self._heartbeat)
+
+    def status(self, state=None, **extra):
+        if state:
+            self.state = state
+        body = {'node': self.NODE, 'state': self.state, 'pid': os.getpid(),
+                'run': self.run['run'] if self.run else None,
+                'tick': min((lg.next_tick for lg in self.logs.values()), default=None),
+                **extra}
+        self.status_pub.publish(String(data=json.dumps(body)))
+
+    def _heartbeat(self):
+        if self.state == 'connecting':
+            pubs = [s.get_publisher_count() for s in self.subs[:len(TOPICS)]]
+            if all(n >= 1 for n in pubs) and self.subs[len(TOPICS)].get_publisher_count():
+                self.state = 'ready'
+        self.status()
+
+    def _open(self, cmd):
+        self.writer = Writer(cmd['bag'], version=9, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        self.conns = {tp.name: self.writer.add_connection(tp.name, tp.msg_type,
+                                                          typestore=self.typestore)
+                      for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC)}
+        n = int(cmd['n_ticks'])
+        self.logs = {tp.name: _TopicLog(tp.records_per_run(n)) for tp in TOPICS}
+        self.t_open = time.monotonic()
+
+    def _close(self, aborted: str | None = None):
+        if self.writer is None:
+            return
+        self.writer.close()
+        self.writer = None
+        stats = {tp: lg.as_dict() for tp, lg in self.logs.items()}
+        self.status('recorded', bag=self.run['bag'], topics=stats, aborted=aborted,
+                    wall_s=time.monotonic() - self.t_open)
+
+    def _cb(self, tp):
+        name = tp.name
+        is_data = tp.layout is not None
+
+        def cb(raw: bytes):
+            if name == CONTROL_TOPIC.name:
+                self._control(raw)
+            if self.writer is None:
+                return
+            now = time.time_ns()
+            self.writer.write(self.conns[name], now, raw)
+            if is_data:
+                try:
+                    tick = int(multiarray_data(raw)[1][0])
+                except (CdrError, IndexError):
+                    tick = -1
+                log = self.logs[name]
+                log.add(tick, len(raw), now)
+                if all(lg.count >= lg.expected for lg in self.logs.values()):
+                    self._close()
+        return cb
+
+    def _control(self, raw: bytes):
+        from rclpy.serialization import deserialize_message
+        try:
+            cmd = json.loads(deserialize_message(raw, String).data)
+        except ValueError:
+            return
+        op = cmd.get('cmd')
+        if op == 'prepare':
+            self._close(aborted='superseded by a new run')
+            self.run = cmd
+            try:
+                self._open(cmd)
+            except Exception as exc:
+                self.status('error', reason=f'recorder: cannot open bag: {exc}')
+                return
+            self.status('armed')
+        elif op == 'go':
+            self.status('running')
+        elif op == 'stop':
+            self._close(aborted=cmd.get('reason', 'stopped'))
+            self.state = 'ready'
+        elif op == 'shutdown':
+            self._close(aborted='shutdown')
+            self.finished = True
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    try:
+        node = RecorderNode()
+    except Exception as exc:
+        print(f'recorder: {exc}'.splitlines()[0], file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    from rclpy.experimental import EventsExecutor
+    executor = EventsExecutor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok() and not node.finished:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node._close(aborted='interrupted')
+        node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(node.exit_code)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,301 @@
+"""The orchestrator: starts, supervises and stops the node processes of an experiment.
+
+It replaces launch files (not available from PyPI). One experiment = one ROS domain with
+discovery limited to this host; every node is its own process with a generated
+``--params-file``; the orchestrator talks to them over ``/nms/control`` and ``/nms/status``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import json
+import os
+from pathlib import Path
+import platform
+import signal
+import subprocess
+import sys
+import time
+
+from nms_nodes import __version__
+from nms_nodes import config as C
+from nms_nodes import node_params as NP
+
+NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
+
+
+class ExperimentError(RuntimeError):
+    """A run could not be completed; the message is the one-line reason."""
+
+
+def ros_env(domain_id: int) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
+    env.pop('ROS_STATIC_PEERS', None)
+    return env
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+    status: dict = field(default_factory=dict)
+
+    def tail(self, n: int = 3) -> str:
+        try:
+            lines = [ln for ln in self.log.read_text(errors='replace').splitlines() if ln.strip()]
+        except OSError:
+            return ''
+        return ' | '.join(lines[-n:])
+
+
+class Orchestrator:
+    """Runs one validated :class:`~nms_nodes.config.Experiment` into ``out``."""
+
+    def __init__(self, exp: C.Experiment, out: Path, *, echo=print):
+        self.exp, self.out, self.echo = exp, Path(out), echo
+        self.params = C.node_parameters(exp)
+        self.procs: dict[str, Proc] = {}
+        self.node = None
+        self.executor = None
+        self.statuses: dict[str, dict] = {}
+        self.events: list[dict] = []
+
+    # --------------------------------------------------------------- life cycle
+    def run(self) -> list[Path]:
+        if self.out.exists() and any(self.out.glob('run*')):
+            raise ExperimentError(f'{self.out}: already holds runs; choose a new --out')
+        (self.out / 'params').mkdir(parents=True, exist_ok=True)
+        (self.out / 'logs').mkdir(exist_ok=True)
+        env = ros_env(self.exp.values['domain_id'])
+        os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                               'RMW_IMPLEMENTATION')})
+        bags = []
+        try:
+            self._start_ros()
+            self._spawn(env)
+            self._wait_ready()
+            for r in range(self.exp.values['runs']):
+                bags.append(self._run_one(r))
+            self._shutdown()
+        except BaseException:
+            self._kill_all()
+            raise
+        finally:
+            self._stop_ros()
+        self._finalise_manifests(bags)
+        return bags
+
+    def _start_ros(self):
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+        from std_msgs.msg import String
+        from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC
+        from nms_nodes.nodes.common import qos_profile
+        self._rclpy, self._String = rclpy, String
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('nms_orchestrator', context=self.context)
+        self.control = self.node.create_publisher(String, CONTROL_TOPIC.name,
+                                                  qos_profile(CONTROL_TOPIC.qos))
+        self.node.create_subscription(String, STATUS_TOPIC.name, self._on_status,
+                                      qos_profile(STATUS_TOPIC.qos))
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _stop_ros(self):
+        if self.node is not None:
+            self.executor.remove_node(self.node)
+            self.node.destroy_node()
+            self._rclpy.try_shutdown(context=self.context)
+            self.node = None
+
+    def _spawn(self, env):
+        for name in NODES:
+            pfile = self.out / 'params' / f'{name}.yaml'
+            C.write_params_file(pfile, name, self.params.get(name, {}))
+            log = self.out / 'logs' / f'{name}.log'
+            cmd = [sys.executable, '-m', f'nms_nodes.nodes.{name}', '--ros-args',
+                   '--params-file', str(pfile)]
+            with open(log, 'w') as f:
+                # own process group: a Ctrl-C at the terminal reaches the orchestrator only,
+                # which then stops the nodes in order.
+                popen = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                         stdin=subprocess.DEVNULL, start_new_session=True)
+            self.procs[name] = Proc(name, popen, log)
+
+    def _on_status(self, msg):
+        try:
+            st = json.loads(msg.data)
+        except ValueError:
+            return
+        name = st.get('node')
+        if name in self.procs:
+            st['received'] = time.monotonic()
+            self.procs[name].status = st
+            if st.get('state') in ('armed', 'done', 'recorded', 'error'):
+                self.events.append(st)
+
+    def _spin(self, seconds: float):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+
+    def _check_procs(self):
+        for p in self.procs.values():
+            rc = p.popen.poll()
+            if rc is not None:
+                tail = p.tail()
+                raise ExperimentError(f'{p.name} exited with code {rc}'
+                                      + (f': {tail}' if tail else ''))
+            if p.status.get('state') == 'error':
+                raise ExperimentError(p.status.get('reason', f'{p.name} reported an error'))
+
+    def _wait(self, what: str, cond, timeout: float, progress=None):
+        end = time.monotonic() + timeout
+        while not cond():
+            self._check_procs()
+            if time.monotonic() > end:
+                raise ExperimentError(f'timed out after {timeout:g} s waiting for {what}')
+            self._spin(0.05)
+            if progress:
+                end = max(end, progress())
+
+    def _wait_ready(self):
+        t0 = time.monotonic()
+
+        def ready():
+            return all(p.status.get('state') == 'ready' for p in self.procs.values())
+
+        def which():
+            return ', '.join(n for n, p in self.procs.items()
+                             if p.status.get('state') != 'ready')
+        try:
+            self._wait('the node graph to connect', ready, self.exp.values['connect_timeout_s'])
+        except ExperimentError as exc:
+            if 'timed out' in str(exc):
+                raise ExperimentError(f'{exc} (not ready: {which()})')
+            raise
+        self.echo(f'graph connected in {time.monotonic() - t0:.1f} s '
+                  f'(ROS_DOMAIN_ID={self.exp.values["domain_id"]})')
+
+    def _send(self, **cmd):
+        self.control.publish(self._String(data=json.dumps(cmd)))
+
+    def _run_one(self, r: int) -> Path:
+        v = self.exp.values
+        bag = self.out / f'run{r + 1:02d}'
+        n = self.exp.n_ticks
+        seed = v['seed'] + r
+        self.events.clear()
+        self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'], bag=str(bag))
+        self._wait(f'run {r + 1} to arm', lambda: all(
+            p.status.get('state') == 'armed' and p.status.get('run') == r
+            for p in self.procs.values()), 10.0)
+        t0 = time.monotonic()
+        self._send(cmd='go', run=r)
+        last = {'tick': -1, 't': time.monotonic()}
+
+        def progress():
+            tick = min((p.status.get('tick') or 0) for p in self.procs.values())
+            if tick != last['tick']:
+                last.update(tick=tick, t=time.monotonic())
+            return last['t'] + v['stall_timeout_s']
+
+        def finished():
+            states = {n: p.status.get('state') for n, p in self.procs.items()}
+            return all(s == 'done' for n, s in states.items() if n != 'recorder') \
+                and states['recorder'] == 'recorded' and self.procs['recorder'].status.get(
+                    'run') == r
+
+        try:
+            self._wait(f'run {r + 1}', finished, v['stall_timeout_s'], progress)
+        except ExperimentError as exc:
+            self._send(cmd='stop', run=r, reason=str(exc))
+            self._spin(1.0)
+            self._write_manifest(bag, r, seed, time.monotonic() - t0, aborted=str(exc))
+            raise ExperimentError(f'run {r + 1}: {exc}')
+        wall = time.monotonic() - t0
+        self._write_manifest(bag, r, seed, wall)
+        sim_s = n / v['rate_hz']
+        self.echo(f'run {r + 1}/{v["runs"]}: {sim_s:.2f} s simulated in {wall:.1f} s '
+                  f'({sim_s / wall:.2f}x real time) -> {bag}')
+        return bag
+
+    def _write_manifest(self, bag: Path, r: int, seed: int, wall: float, aborted=None):
+        rec = self.procs['recorder'].status
+        nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
+                     'stats': p.status.get('stats')} for n, p in self.procs.items()}
+        topics = rec.get('topics', {}) if rec.get('run') == r else {}
+        sim_s = self.exp.n_ticks / self.exp.values['rate_hz']
+        for st in topics.values():
+            st['rate_hz'] = st['count'] / sim_s if sim_s else None
+        manifest = {
+            'format': 'nms-run-manifest/1',
+            'software': {'nms': __version__, 'python': platform.python_version(),
+                         'rmw': 'rmw_fastrtps_cpp', 'ros_distro': 'jazzy'},
+            'experiment': self.exp.values['experiment'],
+            'run': r, 'run_name': bag.name, 'seed': seed,
+            'clock': self.exp.values['clock'],
+            'n_ticks': self.exp.n_ticks, 'rate_hz': self.exp.values['rate_hz'],
+            'measurement': {'start_s': self.exp.values['run_in_s'],
+                            'duration_s': self.exp.values['measure_s']},
+            'wall_s': wall, 'realtime_factor': sim_s / wall if wall else None,
+            'nodes': nodes,
+            'topics': topics,
+            'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
+            'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
+            'aborted': aborted,
+            'config': {'experiment': self.exp.values, 'subject': self.exp.subject_values,
+                       'subject_file': str(self.exp.subject_path),
+                       'experiment_file': str(self.exp.source) if self.exp.source else None,
+                       'node_parameters': self.params},
+        }
+        bag.mkdir(parents=True, exist_ok=True)
+        with open(bag / 'manifest.json', 'w') as f:
+            json.dump(manifest, f, indent=1, default=str)
+
+    def _finalise_manifests(self, bags):
+        codes = {n: p.popen.poll() for n, p in self.procs.items()}
+        for bag in bags:
+            path = bag / 'manifest.json'
+            m = json.loads(path.read_text())
+            for n, c in codes.items():
+                m['nodes'][n]['exit_code'] = c
+            path.write_text(json.dumps(m, indent=1, default=str))
+
+    def _shutdown(self, timeout: float = 10.0):
+        self._send(cmd='shutdown')
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and any(p.popen.poll() is None
+                                             for p in self.procs.values()):
+            self._spin(0.05)
+        self._kill_all()
+        bad = {n: p.popen.returncode for n, p in self.procs.items() if p.popen.returncode}
+        if bad:
+            raise ExperimentError('nodes exited with errors: ' + ', '.join(
+                f'{n} ({c})' for n, c in bad.items()))
+
+    def _kill_all(self):
+        for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            alive = [p for p in self.procs.values() if p.popen.poll() is None]
+            if not alive:
+                return
+            for p in alive:
+                try:
+                    os.killpg(p.popen.pid, sig)
+                except ProcessLookupError:
+                    pass
+            end = time.monotonic() + wait
+            for p in alive:
+                try:
+                    p.popen.wait(timeout=max(0.0, end - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+
+
+def run_experiment(path, out, overrides=(), echo=print) -> list[Path]:
+    exp = C.load_experiment(path, overrides)
+    return Orchestrator(exp, out, echo=echo).run()
