@@ -42,6 +42,7 @@ class Proc:
     popen: subprocess.Popen
     log: Path
     status: dict = field(default_factory=dict)
+    report: dict = field(default_factory=dict)  # last end-of-run status (stats, topics)
 
     def tail(self, n: int = 3) -> str:
         try:
@@ -61,7 +62,6 @@ class Orchestrator:
         self.node = None
         self.executor = None
         self.statuses: dict[str, dict] = {}
-        self.events: list[dict] = []
 
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
@@ -135,8 +135,9 @@ class Orchestrator:
         if name in self.procs:
             st['received'] = time.monotonic()
             self.procs[name].status = st
-            if st.get('state') in ('armed', 'done', 'recorded', 'error'):
-                self.events.append(st)
+            if st.get('state') in ('done', 'recorded'):
+                # heartbeats repeat the state without the report: keep it apart
+                self.procs[name].report = st
 
     def _spin(self, seconds: float):
         end = time.monotonic() + seconds
@@ -189,7 +190,8 @@ class Orchestrator:
         bag = self.out / f'run{r + 1:02d}'
         n = self.exp.n_ticks
         seed = v['seed'] + r
-        self.events.clear()
+        for p in self.procs.values():
+            p.report = {}
         self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'], bag=str(bag))
         self._wait(f'run {r + 1} to arm', lambda: all(
             p.status.get('state') == 'armed' and p.status.get('run') == r
@@ -207,8 +209,8 @@ class Orchestrator:
         def finished():
             states = {n: p.status.get('state') for n, p in self.procs.items()}
             return all(s == 'done' for n, s in states.items() if n != 'recorder') \
-                and states['recorder'] == 'recorded' and self.procs['recorder'].status.get(
-                    'run') == r
+                and self.procs['recorder'].report.get('run') == r \
+                and all(p.report.get('run') == r for p in self.procs.values())
 
         try:
             self._wait(f'run {r + 1}', finished, v['stall_timeout_s'], progress)
@@ -225,9 +227,9 @@ class Orchestrator:
         return bag
 
     def _write_manifest(self, bag: Path, r: int, seed: int, wall: float, aborted=None):
-        rec = self.procs['recorder'].status
+        rec = self.procs['recorder'].report
         nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
-                     'stats': p.status.get('stats')} for n, p in self.procs.items()}
+                     'stats': p.report.get('stats')} for n, p in self.procs.items()}
         topics = rec.get('topics', {}) if rec.get('run') == r else {}
         sim_s = self.exp.n_ticks / self.exp.values['rate_hz']
         for st in topics.values():

@@ -1,0 +1,176 @@
+"""End-to-end tests of the roll-tracking node graph: separate processes, real DDS, bags."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nms_msgs_py import EXPORT_COLUMNS
+from nms_nodes import bag as B
+from nms_nodes.node_params import reference_simulation
+from nms_nodes.science.closed_form import H_e_H_x
+from nms_nodes.science.describing import estimate
+from nms_nodes.science.multisine import spec_i1, spec_i2
+
+pytestmark = pytest.mark.ros
+
+
+def nms(*args, timeout=600):
+    """Run the CLI as a user would; returns the CompletedProcess."""
+    return subprocess.run([sys.executable, '-m', 'nms_nodes.cli', *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def experiment(out, domain_id, *sets, timeout=600):
+    args = ['experiment', '--out', str(out), '--set', f'domain_id={domain_id}']
+    for s in sets:
+        args += ['--set', s]
+    res = nms(*args, timeout=timeout)
+    assert res.returncode == 0, res.stderr + res.stdout
+    return res
+
+
+SHORT = ('runs=2', 'run_in_s=1.0', 'measure_s=2.0')
+
+
+@pytest.fixture(scope='module')
+def short_runs(tmp_path_factory):
+    """Two short lock-step runs (seeds 1 and 2), remnant on."""
+    out = tmp_path_factory.mktemp('short')
+    res = experiment(out, 90 + (id(out) % 5), *SHORT)
+    return out, res
+
+
+def test_runs_are_bags_with_manifest(short_runs):
+    out, res = short_runs
+    assert 'run 2/2' in res.stdout and 'run02' in res.stdout
+    for name in ('run01', 'run02'):
+        bag = out / name
+        assert (bag / 'metadata.yaml').is_file()
+        m = json.loads((bag / 'manifest.json').read_text())
+        assert m['clock'] == 'lockstep' and m['n_ticks'] == 1500
+        assert m['lost_messages'] == 0
+        assert set(m['nodes']) == {'stick_servo', 'arm_plant', 'nms_controller',
+                                   'pilot_display', 'recorder'}
+        # every process exited cleanly: no orphans, no crash
+        assert all(n['exit_code'] == 0 for n in m['nodes'].values()), m['nodes']
+        assert m['topics']['/nms/stick/state']['count'] == 1501
+        assert m['topics']['/nms/arm/state']['count'] == 1500
+        assert abs(m['topics']['/nms/arm/state']['rate_hz'] - 500.0) < 1.0
+        assert m['config']['experiment']['subject'] == 'subject3'
+        assert m['config']['subject']['K_p'] == 0.52
+        assert m['software']['nms']
+
+
+def test_bag_readable_by_anyreader_and_mcap(short_runs):
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import get_typestore, Stores
+    bag = short_runs[0] / 'run01'
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic == '/nms/arm/state']
+        msgs = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(conns)]
+    assert len(msgs) == 1500
+    assert msgs[0].layout.dim[0].label == 'nms/arm_state/1'
+    assert msgs[10].data[0] == 10.0
+    with open(next(bag.glob('*.mcap')), 'rb') as f:
+        summary = make_reader(f).get_summary()
+    topics = {ch.topic for ch in summary.channels.values()}
+    assert {'/nms/stick/state', '/nms/display/state', '/nms/control'} <= topics
+
+
+def test_graph_reproduces_reference(short_runs):
+    """Lock-step graph == in-process reference (same parameters and seed) to 1e-9."""
+    for name in ('run01', 'run02'):
+        bag = short_runs[0] / name
+        m = B.manifest(bag)
+        ref = reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'])
+        got = B.read_records(bag)
+        assert set(ref) == set(got)
+        for topic, r in ref.items():
+            scale = np.maximum(np.abs(r), 1e-12)
+            np.testing.assert_array_less(np.abs(got[topic] - r) / scale, 1e-9 + 0 * r)
+
+
+def test_seed_changes_remnant_only(short_runs):
+    s1 = B.signals(short_runs[0] / 'run01')
+    s2 = B.signals(short_runs[0] / 'run02')
+    np.testing.assert_array_equal(s1['i_1'], s2['i_1'])
+    assert np.max(np.abs(s1['x_t'] - s2['x_t'])) > 1e-4
+
+
+def test_lockstep_is_deterministic(short_runs, tmp_path, domain_id):
+    """A second experiment with the same seed gives bit-identical data."""
+    experiment(tmp_path / 'again', domain_id, 'runs=1', 'run_in_s=1.0', 'measure_s=2.0')
+    a = B.read_records(short_runs[0] / 'run01')
+    b = B.read_records(tmp_path / 'again' / 'run01')
+    for topic in a:
+        np.testing.assert_array_equal(a[topic], b[topic])
+
+
+def test_export_npz_and_csv(short_runs, tmp_path):
+    bag = short_runs[0] / 'run01'
+    res = nms('bag', 'export', str(bag), '--out', str(tmp_path / 's.npz'))
+    assert res.returncode == 0, res.stderr
+    z = np.load(tmp_path / 's.npz')
+    names = [c for c, _, _ in EXPORT_COLUMNS]
+    assert sorted(z.files) == sorted(names)
+    assert all(z[n].shape == (1500,) for n in names)
+    np.testing.assert_allclose(np.diff(z['t']), 0.002, atol=1e-12)
+    res = nms('bag', 'export', str(bag), '--out', str(tmp_path / 's.csv'))
+    assert res.returncode == 0, res.stderr
+    csv = np.genfromtxt(tmp_path / 's.csv', delimiter=',', names=True)
+    assert list(csv.dtype.names) == names and len(csv) == 1500
+    np.testing.assert_array_equal(csv['m_s'], z['m_s'])
+
+
+def test_bag_info(short_runs):
+    res = nms('bag', 'info', str(short_runs[0] / 'run01'))
+    assert res.returncode == 0, res.stderr
+    assert '/nms/stick/state' in res.stdout and 'lost:     0 messages' in res.stdout
+
+
+def test_realtime_holds_rate(tmp_path, domain_id):
+    experiment(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=0.5',
+               'measure_s=3.0')
+    m = B.manifest(tmp_path / 'run01')
+    assert m['lost_messages'] == 0
+    lt = m['loop_timing']
+    assert lt['nominal_ms'] == pytest.approx(2.0)
+    assert lt['p50_ms'] == pytest.approx(2.0, abs=0.05)
+    # paced by the wall clock: 3.5 s of experiment take about 3.5 s
+    assert 0.8 < m['realtime_factor'] < 1.05
+
+
+def test_bad_experiment_is_one_line_exit_2(tmp_path):
+    res = nms('experiment', '--out', str(tmp_path / 'o'), '--set', 'stick=4')
+    assert res.returncode == 2
+    assert res.stderr.strip().count('\n') == 0 and 'stick=4' in res.stderr
+    assert not (tmp_path / 'o').exists()
+
+
+@pytest.mark.slow
+def test_noise_free_describing_functions_match_closed_form(tmp_path, domain_id):
+    """Full-length default run through the graph, remnant off: H_e and H_x from the exported
+    signals within 1 % and 1 deg of SPEC A2-A4 closed form above 1 rad/s."""
+    experiment(tmp_path, domain_id, 'runs=1', 'remnant=false', timeout=900)
+    m = B.manifest(tmp_path / 'run01')
+    assert m['lost_messages'] == 0 and m['n_ticks'] == 48460
+    sig = B.signals(tmp_path / 'run01')
+    n0 = int(round(m['measurement']['start_s'] * m['rate_hz']))
+    win = {k: v[n0:n0 + 40960] for k, v in sig.items()}
+    stick_p = m['config']['node_parameters']['stick_servo']
+    i1, i2 = spec_i1(stick_p['lever_m']), spec_i2()
+    df = estimate([win], i1.k, i2.k)
+    from nms_nodes.config import load_experiment
+    exp = load_experiment(None, [('remnant', False)])
+    s = exp.subject
+    for w, He, Hx in ((df.w1, df.H_e1, df.H_x1), (df.w2, df.H_e2, df.H_x2)):
+        he, hx = H_e_H_x(w, s.arm, s.controller, s.pilot, exp.stick)
+        sel = w > 1.0
+        for est, true in ((He, he), (Hx, hx)):
+            ratio = est[sel] / true[sel]
+            assert np.max(np.abs(np.abs(ratio) - 1)) < 0.01
+            assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 1.0
