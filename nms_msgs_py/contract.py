@@ -33,6 +33,7 @@ class Layout:
         if names[:2] != ['tick', 't']:
             raise ValueError(f'layout {self.label} must start with tick, t')
         object.__setattr__(self, 'index', {n: i for i, n in enumerate(names)})
+        object.__setattr__(self, '_slices', {})
 
     @property
     def size(self) -> int:
@@ -44,11 +45,15 @@ class Layout:
 
     def slice(self, prefix: str) -> slice:
         """Slice of the consecutive fields ``prefix1..prefixN`` (RK4 stage values)."""
+        cached = self._slices.get(prefix)
+        if cached is not None:
+            return cached
         idx = [i for i, f in enumerate(self.fields) if f.name.rstrip('1234') == prefix
                and f.name != prefix and f.name[len(prefix):].isdigit()]
         if not idx or idx != list(range(idx[0], idx[-1] + 1)):
             raise KeyError(f'no stage block {prefix!r} in {self.label}')
-        return slice(idx[0], idx[-1] + 1)
+        self._slices[prefix] = slice(idx[0], idx[-1] + 1)
+        return self._slices[prefix]
 
 
 def _head():

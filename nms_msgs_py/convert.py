@@ -29,3 +29,29 @@ def records_to_arrays(layout: Layout, rows: np.ndarray) -> dict[str, np.ndarray]
     """Stack of records (n, layout.size) -> {field name: (n,) array}."""
     rows = np.asarray(rows, dtype=np.float64).reshape(-1, layout.size)
     return {name: rows[:, i] for i, name in enumerate(layout.names)}
+
+
+class RecordsError(ValueError):
+    """Records that do not form complete, contiguous signals."""
+
+
+def signals_from_records(recs: dict) -> dict[str, np.ndarray]:
+    """{topic: (n, size) records sorted by tick} -> the export columns, one row per tick.
+
+    Rows are ticks 0..N-1 where N is the shortest topic; a missing topic or a tick gap is an
+    error (never silently misaligned data).
+    """
+    from nms_msgs_py.contract import EXPORT_COLUMNS, topic_by_name
+    topics = {tp for _, tp, _ in EXPORT_COLUMNS}
+    missing = sorted(topics - set(recs))
+    if missing:
+        raise RecordsError(f'topic {missing[0]} missing')
+    n = min(len(recs[tp]) for tp in topics)
+    cols = {}
+    for col, topic, fld in EXPORT_COLUMNS:
+        layout = topic_by_name(topic).layout
+        rows = np.asarray(recs[topic][:n])
+        if not np.array_equal(rows[:, 0], np.arange(n)):
+            raise RecordsError(f'{topic}: ticks not contiguous')
+        cols[col] = rows[:, layout.index[fld]]
+    return cols

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS, records_to_arrays, topic_by_name
+from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS
+from nms_msgs_py.convert import RecordsError, signals_from_records
 from nms_msgs_py.cdr import CdrError, multiarray_data
 
 
@@ -27,7 +28,7 @@ def _reader(path: Path):
         reader = Reader(path)
         reader.open()
     except (ReaderError, OSError, KeyError, ValueError) as exc:
-        raise BagError(f'{path}: cannot open bag: {exc}')
+        raise BagError(f'{path}: cannot open bag: ' + (str(exc).strip().splitlines() or ['?'])[0])
     return reader
 
 
@@ -49,7 +50,8 @@ def read_records(path: Path) -> dict[str, np.ndarray]:
     except BagError:
         raise
     except Exception as exc:  # storage-level corruption surfaces as various errors
-        raise BagError(f'{path}: cannot read messages: {exc}')
+        raise BagError(f'{path}: cannot read messages: '
+                       + (str(exc).strip().splitlines() or ['?'])[0])
     finally:
         reader.close()
     out = {}
@@ -64,21 +66,10 @@ def signals(path: Path) -> dict[str, np.ndarray]:
     recs = read_records(path)
     if not recs:
         raise BagError(f'{path}: no nms data topics in this bag')
-    cols = {}
-    n = None
-    for topic in {tp for _, tp, _ in EXPORT_COLUMNS}:
-        if topic not in recs:
-            raise BagError(f'{path}: topic {topic} missing')
-    n = min(len(recs[tp]) for _, tp, _ in EXPORT_COLUMNS) if recs else 0
-    for col, topic, fld in EXPORT_COLUMNS:
-        layout = topic_by_name(topic).layout
-        arr = records_to_arrays(layout, recs[topic][:n])
-        ticks = arr['tick']
-        if not np.array_equal(ticks, np.arange(n)):
-            missing = int(np.setdiff1d(np.arange(n), ticks).size) or 'reordered'
-            raise BagError(f'{path}: {topic}: ticks not contiguous ({missing} missing)')
-        cols[col] = arr[fld]
-    return cols
+    try:
+        return signals_from_records(recs)
+    except RecordsError as exc:
+        raise BagError(f'{path}: {exc}')
 
 
 def export(path: Path, out: Path) -> Path:

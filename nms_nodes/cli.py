@@ -31,6 +31,17 @@ def _bag_info(args) -> int:
     return 0
 
 
+def _identify(args) -> int:
+    from nms_nodes.identify import run_identify
+    free = tuple(args.free.split(',')) if args.free else None
+    kw = {'free': free} if free else {}
+    run_identify(args.bags, Path(args.out), report=Path(args.report) if args.report else None,
+                 table=Path(args.table) if args.table else None, subject_file=args.subject,
+                 bias_correction=not args.no_bias_correction, variance=args.variance, **kw)
+    print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest='command', required=True)
@@ -42,6 +53,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help='override a key, e.g. runs=2, stick=3, clock=realtime, '
                    'nodes.stick_servo.position_limit_deg=20')
     e.set_defaults(func=_experiment)
+    d = sub.add_parser('identify', help='offline identification from recorded bags')
+    dsub = d.add_subparsers(dest='analysis', required=True)
+    rt = dsub.add_parser('roll-tracking', help='SPEC A6: describing functions and model fit')
+    rt.add_argument('bags', nargs='+', metavar='BAG_OR_DIR')
+    rt.add_argument('--out', required=True, help='results.json')
+    rt.add_argument('--report', help='directory for Bode plots and a summary')
+    rt.add_argument('--table', help='Table-5-style CSV over all configurations given')
+    rt.add_argument('--free', help='comma-separated free parameters '
+                    '(default K_p,dt_p,K_n,tau_nI,K_f)')
+    rt.add_argument('--subject', help='subject YAML with the fixed (hardware) values; '
+                    'default: the subject the runs were recorded with')
+    rt.add_argument('--variance', choices=('runs', 'noise', 'pooled'), default='runs')
+    rt.add_argument('--no-bias-correction', action='store_true',
+                    help='compare with the closed form itself, not as seen by the estimator')
+    rt.set_defaults(func=_identify)
     b = sub.add_parser('bag', help='inspect and export recorded bags')
     bsub = b.add_subparsers(dest='bag_command', required=True)
     x = bsub.add_parser('export', help='signals as .npz or .csv (SI, one row per tick)')
@@ -58,10 +84,11 @@ def main(argv=None) -> int:
     from nms_nodes.bag import BagError
     from nms_nodes.config import ConfigError
     from nms_nodes.orchestrator import ExperimentError
+    from nms_nodes.science.identification import IdentificationError
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, BagError, ExperimentError) as exc:
+    except (ConfigError, BagError, ExperimentError, IdentificationError) as exc:
         print(f'nms: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:

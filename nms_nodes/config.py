@@ -277,8 +277,10 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
         if sub_values[key] < h:
             raise ConfigError(f'{sub_path}: {key}={sub_values[key]} is shorter than one '
                               f'sample (1/{values["rate_hz"]:g} s)')
-    return Experiment(values, subject, sub_values, sub_path, stick,
-                      Path(path) if path is not None else None)
+    exp = Experiment(values, subject, sub_values, sub_path, stick,
+                     Path(path) if path is not None else None)
+    node_parameters(exp)  # validates the nodes: overrides before anything starts
+    return exp
 
 
 def pick_domain_id() -> int:
@@ -312,7 +314,9 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             **{k: s[k] for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL', 'tau_nI', 'dt_n')},
             **{f'im_{k}': s[k] for k in arm_keys}, 'im_m_max': 40.0,
             **{f'im_{k}': val for k, val in stick_keys.items()},
-            'motor_noise_std': s.get('motor_noise_std', 0.0) if v['remnant'] else 0.0,
+            # same rule as roll_tracking.make_cores: motor noise only with the remnant on
+            'motor_noise_std': (s.get('motor_noise_std', 0.0) if exp.subject.pilot.remnant
+                                else 0.0),
         },
         'pilot_display': {
             'rate_hz': v['rate_hz'],

@@ -44,6 +44,25 @@ def _interp(w_from, values, w_to):
     return np.exp(mag + 1j * ph)
 
 
+def remove_drift(x: np.ndarray, k_excited: np.ndarray, order: int) -> np.ndarray:
+    """Remove a polynomial drift of ``order`` from x (N,), fitted jointly with sines and
+    cosines at the excited bins so that the excited components stay exactly as they are.
+
+    A slow drift inside the window (a transient, or the remnant's random low-frequency
+    wander, e.g. with the spring-less stick) leaks into every bin coherently; left in, it is
+    a common error across frequencies that biases the fitted parameters.
+    """
+    if order < 0:
+        return x
+    n = x.shape[-1]
+    tt = np.linspace(-1.0, 1.0, n)
+    ph = 2 * np.pi * np.outer(np.arange(n) / n, k_excited)
+    poly = np.polynomial.legendre.legvander(tt, order)
+    basis = np.hstack([poly, np.sin(ph), np.cos(ph)])
+    coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
+    return x - poly @ coef[:order + 1]
+
+
 def spectra(x: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Fourier coefficients of x (..., N) at integer bins k (whole periods in the window)."""
     return np.fft.rfft(x, axis=-1)[..., k]
@@ -54,24 +73,78 @@ def _solve(E1, X1, M1, E2, X2, M2):
     return (M1 * X2 - X1 * M2) / det, (E1 * M2 - M1 * E2) / det
 
 
-def _estimate_one(sig: dict, k1, k2, window):
-    """DF from one set of signals (arrays over the measurement window).
+def from_responses(w1, w2, R1: dict, R2: dict):
+    """Two-input solve from normalised responses.
 
-    The interpolation is a cubic spline of log-magnitude and unwrapped phase over log w,
-    so it does not matter which signal the responses are normalised by. Where the closed
-    loop has a sharp resonance between two excited frequencies the interpolated response,
-    and so the estimate, is biased (SPEC A6 expects bias at the lowest pairs).
+    R1: {'e', 'x_s', 'm_s'} responses to i_1 at w1 (signal spectrum / i_1 spectrum); R2 the
+    same for i_2 at w2. Returns (H_e1, H_x1, H_e2, H_x2). The interpolation is a cubic
+    spline of log-magnitude and unwrapped phase over log w; where the closed loop has a
+    sharp resonance between two excited frequencies the interpolated response, and so the
+    estimate, is biased (SPEC A6 expects bias at the lowest pairs) -- the fit can remove
+    this bias by passing the model through this same function (``bias_correction``).
     """
+    names = ('e', 'x_s', 'm_s')
+    He1, Hx1 = _solve(*(R1[n] for n in names), *(_interp(w2, R2[n], w1) for n in names))
+    He2, Hx2 = _solve(*(_interp(w1, R1[n], w2) for n in names), *(R2[n] for n in names))
+    return He1, Hx1, He2, Hx2
+
+
+def _estimate_one(sig: dict, k1, k2, window):
+    """DF from one set of signals (arrays over the measurement window)."""
     w1, w2 = 2 * np.pi * k1 / window, 2 * np.pi * k2 / window
     I1, I2 = spectra(sig['i_1'], k1), spectra(sig['i_2'], k2)
-    E1, X1, M1 = (spectra(sig[n], k1) / I1 for n in ('e', 'x_s', 'm_s'))
-    E2, X2, M2 = (spectra(sig[n], k2) / I2 for n in ('e', 'x_s', 'm_s'))
-    He1, Hx1 = _solve(E1, X1, M1, *(_interp(w2, r, w1) for r in (E2, X2, M2)))
-    He2, Hx2 = _solve(*(_interp(w1, r, w2) for r in (E1, X1, M1)), E2, X2, M2)
-    return w1, w2, He1, Hx1, He2, Hx2
+    R1 = {n: spectra(sig[n], k1) / I1 for n in ('e', 'x_s', 'm_s')}
+    R2 = {n: spectra(sig[n], k2) / I2 for n in ('e', 'x_s', 'm_s')}
+    return (w1, w2, *from_responses(w1, w2, R1, R2))
 
 
-def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S) -> DescribingFunctions:
+def _noise_variance(avg: dict, k1, k2, window, n_mc: int, seed: int, halfwidth: int = 5):
+    """Variance of the estimates from the remnant seen at non-excited bins.
+
+    At each excited bin the (complex, correlated) noise of (e, x_s, m_s) in the averaged
+    signals is estimated from the non-excited bins within +-halfwidth, then propagated
+    through the estimator by Monte Carlo (noise in the three signals is strongly correlated:
+    the remnant drives all of them through the loop).
+    """
+    names = ('e', 'x_s', 'm_s')
+    F = np.array([np.fft.rfft(avg[n]) for n in names])          # (3, nbins)
+    excited = np.zeros(F.shape[1], bool)
+    excited[np.concatenate([k1, k2])] = True
+    excited[0] = True
+
+    def cov_at(k):
+        nb = [j for j in range(k - halfwidth, k + halfwidth + 1)
+              if 0 < j < F.shape[1] and not excited[j]]
+        v = F[:, nb]
+        return v @ v.conj().T / len(nb), len(nb)
+
+    rng = np.random.default_rng(seed)
+    I1, I2 = spectra(avg['i_1'], k1), spectra(avg['i_2'], k2)
+    base1 = {n: F[i, k1] for i, n in enumerate(names)}
+    base2 = {n: F[i, k2] for i, n in enumerate(names)}
+    draws1, draws2 = [], []
+    for kk, base, draws in ((k1, base1, draws1), (k2, base2, draws2)):
+        chols = []
+        for k in kk:
+            c, _ = cov_at(int(k))
+            chols.append(np.linalg.cholesky(c + 1e-30 * np.eye(3)))
+        L = np.array(chols)                                      # (n, 3, 3)
+        for _ in range(n_mc):
+            z = (rng.standard_normal((len(kk), 3)) + 1j * rng.standard_normal((len(kk), 3)))
+            d = np.einsum('nij,nj->ni', L, z / np.sqrt(2))
+            draws.append({n: base[n] + d[:, i] for i, n in enumerate(names)})
+    w1, w2 = 2 * np.pi * k1 / window, 2 * np.pi * k2 / window
+    est = []
+    for d1, d2 in zip(draws1, draws2):
+        R1 = {n: d1[n] / I1 for n in names}
+        R2 = {n: d2[n] / I2 for n in names}
+        est.append(from_responses(w1, w2, R1, R2))
+    est = np.array(est)                                          # (n_mc, 4, n)
+    return [np.var(est[:, i], axis=0) for i in range(4)], 2 * (2 * halfwidth - 1)
+
+
+def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S, *, variance: str = 'runs',
+             detrend: int = 3, n_mc: int = 200, seed: int = 0) -> DescribingFunctions:
     """Describing functions from the runs of one configuration.
 
     Parameters
@@ -79,16 +152,40 @@ def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S) -> DescribingFu
     runs : list of {'e', 'x_s', 'm_s', 'i_1', 'i_2': (N,) arrays over the measurement
         window}, same disturbances in every run (SPEC A6).
     k1, k2 : excited bins (periods per window) of i_1 and i_2.
+    variance : 'runs' (run-to-run scatter of per-run estimates / number of runs; needs 2+
+        runs), 'noise' (remnant at the non-excited bins, propagated by Monte Carlo) or
+        'pooled' (both, weighted by their degrees of freedom). Default 'runs'.
+    detrend : order of the polynomial drift removed from e, x_s, m_s in each run (see
+        :func:`remove_drift`); -1 keeps the signals as they are.
 
-    The estimate uses the run average (SPEC A6 step 1); its variance is the run-to-run
-    variance of per-run estimates divided by the number of runs.
+    The estimate itself uses the run average (SPEC A6 step 1).
     """
+    if variance not in ('runs', 'noise', 'pooled'):
+        raise ValueError(f'variance must be runs, noise or pooled, got {variance!r}')
     k1, k2 = np.asarray(k1), np.asarray(k2)
+    if detrend >= 0:
+        kx = np.concatenate([k1, k2])
+        runs = [{n: (remove_drift(r[n], kx, detrend) if n in ('e', 'x_s', 'm_s') else r[n])
+                 for n in r} for r in runs]
     avg = {n: np.mean([r[n] for r in runs], axis=0) for n in ('e', 'x_s', 'm_s', 'i_1', 'i_2')}
     w1, w2, He1, Hx1, He2, Hx2 = _estimate_one(avg, k1, k2, window)
-    nan = np.full(len(k1), np.nan)
-    var = [nan, nan, nan, nan]
-    if len(runs) > 1:
+    R = len(runs)
+    var_runs, dof_runs = None, 0
+    if R > 1:
         per = np.array([_estimate_one(r, k1, k2, window)[2:] for r in runs])
-        var = list(np.var(per, axis=0, ddof=1).real / len(runs))
+        var_runs = list(np.var(per, axis=0, ddof=1).real / R)
+        dof_runs = 2 * (R - 1)
+    var_noise, dof_noise = None, 0
+    if variance in ('noise', 'pooled'):
+        var_noise, dof_noise = _noise_variance(avg, k1, k2, window, n_mc, seed)
+    if variance == 'runs' or var_noise is None:
+        var = var_runs
+    elif variance == 'noise' or var_runs is None:
+        var = var_noise
+    else:
+        var = [(dof_runs * a + dof_noise * b) / (dof_runs + dof_noise)
+               for a, b in zip(var_runs, var_noise)]
+    if var is None:
+        var = [np.full(len(k1), np.nan), np.full(len(k1), np.nan),
+               np.full(len(k2), np.nan), np.full(len(k2), np.nan)]
     return DescribingFunctions(w1, w2, He1, Hx1, He2, Hx2, *var)

@@ -23,13 +23,40 @@ class HermiteHistory:
         self.val = np.zeros((n, width))
         self.der = np.zeros((n, width))
         self.count = 0  # samples 0..count-1 are set
+        self._v: list[float] = []  # first signal as Python floats, for at1()
+        self._d: list[float] = []
 
     def push(self, k: int, value, deriv):
         if k != self.count:
             raise ValueError(f'history: sample {k} pushed, expected {self.count}')
         self.val[k] = value
         self.der[k] = deriv
+        self._v.append(float(self.val[k, 0]))
+        self._d.append(float(self.der[k, 0]))
         self.count += 1
+
+    def at1(self, q: float) -> tuple[float, float]:
+        """:meth:`at` for the first signal, in Python floats (the per-stage hot path)."""
+        if q < 0.0:
+            return 0.0, 0.0
+        j = math.floor(q)
+        s = q - j
+        if s == 0.0:
+            if j >= self.count:
+                raise IndexError(f'history: sample {j} not yet available')
+            return self._v[j], self._d[j]
+        if j + 1 >= self.count:
+            raise IndexError(f'history: sample {j + 1} not yet available')
+        h = self.h
+        y0, y1 = self._v[j], self._v[j + 1]
+        d0, d1 = self._d[j] * h, self._d[j + 1] * h
+        s2 = s * s
+        s3 = s2 * s
+        value = ((2 * s3 - 3 * s2 + 1) * y0 + (s3 - 2 * s2 + s) * d0
+                 + (-2 * s3 + 3 * s2) * y1 + (s3 - s2) * d1)
+        deriv = ((6 * s2 - 6 * s) * y0 + (3 * s2 - 4 * s + 1) * d0
+                 + (-6 * s2 + 6 * s) * y1 + (3 * s2 - 2 * s) * d1) / h
+        return value, deriv
 
     @staticmethod
     def needed(q: float) -> int:

@@ -80,3 +80,31 @@ def lead_lag(gain: float, tau_l: float, tau_i: float):
     if tau_i <= 0.0:
         return -1.0, 0.0, 0.0, gain
     return -1.0 / tau_i, 1.0 / tau_i, gain * (1.0 - tau_l / tau_i), gain * tau_l / tau_i
+
+
+class Rk4Map:
+    """One RK4 step of ``ss`` with step h, precomputed as an affine map of (x, U).
+
+    RK4 on a linear system is linear in the start state and the stage inputs, so
+    ``x_next = Phi x + Gamma u`` and ``y_stages = Psi x + Omega u`` (u = U.ravel(), U of
+    shape (4, m)). Equal to :func:`rk4_stages` to rounding; two small products per step
+    instead of a dozen keep a 500 Hz Python node cheap.
+    """
+
+    def __init__(self, ss: StateSpace, h: float):
+        n, m = ss.A.shape[0], ss.B.shape[1]
+        self.n, self.m, self.p = n, m, ss.C.shape[0]
+        cols = np.eye(n + 4 * m)
+        xn, ys = [], []
+        for col in cols:  # exact: the map is linear, so its columns are responses to units
+            x1, y, _ = rk4_stages(ss, col[:n], col[n:].reshape(4, m), h)
+            xn.append(x1)
+            ys.append(y.ravel())
+        xn, ys = np.array(xn).T, np.array(ys).T
+        self.Phi, self.Gamma = xn[:, :n].copy(), xn[:, n:].copy()
+        self.Psi, self.Omega = ys[:, :n].copy(), ys[:, n:].copy()
+
+    def __call__(self, x: np.ndarray, U: np.ndarray):
+        """(x_next (n,), y_stages (4, p)) for start state x and stage inputs U (4, m)."""
+        u = U.ravel()
+        return self.Phi @ x + self.Gamma @ u, (self.Psi @ x + self.Omega @ u).reshape(4, self.p)

@@ -108,12 +108,13 @@ def roll_ss(roll: RollParams) -> StateSpace:
     return StateSpace(A, B, np.eye(2), np.zeros((2, 2)))
 
 
-def pilot_ss(pilot: PilotParams) -> StateSpace:
+def pilot_ss(pilot: PilotParams, h: float = 1.0 / 500.0) -> StateSpace:
     """Pilot lead-lag and remnant filter: x = [z_p, r], u = [u_d, ud_d, n], y = [x_t, r].
 
     u_d, ud_d: displayed error and its rate delayed by dt_p (from history); n: unit white
     noise held over the step. With tau_pI = 0 the lead acts on the delayed error rate.
-    The remnant r' = w_c (g n - r) has std ``remnant_std`` for n of unit variance per step.
+    The remnant r' = w_c (g n - r) has std ``remnant_std`` for n of unit variance held over
+    each step of h (s): the gain depends on the step, so pass the run's step.
     """
     A = np.zeros((2, 2))
     B = np.zeros((2, 3))
@@ -127,7 +128,7 @@ def pilot_ss(pilot: PilotParams) -> StateSpace:
         D[0, 0], D[0, 1] = pilot.K_p, pilot.K_p * pilot.tau_pL
     wc = pilot.remnant_corner
     A[1, 1] = -wc
-    B[1, 2] = wc * remnant_gain(pilot)
+    B[1, 2] = wc * remnant_gain(pilot, h)
     C[0, 1] = 1.0
     C[1, 1] = 1.0
     return StateSpace(A, B, C, D)

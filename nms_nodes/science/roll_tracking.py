@@ -22,7 +22,7 @@ import numpy as np
 
 from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, DISPLAY_STATE, PILOT_COMMAND, STICK_STATE
 from nms_nodes.science.history import HermiteHistory
-from nms_nodes.science.linear import rk4_stages, STAGE_C
+from nms_nodes.science.linear import Rk4Map, STAGE_C
 from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,
                                       roll_ss, ServoModel, stick_ss)
 from nms_nodes.science.multisine import Multisine
@@ -78,7 +78,7 @@ class StickCore:
                  x_cmd=None):
         self.p, self.run, self.mode = stick, run, mode
         self.servo = ServoModel.of(stick, mode)
-        self.ss = stick_ss(self.servo)
+        self.step_map = Rk4Map(stick_ss(self.servo), run.h)  # y = x: stages are states
         n, h = run.n_ticks + 1, run.h
         st = _stage_times(n, h)
         self.i1 = run.i_1(st) if run.i_1 is not None else np.zeros((n, 4))
@@ -116,7 +116,7 @@ class StickCore:
             ms = np.clip(ms, -lim, lim)
             self.status |= MOMENT_LIMIT
         u = np.column_stack((ms, self.u[self.k]))
-        x, _, xs = rk4_stages(self.ss, self.x, u, self.run.h)
+        x, xs = self.step_map(self.x, u)
         self.x = self._limit(x)
         self.xs_prev = xs[:, 0]
         self.k += 1
@@ -158,7 +158,7 @@ class ArmCore:
     def _ss(self, servo: ServoModel):
         ss = self._ss_cache.get(servo)
         if ss is None:
-            ss = self._ss_cache[servo] = arm_stick_ss(self.p, servo)
+            ss = self._ss_cache[servo] = Rk4Map(arm_stick_ss(self.p, servo), self.run.h)
         return ss
 
     def offer(self, topic: str, rec: np.ndarray):
@@ -181,7 +181,7 @@ class ArmCore:
         x5 = np.concatenate((self.x, srec[S['x_s']:S['xd_s'] + 1]))
         u = np.column_stack((crec[CONTROLLER_STATE.slice('qm')], np.zeros(4),
                              srec[STICK_STATE.slice('u')]))
-        x5n, y, _ = rk4_stages(self._ss(servo), x5, u, self.run.h)
+        x5n, y = self._ss(servo)(x5, u)
         k = self.k
         rec = np.concatenate(([k, k * self.run.h, self.x[1], self.x[2], self.x[0], y[0, 0]],
                               y[:, 0]))
@@ -198,7 +198,8 @@ class ControllerCore:
     def __init__(self, ctrl: ControllerParams, arm: ArmParams, stick: StickParams,
                  run: RunSpec, motor_noise_std: float = 0.0):
         self.p, self.run = ctrl, run
-        self.ss = controller_ss(ctrl, arm, ServoModel.of(stick, ADMITTANCE))
+        self.step_map = Rk4Map(controller_ss(ctrl, arm, ServoModel.of(stick, ADMITTANCE)),
+                               run.h)
         n = run.n_ticks + 1
         self.arm_hist = HermiteHistory(n, 1, run.h)   # x_l
         self.own_hist = HermiteHistory(n, 1, run.h)   # x_li
@@ -234,10 +235,10 @@ class ControllerCore:
         u = np.empty((4, 3))
         for i, c in enumerate(STAGE_C):
             q = k + c - self.lag
-            u[i, 1] = self.own_hist.at(q)[0][0] - self.arm_hist.at(q)[0][0]
+            u[i, 1] = self.own_hist.at1(q)[0] - self.arm_hist.at1(q)[0]
         u[:, 0] = cmd[PILOT_COMMAND.slice('xt')]
         u[:, 2] = self.noise[k]
-        self.x, y, _ = rk4_stages(self.ss, x, u, self.run.h)
+        self.x, y = self.step_map(x, u)
         self.k += 1
         return np.concatenate(([k, k * self.run.h], y[0], y[:, 0]))
 
@@ -249,7 +250,8 @@ class PilotCore:
 
     def __init__(self, pilot: PilotParams, roll: RollParams, run: RunSpec):
         self.p, self.run = pilot, run
-        self.pss, self.rss = pilot_ss(pilot), roll_ss(roll)
+        self.pilot_map = Rk4Map(pilot_ss(pilot, run.h), run.h)
+        self.roll_map = Rk4Map(roll_ss(roll), run.h)
         n, h = run.n_ticks + 1, run.h
         st = _stage_times(n, h)
         self.i2 = run.i_2(st) if run.i_2 is not None else np.zeros((n, 4))
@@ -272,7 +274,7 @@ class PilotCore:
         j = _expect(topic, rec, self.j)
         if j > 0:
             u = np.column_stack((rec[STICK_STATE.slice('xs')], self.i2[j - 1]))
-            self.xr, _, _ = rk4_stages(self.rss, self.xr, u, self.run.h)
+            self.xr, _ = self.roll_map(self.xr, u)
         phi, phid = self.xr
         self.e_hist.push(j, -phi, -phid)
         self.j += 1
@@ -286,10 +288,9 @@ class PilotCore:
             k = self.k
             u = np.empty((4, 3))
             for i, c in enumerate(STAGE_C):
-                val, der = self.e_hist.at(k + c - self.lag)
-                u[i, 0], u[i, 1] = val[0], der[0]
+                u[i, 0], u[i, 1] = self.e_hist.at1(k + c - self.lag)
             u[:, 2] = self.noise[k]
-            self.xp, y, _ = rk4_stages(self.pss, self.xp, u, self.run.h)
+            self.xp, y = self.pilot_map(self.xp, u)
             self.k += 1
             out.append((CMD_T, np.concatenate(([k, k * self.run.h], y[0], y[:, 0]))))
         return out

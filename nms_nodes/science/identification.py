@@ -1,0 +1,136 @@
+"""Roll-tracking identification (SPEC A6, analysis step 3): weighted Gauss-Newton fit.
+
+Minimises SPEC A6's criterion
+    J = sum_j |He^ - He~|^2 / var He^ + |Hx^ - Hx~|^2 / var Hx^   (both frequency sets)
+over the free parameters (default K_p, dt_p, K_n, tau_nI, K_f), the others fixed. The model
+H~ is either the closed form itself or -- ``bias_correction`` (default) -- the closed form
+passed through the same two-input interpolation as the data, so the estimator's known
+interpolation bias does not leak into the parameters. Standard deviations and correlations
+come from the Fisher information (J^T J of the whitened residuals) at the optimum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from nms_nodes.science.closed_form import H_e_H_x, responses
+from nms_nodes.science.describing import DescribingFunctions, from_responses
+from nms_nodes.science.params import RollParams, StickParams, Subject
+from nms_nodes.science.stability import closed_loop, Stability
+
+FREE_DEFAULT = ('K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f')
+FITTABLE = ('K_p', 'tau_pL', 'tau_pI', 'dt_p', 'K_n', 'tau_nL', 'tau_nI', 'dt_n', 'K_f',
+            'tau_fL', 'tau_fI')
+#: Generic start (a typical subject, not the true values): the fit must find its own way.
+START = {'K_p': 0.5, 'dt_p': 0.25, 'K_n': 2.0, 'tau_nI': 0.25, 'K_f': 3.0, 'tau_pL': 0.1,
+         'tau_pI': 0.1, 'tau_nL': 0.1, 'dt_n': 0.02, 'tau_fL': 0.1, 'tau_fI': 0.4}
+
+
+class IdentificationError(ValueError):
+    """The data cannot be identified (one-line reason)."""
+
+
+def with_values(subject: Subject, values: dict) -> Subject:
+    """A copy of ``subject`` with software parameters replaced."""
+    ctrl_keys = {k: v for k, v in values.items() if hasattr(subject.controller, k)}
+    pil_keys = {k: v for k, v in values.items() if hasattr(subject.pilot, k)}
+    return replace(subject, controller=replace(subject.controller, **ctrl_keys),
+                   pilot=replace(subject.pilot, **pil_keys))
+
+
+def model_df(subject: Subject, stick: StickParams, w1, w2, *, bias_correction=True,
+             roll: RollParams = RollParams()):
+    """Model (H_e1, H_x1, H_e2, H_x2) at the excited frequencies, optionally 'as estimated'."""
+    if not bias_correction:
+        he1, hx1 = H_e_H_x(w1, subject.arm, subject.controller, subject.pilot, stick)
+        he2, hx2 = H_e_H_x(w2, subject.arm, subject.controller, subject.pilot, stick)
+        return he1, hx1, he2, hx2
+    r1, r2 = responses(w1, subject, stick, roll), responses(w2, subject, stick, roll)
+    R1 = {'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1}
+    R2 = {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2}
+    return from_responses(w1, w2, R1, R2)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Fitted parameters with their uncertainty and the criterion."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    sd: np.ndarray
+    corr: np.ndarray
+    J: float
+    n_residuals: int
+    iterations: int
+    converged: bool
+    message: str
+    subject: Subject
+    stability: Stability
+    model: tuple  # (H_e1, H_x1, H_e2, H_x2) at the optimum, as compared with the data
+
+
+def _weights(df: DescribingFunctions):
+    var = np.concatenate([df.var_e1, df.var_x1, df.var_e2, df.var_x2])
+    if not np.all(np.isfinite(var)) or np.any(var <= 0):
+        raise IdentificationError('describing functions have no usable variance (need '
+                                  'several runs or remnant noise)')
+    return 1.0 / np.sqrt(var / 2.0)  # real and imaginary parts each carry var/2
+
+
+def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
+        free=FREE_DEFAULT, start: dict | None = None, bias_correction: bool = True,
+        roll: RollParams = RollParams(), max_nfev: int = 400) -> Fit:
+    """Weighted Gauss-Newton (trust-region, scipy.optimize.least_squares) fit of SPEC A2-A4.
+
+    ``subject`` supplies the fixed parameters (hardware and the non-free software values).
+    Parameters are searched in log space (all are positive), bounded to a physical box.
+    """
+    free = tuple(free)
+    bad = [n for n in free if n not in FITTABLE]
+    if bad or not free:
+        raise IdentificationError(f'cannot fit {bad or "nothing"}; fittable: '
+                                  f'{", ".join(FITTABLE)}')
+    wts = _weights(df)
+    data = np.concatenate([df.H_e1, df.H_x1, df.H_e2, df.H_x2])
+    s0 = {**START, **(start or {})}
+    x0 = np.log([s0[n] for n in free])
+    lo = np.log([1e-3 if n != 'dt_p' else 0.01 for n in free])
+    hi = np.log([100.0 if not n.startswith(('tau', 'dt')) else 2.0 for n in free])
+
+    def model(theta):
+        subj = with_values(subject, dict(zip(free, theta)))
+        return np.concatenate(model_df(subj, stick, df.w1, df.w2,
+                                       bias_correction=bias_correction, roll=roll))
+
+    def resid(x):
+        d = (data - model(np.exp(x))) * wts
+        return np.concatenate([d.real, d.imag])
+
+    # Multi-start: the criterion has local minima (a gain traded against a delay); the
+    # starts are the generic start and the same scaled down and up, never the true values.
+    sol = None
+    for scale in (1.0, 0.5, 2.0):
+        xs = np.clip(x0 + np.log(scale), lo + 1e-9, hi - 1e-9)
+        cand = least_squares(resid, xs, bounds=(lo, hi), x_scale='jac', max_nfev=max_nfev,
+                             method='trf')
+        if sol is None or cand.cost < sol.cost:
+            sol = cand
+    theta = np.exp(sol.x)
+    # Fisher information in the natural parameters: d r / d theta = (d r / d x) / theta
+    Jac = sol.jac / theta[None, :]
+    fisher = Jac.T @ Jac
+    try:
+        cov = np.linalg.inv(fisher)
+    except np.linalg.LinAlgError:
+        raise IdentificationError('parameters are not identifiable from these data '
+                                  '(singular Fisher information)')
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    corr = cov / np.outer(sd, sd)
+    subj = with_values(subject, dict(zip(free, theta)))
+    J = float(np.sum(sol.fun ** 2) / 2.0)  # SPEC's J: |.|^2 / var, both parts
+    return Fit(free, theta, sd, corr, J, sol.fun.size, int(sol.nfev), bool(sol.success),
+               str(sol.message), subj, closed_loop(subj, stick, roll),
+               tuple(np.split(model(theta), 4)))
