@@ -39,6 +39,7 @@ setup(
             'nms_controller = nms_nodes.nodes.nms_controller:main',
             'pilot_display = nms_nodes.nodes.pilot_display:main',
             'recorder = nms_nodes.nodes.recorder:main',
+            'identification = nms_nodes.nodes.identification:main',
             'nms = nms_nodes.cli:main',
         ],
     },

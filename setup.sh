@@ -17,4 +17,6 @@ fi
 if [ "${1:-}" != "--no-run" ]; then
   out="out/roll_tracking-$(date +%Y%m%d-%H%M%S)"
   .venv/bin/nms experiment --out "$out"
+  .venv/bin/nms identify roll-tracking "$out" --out "$out/results.json" --report "$out/report"
+  echo "bags: $out/run*/  results: $out/results.json  report: $out/report/summary.html"
 fi

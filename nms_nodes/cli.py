@@ -64,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                     '(default K_p,dt_p,K_n,tau_nI,K_f)')
     rt.add_argument('--subject', help='subject YAML with the fixed (hardware) values; '
                     'default: the subject the runs were recorded with')
-    rt.add_argument('--variance', choices=('runs', 'noise', 'pooled'), default='runs')
+    rt.add_argument('--variance', choices=('auto', 'runs', 'noise', 'pooled'), default='auto',
+                    help='variance of the estimates: run-to-run scatter, remnant at '
+                    'non-excited bins, or both (auto: runs with 6+ runs, else pooled)')
     rt.add_argument('--no-bias-correction', action='store_true',
                     help='compare with the closed form itself, not as seen by the estimator')
     rt.set_defaults(func=_identify)

@@ -108,13 +108,17 @@ def _stick_for(m: dict) -> P.StickParams:
 
 
 def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
-             bias_correction: bool = True, variance: str = 'runs', detrend: int = 3) -> dict:
+             bias_correction: bool = True, variance: str = 'auto', detrend: int = 3) -> dict:
     """Identify one configuration; returns the results dictionary (JSON-ready)."""
     t0 = time.monotonic()
     m0 = runs[0][1]
     npar = m0['config']['node_parameters']
     i1, i2 = i1_signal(npar['stick_servo']), i2_signal(npar['pilot_display'])
     window = npar['stick_servo']['i1_window_s']
+    if variance == 'auto':
+        # run scatter needs enough runs to be a usable weight; below that pool it with the
+        # remnant seen at the non-excited bins
+        variance = 'runs' if len(runs) >= 6 else 'pooled'
     df = estimate([r[2] for r in runs], i1.k, i2.k, window, variance=variance,
                   detrend=detrend)
     subject, fixed = _subject_for(m0, subject_file)
@@ -197,10 +201,17 @@ def write_report(result: dict, out: Path) -> list[Path]:
     stick = _stick_for(m)
     wd = np.logspace(np.log10(0.3), np.log10(60.0), 300)
     he, hx = H_e_H_x(wd, fitted.arm, fitted.controller, fitted.pilot, stick)
+    true = None
+    if all('true' in p for p in result['parameters'].values()):
+        ts = with_values(subject, {k: v['true'] for k, v in result['parameters'].items()})
+        true = H_e_H_x(wd, ts.arm, ts.controller, ts.pilot, stick)
     fig, ax = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
     for col, (name, model) in enumerate((('H_e', he), ('H_x', hx))):
         ax[0, col].loglog(wd, np.abs(model), 'k-', lw=1.2, label='fitted model')
         ax[1, col].semilogx(wd, np.degrees(np.unwrap(np.angle(model))), 'k-', lw=1.2)
+        if true is not None:
+            ax[0, col].loglog(wd, np.abs(true[col]), 'g--', lw=1.0, label='true (model subject)')
+            ax[1, col].semilogx(wd, np.degrees(np.unwrap(np.angle(true[col]))), 'g--', lw=1.0)
         for key, mk, lab in (('i_1', 'o', 'via i_1 (stick)'), ('i_2', 's', 'via i_2 (roll)')):
             w = np.array(result['frequencies_rad_s'][key])
             h = np.array([p['re'] + 1j * p['im'] for p in result[name][key]])
@@ -256,7 +267,7 @@ def write_report(result: dict, out: Path) -> list[Path]:
 
 def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | None = None,
                  free=FREE_DEFAULT, subject_file=None, bias_correction=True,
-                 variance='runs', echo=print) -> list[dict]:
+                 variance='auto', echo=print) -> list[dict]:
     groups = load_runs(find_bags(paths))
     results = []
     for runs in groups.values():

@@ -174,3 +174,28 @@ def test_noise_free_describing_functions_match_closed_form(tmp_path, domain_id):
             ratio = est[sel] / true[sel]
             assert np.max(np.abs(np.abs(ratio) - 1)) < 0.01
             assert np.max(np.abs(np.degrees(np.angle(ratio)))) < 1.0
+
+
+def test_identify_rejects_what_it_cannot_identify(short_runs, tmp_path):
+    """Too short, not a bag, no bags: one-line message, exit 2, nothing written."""
+    out = tmp_path / 'r.json'
+    res = nms('identify', 'roll-tracking', str(short_runs[0]), '--out', str(out))
+    assert res.returncode == 2 and 'too short' in res.stderr
+    assert res.stderr.strip().count('\n') == 0 and not out.exists()
+    res = nms('identify', 'roll-tracking', str(tmp_path), '--out', str(out))
+    assert res.returncode == 2 and 'no bags' in res.stderr
+    (tmp_path / 'fake').mkdir()
+    (tmp_path / 'fake' / 'metadata.yaml').write_text('not: a bag\n')
+    res = nms('identify', 'roll-tracking', str(tmp_path / 'fake'), '--out', str(out))
+    assert res.returncode == 2 and res.stderr.strip().count('\n') == 0
+
+
+def test_identification_node_reports_errors(short_runs, tmp_path, domain_id):
+    """The rclpy identification node runs the same analysis; on bad input it exits 2."""
+    env = dict(__import__('os').environ, ROS_DOMAIN_ID=str(domain_id))
+    res = subprocess.run(
+        [sys.executable, '-m', 'nms_nodes.nodes.identification', '--ros-args', '-p',
+         f"bags:=['{short_runs[0]}']", '-p', f'out:={tmp_path / "r.json"}'],
+        capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode == 2
+    assert 'too short' in res.stderr + res.stdout

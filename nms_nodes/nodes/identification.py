@@ -1,0 +1,83 @@
+"""``identification``: the offline identification as an rclpy node.
+
+Given bag paths (parameter ``bags``) it runs the same analysis as ``nms identify
+roll-tracking``, writes ``out`` (results.json) and publishes the results as JSON on
+``/nms/identification/result`` (transient local, so a late subscriber still gets them).
+It exits after publishing unless ``keep_alive`` is true.
+"""
+
+import json
+import sys
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+RESULT_TOPIC = '/nms/identification/result'
+
+
+class IdentificationNode(Node):
+    NODE = 'identification'
+
+    def __init__(self):
+        super().__init__(self.NODE)
+        d = {
+            'bags': (ParameterType.PARAMETER_STRING_ARRAY, ['none'], 'bags or directories'),
+            'out': (ParameterType.PARAMETER_STRING, 'results.json', 'results file'),
+            'free': (ParameterType.PARAMETER_STRING_ARRAY,
+                     ['K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f'], 'free parameters'),
+            'keep_alive': (ParameterType.PARAMETER_BOOL, False, 'stay up after publishing'),
+        }
+        for key, (typ, default, doc) in d.items():
+            self.declare_parameter(key, default, ParameterDescriptor(
+                type=typ, description=doc, read_only=True))
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub = self.create_publisher(String, RESULT_TOPIC, qos)
+        self.finished = False
+        self.exit_code = 0
+        self.timer = self.create_timer(0.1, self._run)
+
+    def _run(self):
+        self.timer.cancel()
+        from nms_nodes.identify import run_identify
+        p = {k: self.get_parameter(k).value for k in ('bags', 'out', 'free', 'keep_alive')}
+        try:
+            results = run_identify(list(p['bags']), p['out'], free=tuple(p['free']),
+                                   echo=lambda s: self.get_logger().info(s))
+            body = results[0] if len(results) == 1 else results
+        except Exception as exc:  # reported as one line, like the CLI
+            self.get_logger().error(f'identification failed: {exc}')
+            body = {'error': str(exc).splitlines()[0]}
+            self.exit_code = 2
+        self.pub.publish(String(data=json.dumps(body)))
+        self.finished = not p['keep_alive']
+        self.linger = self.create_timer(1.0, self._stop) if self.finished else None
+
+    def _stop(self):
+        self.finished_published = True
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = IdentificationNode()
+    from rclpy.experimental import EventsExecutor
+    executor = EventsExecutor()
+    executor.add_node(node)
+    try:
+        # after publishing, keep serving the transient-local result for a moment
+        while rclpy.ok() and not getattr(node, 'finished_published', False):
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(node.exit_code)
+
+
+if __name__ == '__main__':
+    main()
