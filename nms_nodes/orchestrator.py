@@ -135,8 +135,9 @@ class Orchestrator:
         if name in self.procs:
             st['received'] = time.monotonic()
             self.procs[name].status = st
-            if st.get('state') in ('done', 'recorded'):
-                # heartbeats repeat the state without the report: keep it apart
+            if 'stats' in st or 'topics' in st:
+                # the end-of-run event carries the report; heartbeats that repeat the state
+                # afterwards do not, so keep it apart
                 self.procs[name].report = st
 
     def _spin(self, seconds: float):
