@@ -1,0 +1,78 @@
+"""Identification accuracy on model subjects: the seven stable SPEC A4 configurations.
+
+For each configuration, 8 runs (remnant on, seeds 1..8, SPEC A6 protocol) are simulated
+in-process (the node graph reproduces these bit for bit, see test/test_graph.py), then the
+describing functions and the fit of ``nms identify roll-tracking`` are applied. Prints, per
+parameter, (estimate - true) / sd and the relative error, and the fraction within 2 sd and
+within 15 %. Usage: python bench/identification.py [--runs 8] [--jobs 2]
+"""
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+import time
+
+import numpy as np
+
+from nms_msgs_py.convert import signals_from_records
+from nms_nodes.science import params as P
+from nms_nodes.science.describing import estimate
+from nms_nodes.science.identification import fit, FREE_DEFAULT
+from nms_nodes.science.multisine import spec_i1, spec_i2
+from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
+from nms_nodes.science.stability import closed_loop
+
+N0, N = 7500, 40960
+
+
+def _run(args):
+    key, seed = args
+    subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
+    stick = P.StickParams.from_table(key[1])
+    out = simulate(make_cores(subj, stick, RunSpec(N0 + N, seed=seed, i_1=spec_i1(stick.lever),
+                                                   i_2=spec_i2())))
+    s = signals_from_records(out)
+    # N + 1 samples: the window and the first sample of the next period (jump removal)
+    return key, {k: s[k][N0 - 1:N0 + N] for k in ('e', 'x_s', 'm_s', 'i_1', 'i_2')}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument('--runs', type=int, default=8)
+    ap.add_argument('--jobs', type=int, default=2)
+    a = ap.parse_args()
+    keys = [k for k in sorted(P.SOFTWARE) if k not in P.UNSTABLE_COLUMNS]
+    t0 = time.time()
+    with ProcessPoolExecutor(a.jobs) as ex:
+        done = list(ex.map(_run, [(k, s) for k in keys for s in range(1, a.runs + 1)]))
+    print(f'simulated {len(done)} runs in {time.time() - t0:.0f} s')
+    within2 = within15 = total = 0
+    print(f'{"config":8s} ' + ' '.join(f'{n:>16s}' for n in FREE_DEFAULT) + '   J')
+    for key in keys:
+        runs = [r for k, r in done if k == key]
+        subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
+        stick = P.StickParams.from_table(key[1])
+        t1 = time.time()
+        df = estimate(runs, spec_i1(stick.lever).k, spec_i2().k,
+                      variance='runs' if len(runs) >= 6 else 'pooled')
+        res = fit(df, subj, stick)
+        cells = []
+        for n, v, sd in zip(res.names, res.values, res.sd):
+            tv = P.SOFTWARE[key][n]
+            z, rel = (v - tv) / sd, (v - tv) / tv
+            within2 += abs(z) <= 2
+            within15 += abs(rel) <= 0.15
+            total += 1
+            cells.append(f'{z:+5.1f}sd {100 * rel:+5.0f}%')
+        print(f'S{key[0]} st{key[1]}  ' + ' '.join(f'{c:>16s}' for c in cells)
+              + f'  {res.J:5.1f}  ({time.time() - t1:.1f} s)')
+    for key in P.UNSTABLE_COLUMNS:
+        subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
+        st = closed_loop(subj, P.StickParams.from_table(key[1]))
+        print(f'S{key[0]} st{key[1]}  stability check: {"stable" if st.stable else "UNSTABLE"}'
+              f' (max Re {st.max_real:+.3f} 1/s)')
+    print(f'within 2 sd: {within2}/{total} = {within2 / total:.2f}; '
+          f'within 15 %: {within15}/{total} = {within15 / total:.2f}')
+
+
+if __name__ == '__main__':
+    main()
