@@ -31,8 +31,7 @@ def _run(args):
     out = simulate(make_cores(subj, stick, RunSpec(N0 + N, seed=seed, i_1=spec_i1(stick.lever),
                                                    i_2=spec_i2())))
     s = signals_from_records(out)
-    # N + 1 samples: the window and the first sample of the next period (jump removal)
-    return key, {k: s[k][N0 - 1:N0 + N] for k in ('e', 'x_s', 'm_s', 'i_1', 'i_2')}
+    return key, {k: s[k][N0:N0 + N] for k in ('e', 'x_s', 'm_s', 'i_1', 'i_2')}
 
 
 def main():

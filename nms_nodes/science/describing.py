@@ -63,18 +63,6 @@ def remove_drift(x: np.ndarray, k_excited: np.ndarray, order: int) -> np.ndarray
     return x - poly @ coef[:order + 1]
 
 
-def remove_jump(x: np.ndarray) -> np.ndarray:
-    """(N+1,) samples -> (N,) with the end-point jump of the non-periodic part removed.
-
-    The periodic (excited) part satisfies x[N] = x[0]; the remnant's wander and transients do
-    not, and their jump leaks into every bin as c/(i k) with one common phase -- a coherent
-    error across frequencies. Subtracting the ramp (x[N] - x[0]) n / N removes that jump and
-    leaves the periodic part untouched.
-    """
-    n = x.shape[-1] - 1
-    return x[..., :n] - np.multiply.outer(x[..., n] - x[..., 0], np.arange(n) / n)
-
-
 def spectra(x: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Fourier coefficients of x (..., N) at integer bins k (whole periods in the window)."""
     return np.fft.rfft(x, axis=-1)[..., k]
@@ -161,10 +149,8 @@ def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S, *, variance: st
 
     Parameters
     ----------
-    runs : list of {'e', 'x_s', 'm_s', 'i_1', 'i_2': arrays over the measurement window},
-        same disturbances in every run (SPEC A6). With N + 1 samples (the window plus the
-        first sample of the next period) the end-point jump is removed first
-        (:func:`remove_jump`); with N samples it is not.
+    runs : list of {'e', 'x_s', 'm_s', 'i_1', 'i_2': (N,) arrays over the measurement
+        window}, same disturbances in every run (SPEC A6).
     k1, k2 : excited bins (periods per window) of i_1 and i_2.
     variance : 'runs' (run-to-run scatter of per-run estimates / number of runs; needs 2+
         runs), 'noise' (remnant at the non-excited bins, propagated by Monte Carlo) or
@@ -177,12 +163,6 @@ def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S, *, variance: st
     if variance not in ('runs', 'noise', 'pooled'):
         raise ValueError(f'variance must be runs, noise or pooled, got {variance!r}')
     k1, k2 = np.asarray(k1), np.asarray(k2)
-    lengths = {len(r[n]) for r in runs for n in r}
-    if len(lengths) != 1:
-        raise ValueError('all signals of all runs must have the same length')
-    if lengths.pop() % 2 == 1:  # N + 1 samples (N even: whole periods at integer bins)
-        runs = [{n: (remove_jump(r[n]) if n in ('e', 'x_s', 'm_s') else r[n][:-1])
-                 for n in r} for r in runs]
     if detrend >= 0:
         kx = np.concatenate([k1, k2])
         runs = [{n: (remove_drift(r[n], kx, detrend) if n in ('e', 'x_s', 'm_s') else r[n])
