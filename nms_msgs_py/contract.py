@@ -169,8 +169,14 @@ STATUS_TOPIC = Topic(
     ('orchestrator',), '2 Hz + events', 'JSON node status: {"node", "state", "run", ...}')
 
 
+ESTOP_TOPIC = Topic(
+    '/nms/estop', STRING, None, QosSpec('reliable', 'volatile', 10), '*', ('stick_servo',),
+    'on demand', 'emergency stop from any node or the experimenter: data = the reason; also '
+    'a std_srvs/srv/Trigger service of the same name on stick_servo')
+
+
 def topic_by_name(name: str) -> Topic:
-    for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC):
+    for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC):
         if tp.name == name:
             return tp
     raise KeyError(name)

@@ -23,7 +23,8 @@ def _reader(path: Path):
     if not path.exists():
         raise BagError(f'{path}: no such bag')
     if not (path / 'metadata.yaml').is_file():
-        raise BagError(f'{path}: no metadata.yaml (not a rosbag2 bag, or not closed)')
+        raise BagError(f'{path}: no metadata.yaml (not a rosbag2 bag, or its recorder died: '
+                       f'try nms bag repair {path})')
     try:
         reader = Reader(path)
         reader.open()
@@ -124,3 +125,55 @@ def info(path: Path) -> str:
         if m.get('aborted'):
             lines.append(f'ABORTED:  {m["aborted"]}')
     return '\n'.join(lines)
+
+
+def repair(path: Path, out: Path | None = None) -> tuple[Path, int, str]:
+    """Rewrite a bag whose recorder died from its complete MCAP chunks.
+
+    A killed recorder leaves no metadata.yaml and no MCAP footer; the mcap StreamReader
+    still reads every complete record, which are written into a new, valid bag (the
+    incomplete last chunk, at most ~0.25 s of data, is lost). The manifest is copied with a
+    ``repaired`` note. Returns (new bag, messages recovered, note).
+    """
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_typestore, Stores
+    path = Path(path)
+    files = sorted(path.glob('*.mcap'))
+    if not files:
+        raise BagError(f'{path}: no .mcap file to repair')
+    out = Path(out) if out else path.with_name(path.name + '-repaired')
+    if out.exists():
+        raise BagError(f'{out}: exists already; choose another --out')
+    schemas, channels, msgs = {}, {}, []
+    stopped = 'read to the end'
+    with open(files[0], 'rb') as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    msgs.append((rec.channel_id, rec.log_time, rec.data))
+        except Exception as exc:  # the truncated tail: stop at the last complete record
+            stopped = f'stopped at a damaged record ({type(exc).__name__})'
+    if not channels:
+        raise BagError(f'{files[0]}: no readable channels (not an MCAP bag, or empty)')
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Writer(out, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {}
+        for cid, ch in channels.items():
+            msgtype = schemas[ch.schema_id].name if ch.schema_id in schemas else None
+            if msgtype not in ts.types:
+                raise BagError(f'{files[0]}: unknown message type {msgtype!r} on {ch.topic}')
+            conns[cid] = w.add_connection(ch.topic, msgtype, typestore=ts)
+        for cid, t, data in sorted(msgs, key=lambda m: m[1]):
+            w.write(conns[cid], t, data)
+    note = f'{stopped}; {len(msgs)} messages'
+    m = manifest(path) if (path / 'manifest.json').is_file() else None
+    if m is not None:
+        m['repaired'] = {'from': str(path), 'note': note}
+        (out / 'manifest.json').write_text(json.dumps(m, indent=1))
+    return out, len(msgs), note

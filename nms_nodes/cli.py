@@ -42,6 +42,21 @@ def _identify(args) -> int:
     return 0
 
 
+def _estop(args) -> int:
+    from nms_nodes.orchestrator import send_estop
+    n = send_estop(args.domain_id, args.reason)
+    print(f'emergency stop sent on ROS domain {args.domain_id} ({n} stick servo(s) '
+          f'acknowledged)')
+    return 0 if n else 1
+
+
+def _bag_repair(args) -> int:
+    from nms_nodes.bag import repair
+    out, n, note = repair(Path(args.bag), Path(args.out) if args.out else None)
+    print(f'repaired {args.bag} -> {out}: {n} messages recovered; {note}')
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest='command', required=True)
@@ -76,6 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument('bag')
     x.add_argument('--out', required=True)
     x.set_defaults(func=_bag_export)
+    r = bsub.add_parser('repair', help='rewrite a bag whose recorder died (no metadata.yaml '
+                        'or MCAP footer) from its complete chunks')
+    r.add_argument('bag')
+    r.add_argument('--out', help='new bag directory (default: BAG-repaired)')
+    r.set_defaults(func=_bag_repair)
+    s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
+                       'into its safe state')
+    s.add_argument('--domain-id', type=int, required=True, help='the experiment\'s '
+                   'ROS_DOMAIN_ID (printed when the graph connects)')
+    s.add_argument('--reason', default='experimenter')
+    s.set_defaults(func=_estop)
     i = bsub.add_parser('info', help='topics, counts and the run manifest')
     i.add_argument('bag')
     i.set_defaults(func=_bag_info)
@@ -90,9 +116,12 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, BagError, ExperimentError, IdentificationError) as exc:
+    except (ConfigError, BagError, IdentificationError) as exc:
         print(f'nms: error: {exc}', file=sys.stderr)
         return 2
+    except ExperimentError as exc:  # a run failed: the bag is closed, the reason recorded
+        print(f'nms: error: {exc}', file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print('nms: interrupted', file=sys.stderr)
         return 130

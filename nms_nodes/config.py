@@ -163,6 +163,8 @@ EXPERIMENT_KEYS = {
     'domain_id': (int, -1, (-1, 232), 'ROS domain; -1: pick a free one'),
     'connect_timeout_s': (float, 30.0, (1.0, 600.0), 'wait for the graph to connect (s)'),
     'stall_timeout_s': (float, 20.0, (0.5, 600.0), 'abort a run with no progress (s)'),
+    'hang_timeout_s': (float, -1.0, (-1.0, 600.0), 'abort when a node is silent this long '
+                       '(s); -1: 1 s in realtime, 5 s in lockstep'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
 }
 NODE_NAMES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
@@ -304,6 +306,7 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'moment_limit_Nm': st.moment_limit,
             'servo_bandwidth_hz': st.servo_bandwidth / (2 * math.pi),
             'servo_zeta': st.servo_zeta,
+            'watchdog_cycles': 5, 'lockstep_watchdog_s': 2.0,
             'i1_enabled': v['disturbance_i1'], 'i1_window_s': WINDOW_S,
             'i1_k': [int(r[0]) for r in tab], 'i1_phase_rad': [r[1] for r in tab],
             'i1_amp_N': [r[2] for r in tab],

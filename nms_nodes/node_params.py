@@ -63,6 +63,10 @@ SPECS: dict[str, dict[str, Spec]] = {
         'moment_limit_Nm': Spec('double', 'largest pilot moment accepted (Nm)', 0.1, 200.0),
         'servo_bandwidth_hz': Spec('double', 'position-mode loop bandwidth (Hz)', 1.0, 200.0),
         'servo_zeta': Spec('double', 'position-mode loop damping ratio', 0.1, 5.0),
+        'watchdog_cycles': Spec('int', 'realtime: cycles without a pilot moment before the '
+                                'safe state', 1, 100),
+        'lockstep_watchdog_s': Spec('double', 'lockstep: seconds without a pilot moment '
+                                    'before the safe state', 0.1, 600.0),
         **_multisine('i1', 'amp_N', 'N at the grip'),
     }),
     'arm_plant': dict([_RATE, *(_sub(k) for k in _ARM)], **{

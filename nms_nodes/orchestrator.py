@@ -43,6 +43,7 @@ class Proc:
     log: Path
     status: dict = field(default_factory=dict)
     report: dict = field(default_factory=dict)  # last end-of-run status (stats, topics)
+    fault: dict = field(default_factory=dict)   # the status that reported an error
 
     def tail(self, n: int = 3) -> str:
         try:
@@ -135,6 +136,8 @@ class Orchestrator:
         if name in self.procs:
             st['received'] = time.monotonic()
             self.procs[name].status = st
+            if st.get('state') == 'error' and not self.procs[name].fault:
+                self.procs[name].fault = st
             if 'stats' in st or 'topics' in st:
                 # the end-of-run event carries the report; heartbeats that repeat the state
                 # afterwards do not, so keep it apart
@@ -145,15 +148,28 @@ class Orchestrator:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
+    def _hang_timeout(self) -> float:
+        # Nodes report at 5 Hz. Under lock-step load the whole graph can pause for ~2-3 s
+        # (DDS reliable repair), so lock-step waits longer; in real time 1 s, and the stick's
+        # own watchdog (a few cycles) is what protects the person.
+        v = self.exp.values['hang_timeout_s']
+        return v if v > 0 else (1.0 if self.exp.values['clock'] == 'realtime' else 5.0)
+
     def _check_procs(self):
+        now = time.monotonic()
+        limit = self._hang_timeout()
         for p in self.procs.values():
+            seen = p.status.get('received')
+            if seen is not None and now - seen > limit:
+                raise ExperimentError(f'{p.name} stopped responding (no status for '
+                                      f'{now - seen:.1f} s)')
             rc = p.popen.poll()
             if rc is not None:
                 tail = p.tail()
                 raise ExperimentError(f'{p.name} exited with code {rc}'
                                       + (f': {tail}' if tail else ''))
-            if p.status.get('state') == 'error':
-                raise ExperimentError(p.status.get('reason', f'{p.name} reported an error'))
+            if p.fault:
+                raise ExperimentError(p.fault.get('reason', f'{p.name} reported an error'))
 
     def _wait(self, what: str, cond, timeout: float, progress=None):
         end = time.monotonic() + timeout
@@ -193,12 +209,7 @@ class Orchestrator:
         seed = v['seed'] + r
         for p in self.procs.values():
             p.report = {}
-        self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'], bag=str(bag))
-        self._wait(f'run {r + 1} to arm', lambda: all(
-            p.status.get('state') == 'armed' and p.status.get('run') == r
-            for p in self.procs.values()), 10.0)
         t0 = time.monotonic()
-        self._send(cmd='go', run=r)
         last = {'tick': -1, 't': time.monotonic()}
 
         def progress():
@@ -214,10 +225,21 @@ class Orchestrator:
                 and all(p.report.get('run') == r for p in self.procs.values())
 
         try:
+            self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
+                       bag=str(bag))
+            self._wait(f'run {r + 1} to arm', lambda: all(
+                p.status.get('state') == 'armed' and p.status.get('run') == r
+                for p in self.procs.values()), 10.0)
+            t0 = time.monotonic()
+            self._send(cmd='go', run=r)
             self._wait(f'run {r + 1}', finished, v['stall_timeout_s'], progress)
         except ExperimentError as exc:
+            # stop the others, let the recorder close the bag, record why
             self._send(cmd='stop', run=r, reason=str(exc))
-            self._spin(1.0)
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end and not self.procs['recorder'].report.get('topics') \
+                    and self.procs['recorder'].popen.poll() is None:
+                self._spin(0.05)
             self._write_manifest(bag, r, seed, time.monotonic() - t0, aborted=str(exc))
             raise ExperimentError(f'run {r + 1}: {exc}')
         wall = time.monotonic() - t0
@@ -251,6 +273,7 @@ class Orchestrator:
             'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
             'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
             'aborted': aborted,
+            'faults': {n: p.fault for n, p in self.procs.items() if p.fault},
             'config': {'experiment': self.exp.values, 'subject': self.exp.subject_values,
                        'subject_file': str(self.exp.subject_path),
                        'experiment_file': str(self.exp.source) if self.exp.source else None,
@@ -302,3 +325,43 @@ class Orchestrator:
 def run_experiment(path, out, overrides=(), echo=print) -> list[Path]:
     exp = C.load_experiment(path, overrides)
     return Orchestrator(exp, out, echo=echo).run()
+
+
+def send_estop(domain_id: int, reason: str, timeout: float = 10.0) -> int:
+    """Emergency stop from outside the experiment: call the stick's Trigger service and
+    publish on ``/nms/estop``. Returns how many servos acknowledged (0 or 1)."""
+    os.environ.update({k: v for k, v in ros_env(domain_id).items()
+                       if k.startswith(('ROS_', 'RMW_'))})
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+    from nms_msgs_py import ESTOP_TOPIC
+    from nms_nodes.nodes.common import qos_profile
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('nms_estop', context=ctx)
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        pub = node.create_publisher(String, ESTOP_TOPIC.name, qos_profile(ESTOP_TOPIC.qos))
+        cli = node.create_client(Trigger, ESTOP_TOPIC.name)
+        end = time.monotonic() + timeout
+        # discovery takes 0.25-2.5 s (ROS2_NOTES): wait for the service or the subscriber
+        while time.monotonic() < end and not cli.service_is_ready() \
+                and pub.get_subscription_count() == 0:
+            ex.spin_once(timeout_sec=0.05)
+        acked = 0
+        if cli.service_is_ready():
+            fut = cli.call_async(Trigger.Request())
+            while time.monotonic() < end and not fut.done():
+                ex.spin_once(timeout_sec=0.05)
+            acked = int(bool(fut.done() and fut.result().success))
+        if pub.get_subscription_count():
+            pub.publish(String(data=reason))  # also reaches servos without the service
+            ex.spin_once(timeout_sec=0.2)
+        return acked or int(pub.get_subscription_count() > 0)
+    finally:
+        ex.remove_node(node)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)

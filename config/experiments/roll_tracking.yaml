@@ -17,7 +17,8 @@ disturbance_i2: true       # at the controlled-system input
 lever_m: 0.35              # elbow-to-grip lever r [choice]
 domain_id: -1              # ROS domain of this experiment; -1 picks one at random
 connect_timeout_s: 30.0
-stall_timeout_s: 20.0
+stall_timeout_s: 20.0       # abort a run that makes no progress
+hang_timeout_s: -1          # a silent node aborts the run: -1 = 1 s realtime, 5 s lockstep
 nodes:                     # per-node ROS parameter overrides (node: ros__parameters:)
   stick_servo:
     ros__parameters:

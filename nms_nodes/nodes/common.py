@@ -2,7 +2,8 @@
 
 Run control (``/nms/control``, JSON): ``prepare`` builds the core for a run (ticks, seed,
 clock), each node answers ``armed``; ``go`` starts the data flow; ``stop`` drops the run;
-``shutdown`` ends the process. Status (``/nms/status``) is published at 2 Hz and on events.
+``shutdown`` ends the process. Status (``/nms/status``) is published at 5 Hz and on events; the orchestrator treats a
+node silent for a second as hung.
 """
 
 from __future__ import annotations
@@ -103,7 +104,8 @@ class CoreNode(Node):
         self.counts: dict[str, int] = {}
         self.t_go = 0.0
         self.t_done = 0.0
-        self.heartbeat = self.create_timer(0.5, self._heartbeat)
+        self._last_status = 0.0
+        self.heartbeat = self.create_timer(0.2, self._heartbeat)  # supervision: 1 s
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> dict:
@@ -129,10 +131,15 @@ class CoreNode(Node):
     def status(self, state: str | None = None, **extra):
         if state:
             self.state = state
+        if state == 'error' and 'reason' in extra:
+            self.reason = extra['reason']  # repeated by every heartbeat while in error
         body = {'node': self.NODE, 'state': self.state, 'pid': os.getpid(),
                 'run': self.run['run'] if self.run else None,
                 'tick': getattr(self.core, 'k', None), **extra}
+        if self.state == 'error':
+            body.setdefault('reason', getattr(self, 'reason', f'{self.NODE}: error'))
         self.status_pub.publish(String(data=json.dumps(body)))
+        self._last_status = time.monotonic()
 
     def _heartbeat(self):
         if self.state == 'connecting' and self._matched():
@@ -162,7 +169,8 @@ class CoreNode(Node):
             self._check_done()
         elif op == 'stop':
             self.core, self.run = None, None
-            self.status('ready')
+            if self.state != 'error':
+                self.status('ready')
         elif op == 'shutdown':
             self.finished = True
 
@@ -189,6 +197,10 @@ class CoreNode(Node):
             self.stats.add(time.perf_counter() - t0)
             self.emit(out)
             self._check_done()
+            # under lock-step load the executor serves timers late (seconds): a busy node
+            # also reports from its data path, so supervision sees it alive
+            if time.monotonic() - self._last_status > 0.2:
+                self._heartbeat()
         return cb
 
     def emit(self, out):

@@ -73,6 +73,7 @@ class RecorderNode(Node):
             msg_cls = Float64MultiArray if tp.layout is not None else String
             self.subs.append(self.create_subscription(
                 msg_cls, tp.name, self._cb(tp), qos_profile(tp.qos), raw=True))
+        self._last_status = 0.0
         self.writer = None
         self.conns = {}
         self.logs: dict[str, _TopicLog] = {}
@@ -80,7 +81,10 @@ class RecorderNode(Node):
         self.state = 'connecting'
         self.finished = False
         self.exit_code = 0
-        self.create_timer(0.5, self._heartbeat)
+        self.create_timer(0.2, self._heartbeat)
+        # Close MCAP chunks often (rosbags closes them at 1 MiB, ~2 s here): a recorder
+        # killed with SIGKILL then loses at most the last 0.25 s (nms bag repair).
+        self.create_timer(0.25, self._flush)
 
     def status(self, state=None, **extra):
         if state:
@@ -90,6 +94,7 @@ class RecorderNode(Node):
                 'tick': min((lg.next_tick for lg in self.logs.values()), default=None),
                 **extra}
         self.status_pub.publish(String(data=json.dumps(body)))
+        self._last_status = time.monotonic()
 
     def _heartbeat(self):
         if self.state == 'connecting':
@@ -97,6 +102,12 @@ class RecorderNode(Node):
             if all(n >= 1 for n in pubs) and self.subs[len(TOPICS)].get_publisher_count():
                 self.state = 'ready'
         self.status()
+
+    def _flush(self):
+        storage = getattr(self.writer, 'storage', None)
+        if storage is not None and storage.chunk.msgs:
+            storage.close_chunk()
+            storage.bio.flush()
 
     def _open(self, cmd):
         self.writer = Writer(cmd['bag'], version=9, storage_plugin=StoragePlugin.MCAP)
@@ -135,6 +146,9 @@ class RecorderNode(Node):
                     tick = -1
                 log = self.logs[name]
                 log.add(tick, len(raw), now)
+                if time.monotonic() - self._last_status > 0.2:  # see CoreNode._data_cb
+                    self._heartbeat()
+                    self._flush()
                 if all(lg.count >= lg.expected for lg in self.logs.values()):
                     self._close()
         return cb

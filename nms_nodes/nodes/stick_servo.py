@@ -3,6 +3,12 @@
 Lock-step: a new stick state is published as soon as the pilot moment of the step has
 arrived. Real time: it is published on a wall-clock timer at ``rate_hz``; the period jitter
 and late ticks (moment not yet there when the timer fires) are reported.
+
+Safety: the stick enters its safe state (no disturbance, pilot moment ignored, braked to
+rest on a critically damped position hold) on an emergency stop (topic or Trigger service
+``/nms/estop``), when the watchdog sees no pilot moment for ``watchdog_cycles`` cycles
+(real time) or ``lockstep_watchdog_s`` (lock-step), and at the end of every run. Position,
+rate and moment limits are enforced every cycle by the core.
 """
 
 from collections import deque
@@ -10,26 +16,52 @@ import sys
 import time
 
 import numpy as np
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
-from nms_nodes.nodes.common import CoreNode, run
+from nms_msgs_py import ESTOP_TOPIC
+from nms_nodes.nodes.common import CoreNode, qos_profile, run
 
 
 class StickServoNode(CoreNode):
     NODE = 'stick_servo'
 
+    def __init__(self):
+        super().__init__()
+        self.pacer = None
+        self.realtime = False
+        self.pending = deque()
+        self.last_input = time.monotonic()
+        self.create_subscription(String, ESTOP_TOPIC.name, self._estop_msg,
+                                 qos_profile(ESTOP_TOPIC.qos))
+        self.create_service(Trigger, ESTOP_TOPIC.name, self._estop_srv)
+        self.watchdog = self.create_timer(0.05, self._lockstep_watchdog)
+
+    # ----------------------------------------------------------------- run
     def prepare(self, cmd):
         self.realtime = cmd.get('clock') == 'realtime'
         self.pending = deque()
         self.pub_times = []
         self.late = 0
-        if getattr(self, 'pacer', None) is not None:
+        self.consecutive_late = 0
+        if self.pacer is not None:
             self.destroy_timer(self.pacer)
             self.pacer = None
 
     def go(self, cmd):
+        self.last_input = time.monotonic()
         if self.realtime:
             self.pacer = self.create_timer(1.0 / self.values['rate_hz'], self._pace)
         super().go(cmd)
+
+    def _data_cb(self, topic):
+        inner = super()._data_cb(topic)
+
+        def cb(msg):
+            self.last_input = time.monotonic()
+            self.consecutive_late = 0
+            inner(msg)
+        return cb
 
     def emit(self, out):
         if not self.realtime:
@@ -37,21 +69,73 @@ class StickServoNode(CoreNode):
         self.pending.extend(out)
 
     def _pace(self):
+        if self.core is None:
+            return
         if not self.pending:
-            if self.core is not None and not self.core.done:
+            if not self.core.done:
                 self.late += 1
+                self.consecutive_late += 1
+                if self.consecutive_late >= self.values['watchdog_cycles']:
+                    self.fault(f'watchdog: no pilot moment for {self.consecutive_late} cycles')
             return
         topic, rec = self.pending.popleft()
         self.publish(topic, rec)
         self.pub_times.append(time.monotonic())
         self._check_done()
 
+    def _lockstep_watchdog(self):
+        if self.core is None or self.realtime or self.state != 'running' or self.core.done:
+            return
+        idle = time.monotonic() - self.last_input
+        if idle > self.values['lockstep_watchdog_s']:
+            self.fault(f'watchdog: no pilot moment for {idle:.1f} s')
+
+    # ----------------------------------------------------------------- safety
+    def _estop_msg(self, msg: String):
+        self.fault(f'emergency stop: {msg.data or "no reason given"}')
+
+    def _estop_srv(self, request, response):
+        was_running = self.core is not None
+        self.fault(f'emergency stop: {request.__class__.__name__} service')
+        response.success = True
+        response.message = 'safe state' + (' (run stopped)' if was_running else '')
+        return response
+
+    def fault(self, reason: str):
+        """Enter the safe state now and stop the run; the orchestrator aborts it."""
+        t0 = time.monotonic()
+        core = self.core
+        if core is None:
+            self.status(self.state, event='estop-idle', reason=reason)
+            return
+        self.core = None  # no more steps from pilot moments
+        if self.pacer is not None:
+            self.destroy_timer(self.pacer)
+            self.pacer = None
+        core.safe()
+        t_safe = time.monotonic() - t0
+        x_before = core.x.copy()
+        for _ in range(int(0.5 * self.values['rate_hz'])):  # brake to rest (0.5 s)
+            core.hold_step()
+        self.get_logger().error(f'{reason}: safe state after {1e3 * t_safe:.2f} ms')
+        self.status('error', reason=f'stick_servo: {reason}', safe={
+            'react_ms': 1e3 * t_safe, 'x_s_at_fault': float(x_before[0]),
+            'xd_s_at_fault': float(x_before[1]), 'x_s_rest': float(core.x[0]),
+            'xd_s_rest': float(core.x[1])})
+
+    # ----------------------------------------------------------------- stats
     def output_flushed(self):
         return not self.realtime or not self.pending
 
     def done_stats(self):
         out = super().done_stats()
         out['limit_events'] = self.core.limit_events if self.core else 0
+        if self.core is not None:  # every run ends in the safe state, braked to rest
+            self.core.safe()
+            for _ in range(int(0.5 * self.values['rate_hz'])):
+                self.core.hold_step()
+            out['end_state'] = {'safe': True, 'x_s': float(self.core.x[0]),
+                                'xd_s': float(self.core.x[1])}
         if self.realtime and len(self.pub_times) > 2:
             period = np.diff(self.pub_times)
             h = 1.0 / self.values['rate_hz']
@@ -64,9 +148,9 @@ class StickServoNode(CoreNode):
                 'late_ticks': self.late,
                 'missed_cycles': int(np.sum(period > 1.5 * h)),
             }
-            if self.pacer is not None:
-                self.destroy_timer(self.pacer)
-                self.pacer = None
+        if self.pacer is not None:
+            self.destroy_timer(self.pacer)
+            self.pacer = None
         return out
 
 

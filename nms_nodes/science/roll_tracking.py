@@ -93,10 +93,28 @@ class StickCore:
         self.xs_prev = np.zeros(4)
         self.status = 0
         self.limit_events = 0
+        self.safe_state = False
 
     @property
     def done(self) -> bool:
         return self.k >= self.run.n_ticks
+
+    def safe(self) -> None:
+        """Safe state: no disturbance, no moment from the pilot, the stick braked to rest on
+        a critically damped position hold at where it is (a real servo's safe mode)."""
+        hold = ServoModel.of(self.p, 1)
+        self.servo = ServoModel(hold.a0, hold.a1, 0.0, hold.b_u)
+        self.step_map = Rk4Map(stick_ss(self.servo), self.run.h)
+        self.u = np.full_like(self.u, self.x[0])
+        self.i1 = np.zeros_like(self.i1)
+        self.safe_state = True
+
+    def hold_step(self) -> np.ndarray:
+        """One step in the safe state (no pilot moment); returns the new state."""
+        k = min(self.k, len(self.u) - 1)
+        x, _ = self.step_map(self.x, np.column_stack((np.zeros(4), self.u[k])))
+        self.x = self._limit(x)
+        return self.x
 
     def _record(self) -> np.ndarray:
         k, s = self.k, self.servo

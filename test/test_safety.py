@@ -1,0 +1,161 @@
+"""Fault injection: e-stop, crashed, hung and stalled nodes, a killed recorder, two
+experiments at once. Each test injects the fault and checks the promised outcome."""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from nms_nodes import bag as B
+
+pytestmark = pytest.mark.ros
+
+LONG = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0')  # far longer than any test waits
+
+
+def start(out, domain_id, *sets):
+    args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(out),
+            '--set', f'domain_id={domain_id}']
+    for s in sets:
+        args += ['--set', s]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(cond, timeout, what):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f'timed out waiting for {what}')
+
+
+def node_pids(out: Path) -> dict:
+    """Node processes of this experiment (their --params-file lies under out)."""
+    pids = {}
+    for d in Path('/proc').iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        text = [c.decode(errors='replace') for c in cmd]
+        if any(str(out) in c for c in text) and '-m' in text:
+            mod = text[text.index('-m') + 1]
+            if mod.startswith('nms_nodes.nodes.'):
+                pids[mod.rsplit('.', 1)[1]] = int(d.name)
+    return pids
+
+
+def running(out: Path, proc) -> bool:
+    """The run is under way: the bag exists and the graph has been stepping for a while."""
+    assert proc.poll() is None, proc.communicate()
+    return (out / 'run01').is_dir() and len(node_pids(out)) == 5
+
+
+def finish(proc, timeout=30):
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    return proc.returncode, err
+
+
+def assert_no_orphans(out):
+    wait_for(lambda: not node_pids(out), 5.0, 'node processes to exit')
+
+
+def test_estop_puts_stick_in_safe_state_and_aborts(tmp_path, domain_id):
+    proc = start(tmp_path, domain_id, *LONG)
+    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
+    time.sleep(1.0)  # let it run: the e-stop must hit a moving stick
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'estop', '--domain-id',
+                          str(domain_id), '--reason', 'test'], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 0, res.stderr
+    rc, err = finish(proc)
+    assert rc == 1 and 'emergency stop' in err and err.strip().count('\n') == 0, err
+    assert time.monotonic() - t0 < 10
+    m = B.manifest(tmp_path / 'run01')
+    assert 'emergency stop' in m['aborted']
+    safe = m['faults']['stick_servo']['safe']
+    assert safe['react_ms'] < 20.0                 # safe state within 20 ms
+    assert abs(safe['xd_s_rest']) < 1e-3           # braked to rest
+    assert 'ABORTED' in B.info(tmp_path / 'run01')  # the bag is closed and readable
+    assert len(B.read_records(tmp_path / 'run01')['/nms/arm/state']) > 100
+    assert_no_orphans(tmp_path)
+
+
+@pytest.mark.parametrize('victim', ['arm_plant', 'pilot_display'])
+def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
+    proc = start(tmp_path, domain_id, *LONG)
+    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
+    time.sleep(1.0)
+    os.kill(node_pids(tmp_path)[victim], signal.SIGKILL)
+    t0 = time.monotonic()
+    wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
+    rc, err = finish(proc)
+    assert rc == 1 and f'{victim} exited with code -9' in err, err
+    assert time.monotonic() - t0 < 8.0   # abort ~1 s; the rest is closing and clean-up
+    m = B.manifest(tmp_path / 'run01')
+    assert victim in m['aborted']
+    B.info(tmp_path / 'run01')
+    assert_no_orphans(tmp_path)
+
+
+def test_hung_node_is_detected(tmp_path, domain_id):
+    """SIGSTOP: the process is alive but silent; supervision aborts on the heartbeat."""
+    proc = start(tmp_path, domain_id, *LONG)
+    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
+    time.sleep(1.0)
+    os.kill(node_pids(tmp_path)['nms_controller'], signal.SIGSTOP)
+    wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
+    rc, err = finish(proc)
+    assert rc == 1 and ('nms_controller stopped responding' in err or 'watchdog' in err), err
+    assert_no_orphans(tmp_path)
+
+
+def test_killed_recorder_leaves_a_repairable_bag(tmp_path, domain_id):
+    proc = start(tmp_path, domain_id, *LONG)
+    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
+    time.sleep(2.0)
+    os.kill(node_pids(tmp_path)['recorder'], signal.SIGKILL)
+    rc, err = finish(proc)
+    assert rc == 1 and 'recorder exited' in err, err
+    bag = tmp_path / 'run01'
+    with pytest.raises(B.BagError, match='bag repair'):
+        B.info(bag)
+    res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'bag', 'repair', str(bag)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    fixed = tmp_path / 'run01-repaired'
+    recs = B.read_records(fixed)
+    # chunks are closed every 0.25 s: at most that much is lost before the kill
+    n = len(recs['/nms/stick/state'])
+    assert n > 500
+    ticks = recs['/nms/stick/state'][:, 0]
+    assert (ticks == range(n)).all()
+    assert json.loads((fixed / 'manifest.json').read_text())['repaired']
+    assert_no_orphans(tmp_path)
+
+
+def test_two_experiments_at_once_do_not_interfere(tmp_path, domain_id):
+    """Two graphs on their own domains, side by side: both complete, same data."""
+    short = ('runs=1', 'run_in_s=0.5', 'measure_s=2.0')
+    a = start(tmp_path / 'a', domain_id, *short)
+    b = start(tmp_path / 'b', (domain_id + 37) % 100 + 1, *short)
+    ra, ea = finish(a, 300)
+    rb, eb = finish(b, 300)
+    assert ra == 0 and rb == 0, ea + eb
+    x = B.read_records(tmp_path / 'a' / 'run01')
+    y = B.read_records(tmp_path / 'b' / 'run01')
+    for topic in x:
+        assert (x[topic] == y[topic]).all()
