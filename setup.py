@@ -26,7 +26,7 @@ setup(
         ('share/' + package_name + '/config/nodes', glob('config/nodes/*.yaml')),
     ],
     install_requires=_requirements(),
-    extras_require={'test': ['pytest==9.2.0', 'hypothesis']},
+    extras_require={'test': ['pytest==9.2.0', 'hypothesis==6.155.2']},
     zip_safe=True,
     maintainer='nms maintainers',
     maintainer_email='maintainers@users.noreply.nms.example',

@@ -48,9 +48,10 @@ def load_yaml(path: Path | str) -> dict:
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' (line {mark.line + 1})' if mark else ''
-        raise ConfigError(f'{path}: not valid YAML{where}: {getattr(exc, "problem", exc)}')
+        why = str(getattr(exc, 'problem', None) or exc).strip().splitlines() or ['?']
+        raise ConfigError(f'{path}: not valid YAML{where}: {why[0]}')
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f'{path}: cannot read: {exc}')
+        raise ConfigError(f'{path}: cannot read: {str(exc).splitlines()[0]}')
     if data is None:
         data = {}
     if not isinstance(data, dict):
