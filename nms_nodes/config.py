@@ -217,8 +217,15 @@ def _apply_override(values: dict, key: str, value) -> None:
         return
     if parts[0] != 'nodes' or len(parts) != 3:
         raise ConfigError(f'--set {key}: nested keys are nodes.<node>.<parameter>')
-    node = values.setdefault('nodes', {}).setdefault(parts[1], {'ros__parameters': {}})
-    node.setdefault('ros__parameters', {})[parts[2]] = value
+    nodes = values.setdefault('nodes', {})
+    if not isinstance(nodes, dict):
+        raise ConfigError(f'--set {key}: nodes must be a mapping, got {nodes!r}')
+    node = nodes.setdefault(parts[1], {'ros__parameters': {}})
+    if not isinstance(node, dict) or not isinstance(node.setdefault('ros__parameters', {}),
+                                                     dict):
+        raise ConfigError(f'--set {key}: nodes.{parts[1]} must be a mapping with '
+                          f'ros__parameters:')
+    node['ros__parameters'][parts[2]] = value
 
 
 def _validate_values(where: str, data: dict) -> dict:
