@@ -79,7 +79,8 @@ STICK_STATE = Layout('nms/stick_state/1', _head() + (
     Field('b_u', 'varies', 'advertised servo model, exogenous-input coefficient'),
 ) + _stages('u', 'Nm | rad', 'exogenous servo input (i_1 or x_cmd)', 'step k')
   + _stages('xs', 'rad', 'stick position', 'step k-1 (for the controlled system)') + (
-    Field('status', '1', 'bit flags: 1 position limit, 2 velocity limit, 4 moment limit'),
+    Field('status', '1', 'bit flags: 1 position, 2 velocity, 4 moment, 8 acceleration, '
+                             '16 moment-rate limit'),
 ), doc='Published by stick_servo once per tick k, before step k.')
 
 ARM_STATE = Layout('nms/arm_state/1', _head() + (

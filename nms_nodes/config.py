@@ -312,6 +312,8 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'position_limit_deg': math.degrees(st.position_limit),
             'velocity_limit_deg_s': math.degrees(st.velocity_limit),
             'moment_limit_Nm': st.moment_limit,
+            'acceleration_limit_rad_s2': st.acceleration_limit,
+            'moment_rate_limit_Nm_s': st.moment_rate_limit,
             'servo_bandwidth_hz': st.servo_bandwidth / (2 * math.pi),
             'servo_zeta': st.servo_zeta,
             'watchdog_cycles': 5, 'lockstep_watchdog_s': 2.0,

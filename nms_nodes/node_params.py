@@ -61,6 +61,8 @@ SPECS: dict[str, dict[str, Spec]] = {
         'position_limit_deg': Spec('double', 'end stops, +- (deg), SPEC A1', 1.0, 22.0),
         'velocity_limit_deg_s': Spec('double', 'rate limit (deg/s)', 1.0, 2000.0),
         'moment_limit_Nm': Spec('double', 'largest pilot moment accepted (Nm)', 0.1, 200.0),
+        'acceleration_limit_rad_s2': Spec('double', 'acceleration limit (rad/s^2)', 1.0, 5000.0),
+        'moment_rate_limit_Nm_s': Spec('double', 'pilot-moment rate limit (Nm/s)', 1.0, 5e4),
         'servo_bandwidth_hz': Spec('double', 'position-mode loop bandwidth (Hz)', 1.0, 200.0),
         'servo_zeta': Spec('double', 'position-mode loop damping ratio', 0.1, 5.0),
         'watchdog_cycles': Spec('int', 'realtime: cycles without a pilot moment before the '
@@ -158,6 +160,8 @@ def stick_params(v: dict, prefix: str = '') -> P.StickParams:
         kw = dict(position_limit=math.radians(v['position_limit_deg']),
                   velocity_limit=math.radians(v['velocity_limit_deg_s']),
                   moment_limit=v['moment_limit_Nm'],
+                  acceleration_limit=v['acceleration_limit_rad_s2'],
+                  moment_rate_limit=v['moment_rate_limit_Nm_s'],
                   servo_bandwidth=2 * math.pi * v['servo_bandwidth_hz'],
                   servo_zeta=v['servo_zeta'])
     return P.StickParams(mass=g['mass_kg'], spring=g['spring_N_m'],

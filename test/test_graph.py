@@ -133,8 +133,9 @@ def test_bag_info(short_runs):
 
 
 def test_realtime_holds_rate(tmp_path, domain_id):
+    # pacing, not the watchdog, is under test here (test_safety has the watchdog)
     experiment(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=0.5',
-               'measure_s=3.0')
+               'measure_s=3.0', 'nodes.stick_servo.watchdog_cycles=25')
     m = B.manifest(tmp_path / 'run01')
     assert m['lost_messages'] == 0
     lt = m['loop_timing']

@@ -123,6 +123,21 @@ def test_hung_node_is_detected(tmp_path, domain_id):
     assert_no_orphans(tmp_path)
 
 
+def test_realtime_watchdog_trips_on_a_stalled_arm(tmp_path, domain_id):
+    """Real time: the arm stops answering; within watchdog_cycles (5 = 10 ms) the stick is
+    in its safe state and the run is aborted."""
+    proc = start(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
+                 'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=5')
+    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
+    time.sleep(1.0)
+    os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
+    rc, err = finish(proc)
+    assert rc == 1 and 'watchdog: no pilot moment for 5 cycles' in err, err
+    safe = B.manifest(tmp_path / 'run01')['faults']['stick_servo']['safe']
+    assert safe['react_ms'] < 20.0 and abs(safe['xd_s_rest']) < 1e-3
+    assert_no_orphans(tmp_path)
+
+
 def test_killed_recorder_leaves_a_repairable_bag(tmp_path, domain_id):
     proc = start(tmp_path, domain_id, *LONG)
     wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')

@@ -37,6 +37,8 @@ class StickParams:
     position_limit: float = math.radians(22.0)   # rad, SPEC A1
     velocity_limit: float = math.radians(600.0)  # rad/s [choice]
     moment_limit: float = 60.0                   # Nm on the measured pilot moment [choice]
+    acceleration_limit: float = 1000.0           # rad/s^2 [choice]
+    moment_rate_limit: float = 5000.0            # Nm/s on the measured pilot moment [choice]
     servo_bandwidth: float = 2 * math.pi * 50.0  # rad/s, position mode (SPEC A1)
     servo_zeta: float = 1.0                      # critically damped position loop
 

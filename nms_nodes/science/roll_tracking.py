@@ -32,7 +32,7 @@ from nms_nodes.science.params import (ArmParams, ControllerParams, PilotParams, 
 STICK_T, ARM_T, CTRL_T = '/nms/stick/state', '/nms/arm/state', '/nms/controller/state'
 CMD_T, DISP_T = '/nms/pilot/command', '/nms/display/state'
 
-POSITION_LIMIT, VELOCITY_LIMIT, MOMENT_LIMIT = 1, 2, 4
+POSITION_LIMIT, VELOCITY_LIMIT, MOMENT_LIMIT, ACCEL_LIMIT, MOMENT_RATE_LIMIT = 1, 2, 4, 8, 16
 
 
 class SequenceError(RuntimeError):
@@ -94,6 +94,7 @@ class StickCore:
         self.status = 0
         self.limit_events = 0
         self.safe_state = False
+        self.m_last = None
 
     @property
     def done(self) -> bool:
@@ -133,18 +134,39 @@ class StickCore:
         if np.any(np.abs(ms) > lim):
             ms = np.clip(ms, -lim, lim)
             self.status |= MOMENT_LIMIT
+        # moment rate: no stage value further than rate * h from the last accepted moment
+        dm = self.p.moment_rate_limit * self.run.h
+        if self.m_last is not None and np.any(np.abs(ms - self.m_last) > dm):
+            ms = np.clip(ms, self.m_last - dm, self.m_last + dm)
+            self.status |= MOMENT_RATE_LIMIT
+        self.m_last = ms[-1]
         u = np.column_stack((ms, self.u[self.k]))
+        v0 = self.x[1]
         x, xs = self.step_map(self.x, u)
-        self.x = self._limit(x)
+        self.x = self._limit(x, v0)
         self.xs_prev = xs[:, 0]
         self.k += 1
         return [(STICK_T, self._record())]
 
-    def _limit(self, x: np.ndarray) -> np.ndarray:
-        # Hard end stops and a rate limit: the servo never leaves its envelope, whatever the
-        # model computed; the arm plant re-synchronises from the published state next tick.
-        xl, vl = self.p.position_limit, self.p.velocity_limit
-        if abs(x[0]) > xl:
+    def _limit(self, x: np.ndarray, v0: float | None = None) -> np.ndarray:
+        # Hard end stops, rate and acceleration limits: the servo never leaves its envelope,
+        # whatever the model computed; the arm re-synchronises from the published state.
+        xl, vl, al = self.p.position_limit, self.p.velocity_limit, self.p.acceleration_limit
+        if v0 is not None:
+            dv = al * self.run.h
+            if abs(x[1] - v0) > dv:
+                x = np.array([x[0], v0 + math.copysign(dv, x[1] - v0)])
+                self.status |= ACCEL_LIMIT
+        if x[0] * x[1] > 0.0:
+            # braking envelope: towards an end stop never faster than the acceleration limit
+            # can stop, so the stop is reached at rest rather than hit
+            # discrete-time braking curve: stopping at a h per step covers exactly the distance
+            ah = al * self.run.h
+            vb = math.sqrt(0.25 * ah * ah + 2.0 * al * max(xl - abs(x[0]), 0.0)) - 0.5 * ah
+            if abs(x[1]) > vb:
+                x = np.array([x[0], math.copysign(vb, x[1])])
+                self.status |= POSITION_LIMIT
+        if abs(x[0]) > xl:  # last resort
             x = np.array([math.copysign(xl, x[0]), 0.0 if x[0] * x[1] > 0 else x[1]])
             self.status |= POSITION_LIMIT
         if abs(x[1]) > vl:
