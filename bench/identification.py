@@ -11,7 +11,6 @@ import argparse
 from concurrent.futures import ProcessPoolExecutor
 import time
 
-import numpy as np
 
 from nms_msgs_py.convert import signals_from_records
 from nms_nodes.science import params as P

@@ -10,7 +10,7 @@ from nms_msgs_py.contract import Layout
 
 
 def to_data(record: np.ndarray) -> array.array:
-    """Record (float64, shape (layout.size,)) -> ``array('d')`` accepted by rclpy without copy-checks."""
+    """Record (float64, shape (layout.size,)) -> ``array('d')``, which rclpy takes as is."""
     out = array.array('d')
     out.frombytes(np.ascontiguousarray(record, dtype=np.float64).tobytes())
     return out

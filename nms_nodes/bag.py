@@ -113,7 +113,8 @@ def info(path: Path) -> str:
     if m:
         lines += [f'run:      {m["run_name"]} (seed {m["seed"]}, clock {m["clock"]}, '
                   f'{m["n_ticks"]} ticks at {m["rate_hz"]:g} Hz)',
-                  f'subject:  {m["config"]["subject_file"]}, stick {m["config"]["experiment"]["stick"]}',
+                  f'subject:  {m["config"]["subject_file"]}, '
+                  f'stick {m["config"]["experiment"]["stick"]}',
                   f'lost:     {m["lost_messages"]} messages',
                   f'speed:    {m["realtime_factor"]:.2f}x real time' if m.get('realtime_factor')
                   else 'speed:    n/a']

@@ -249,7 +249,8 @@ def write_report(result: dict, out: Path) -> list[Path]:
           f'J = {result["J"]:.1f} over {result["n_residuals"]} residuals.', '',
           '| parameter | estimate | sd | true | (est - true)/sd |', '|---|---|---|---|---|']
     md += [f'| {" | ".join(r)} |' for r in rows]
-    md += ['', f'Closed loop with the fitted values: **{"stable" if st["stable"] else "UNSTABLE"}**'
+    verdict = 'stable' if st['stable'] else 'UNSTABLE'
+    md += ['', f'Closed loop with the fitted values: **{verdict}**'
            f' (largest real part of the roots {st["max_real_part"]:.3f} 1/s).', '',
            '![Bode plots](bode.png)', '']
     (out / 'summary.md').write_text('\n'.join(md))
@@ -283,7 +284,9 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
         write_table(results, Path(table))
     if report:
         for res in results:
-            sub = Path(report) if len(results) == 1 else Path(report) / label(res).replace(' ', '_')
+            sub = Path(report)
+            if len(results) > 1:
+                sub = sub / label(res).replace(' ', '_')
             write_report(res, sub)
     return results
 

@@ -19,7 +19,6 @@ import time
 
 from nms_nodes import __version__
 from nms_nodes import config as C
-from nms_nodes import node_params as NP
 
 NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
 

@@ -2,8 +2,8 @@
 
 Run control (``/nms/control``, JSON): ``prepare`` builds the core for a run (ticks, seed,
 clock), each node answers ``armed``; ``go`` starts the data flow; ``stop`` drops the run;
-``shutdown`` ends the process. Status (``/nms/status``) is published at 5 Hz and on events; the orchestrator treats a
-node silent for a second as hung.
+``shutdown`` ends the process. Status (``/nms/status``) is published at 5 Hz and on
+events; the orchestrator treats a node silent for ``hang_timeout_s`` as hung.
 """
 
 from __future__ import annotations
@@ -229,7 +229,8 @@ class CoreNode(Node):
 
 
 def run(node_cls, args=None) -> int:
-    """Process entry: init, build the node (parameter errors: one line, exit 2), spin."""
+    """Process entry: init, build the node (parameter errors: one line, exit 2), spin until
+    ``node.finished``; ``node.on_exit()`` (if any) runs before the node is destroyed."""
     rclpy.init(args=args)
     try:
         node = node_cls()
@@ -247,6 +248,8 @@ def run(node_cls, args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if hasattr(node, 'on_exit'):
+            node.on_exit()
         node.destroy_node()
         rclpy.try_shutdown()
     return node.exit_code

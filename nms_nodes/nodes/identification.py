@@ -9,12 +9,12 @@ It exits after publishing unless ``keep_alive`` is true.
 import json
 import sys
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
+
+from nms_nodes.nodes.common import run
 
 RESULT_TOPIC = '/nms/identification/result'
 
@@ -54,29 +54,16 @@ class IdentificationNode(Node):
             body = {'error': str(exc).splitlines()[0]}
             self.exit_code = 2
         self.pub.publish(String(data=json.dumps(body)))
-        self.finished = not p['keep_alive']
-        self.linger = self.create_timer(1.0, self._stop) if self.finished else None
+        if not p['keep_alive']:
+            # serve the transient-local result to late subscribers for a moment, then exit
+            self.linger = self.create_timer(1.0, self._stop)
 
     def _stop(self):
-        self.finished_published = True
+        self.finished = True
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = IdentificationNode()
-    from rclpy.experimental import EventsExecutor
-    executor = EventsExecutor()
-    executor.add_node(node)
-    try:
-        # after publishing, keep serving the transient-local result for a moment
-        while rclpy.ok() and not getattr(node, 'finished_published', False):
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    sys.exit(node.exit_code)
+    sys.exit(run(IdentificationNode, args))
 
 
 if __name__ == '__main__':

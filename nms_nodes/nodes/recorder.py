@@ -13,8 +13,6 @@ import os
 import sys
 import time
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
@@ -22,7 +20,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import CdrError, multiarray_data
-from nms_nodes.nodes.common import descriptor, qos_profile
+from nms_nodes.nodes.common import descriptor, qos_profile, run
 from nms_nodes import node_params as NP
 
 
@@ -109,6 +107,9 @@ class RecorderNode(Node):
             storage.close_chunk()
             storage.bio.flush()
 
+    def on_exit(self):
+        self._close(aborted='interrupted')
+
     def _open(self, cmd):
         self.writer = Writer(cmd['bag'], version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.open()
@@ -180,26 +181,7 @@ class RecorderNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    try:
-        node = RecorderNode()
-    except Exception as exc:
-        print(f'recorder: {exc}'.splitlines()[0], file=sys.stderr)
-        rclpy.try_shutdown()
-        sys.exit(2)
-    from rclpy.experimental import EventsExecutor
-    executor = EventsExecutor()
-    executor.add_node(node)
-    try:
-        while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node._close(aborted='interrupted')
-        node.destroy_node()
-        rclpy.try_shutdown()
-    sys.exit(node.exit_code)
+    sys.exit(run(RecorderNode, args))
 
 
 if __name__ == '__main__':

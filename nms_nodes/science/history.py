@@ -12,6 +12,17 @@ import math
 import numpy as np
 
 
+def _hermite(y0, y1, d0, d1, s: float, h: float):
+    """Cubic Hermite value and derivative at fraction s of a step h (d0, d1 scaled by h)."""
+    s2 = s * s
+    s3 = s2 * s
+    value = ((2 * s3 - 3 * s2 + 1) * y0 + (s3 - 2 * s2 + s) * d0
+             + (-2 * s3 + 3 * s2) * y1 + (s3 - s2) * d1)
+    deriv = ((6 * s2 - 6 * s) * y0 + (3 * s2 - 4 * s + 1) * d0
+             + (-6 * s2 + 6 * s) * y1 + (3 * s2 - 2 * s) * d1) / h
+    return value, deriv
+
+
 class HermiteHistory:
     """Values and derivatives of ``width`` signals at ticks 0..n-1 (step h).
 
@@ -48,15 +59,7 @@ class HermiteHistory:
         if j + 1 >= self.count:
             raise IndexError(f'history: sample {j + 1} not yet available')
         h = self.h
-        y0, y1 = self._v[j], self._v[j + 1]
-        d0, d1 = self._d[j] * h, self._d[j + 1] * h
-        s2 = s * s
-        s3 = s2 * s
-        value = ((2 * s3 - 3 * s2 + 1) * y0 + (s3 - 2 * s2 + s) * d0
-                 + (-2 * s3 + 3 * s2) * y1 + (s3 - s2) * d1)
-        deriv = ((6 * s2 - 6 * s) * y0 + (3 * s2 - 4 * s + 1) * d0
-                 + (-6 * s2 + 6 * s) * y1 + (3 * s2 - 2 * s) * d1) / h
-        return value, deriv
+        return _hermite(self._v[j], self._v[j + 1], self._d[j] * h, self._d[j + 1] * h, s, h)
 
     @staticmethod
     def needed(q: float) -> int:
@@ -80,10 +83,5 @@ class HermiteHistory:
         if j + 1 >= self.count:
             raise IndexError(f'history: sample {j + 1} not yet available')
         h = self.h
-        y0, y1, d0, d1 = self.val[j], self.val[j + 1], self.der[j] * h, self.der[j + 1] * h
-        s2, s3 = s * s, s * s * s
-        value = ((2 * s3 - 3 * s2 + 1) * y0 + (s3 - 2 * s2 + s) * d0
-                 + (-2 * s3 + 3 * s2) * y1 + (s3 - s2) * d1)
-        deriv = ((6 * s2 - 6 * s) * y0 + (3 * s2 - 4 * s + 1) * d0
-                 + (-6 * s2 + 6 * s) * y1 + (3 * s2 - 2 * s) * d1) / h
-        return value, deriv
+        return _hermite(self.val[j], self.val[j + 1], self.der[j] * h, self.der[j + 1] * h,
+                        s, h)

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, DISPLAY_STATE, PILOT_COMMAND, STICK_STATE
+from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, STICK_STATE
 from nms_nodes.science.history import HermiteHistory
 from nms_nodes.science.linear import Rk4Map, STAGE_C
 from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,

@@ -39,10 +39,9 @@ def connect(blocks: list[StateSpace], wiring: dict) -> np.ndarray:
 
     wiring: {(block, input): [(gain, block, output), ...]}; unlisted inputs are zero.
     """
-    ns = [b.A.shape[0] for b in blocks]
     ms = [b.B.shape[1] for b in blocks]
     ps = [b.C.shape[0] for b in blocks]
-    xo, uo, yo = np.cumsum([0] + ns), np.cumsum([0] + ms), np.cumsum([0] + ps)
+    uo, yo = np.cumsum([0] + ms), np.cumsum([0] + ps)
     from scipy.linalg import block_diag
     A = block_diag(*[b.A for b in blocks])
     B = block_diag(*[b.B for b in blocks])
@@ -77,7 +76,7 @@ def closed_loop(subject: Subject, stick: StickParams, roll: RollParams = RollPar
                 order: int = 8) -> Stability:
     """Eigenvalues of the full loop of SPEC A4 with order-``order`` Pade delays."""
     servo = ServoModel.of(stick, ADMITTANCE)
-    plant = arm_stick_ss(subject.arm, servo)          # u q_m, m_wl, u | y m_s, x_l, xd_l, x_s, xd_s
+    plant = arm_stick_ss(subject.arm, servo)   # u q_m, m_wl, u | y m_s, x_l, xd_l, x_s, xd_s
     ctrl = controller_ss(subject.controller, subject.arm, servo)  # u x_t, d_n, w | y q_m.. x_li
     dn = pade(subject.controller.dt_n, order)          # u d, d' | y d_n, d_n'
     rl = roll_ss(roll)                                  # u x_s, i_2 | y phi, phid

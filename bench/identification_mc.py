@@ -1,0 +1,60 @@
+"""Monte Carlo of the roll-tracking identification: bias and efficiency of the estimator.
+
+Repeats the 8-run experiment of one configuration with independent remnant seeds and
+prints, per parameter, the mean of (estimate - true)/sd (bias in sd units; ~0 if unbiased),
+the spread of the estimates divided by the mean reported sd (1 if the Fisher sd is right),
+and the mean relative error. Usage: python bench/identification_mc.py S ST [--reps 10]
+"""
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+import time
+
+import numpy as np
+
+from nms_nodes.science import params as P
+from nms_nodes.science.describing import estimate
+from nms_nodes.science.identification import fit
+from nms_nodes.science.multisine import spec_i1, spec_i2
+
+from identification import _run as _run_keyed  # noqa: E402  (bench/ is the script dir)
+
+
+def _run(args):
+    return _run_keyed(args)[1]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument('subject', type=int)
+    ap.add_argument('stick', type=int)
+    ap.add_argument('--reps', type=int, default=10)
+    ap.add_argument('--runs', type=int, default=8)
+    a = ap.parse_args()
+    key = (a.subject, a.stick)
+    subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
+    stick = P.StickParams.from_table(key[1])
+    t0 = time.time()
+    seeds = [(key, 1000 + i) for i in range(a.reps * a.runs)]
+    with ProcessPoolExecutor(2) as ex:
+        runs = list(ex.map(_run, seeds))
+    est, sds = [], []
+    for r in range(a.reps):
+        df = estimate(runs[r * a.runs:(r + 1) * a.runs], spec_i1(stick.lever).k, spec_i2().k)
+        res = fit(df, subj, stick)
+        est.append(res.values)
+        sds.append(res.sd)
+    est, sds = np.array(est), np.array(sds)
+    true = np.array([P.SOFTWARE[key][n] for n in res.names])
+    print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs in {time.time() - t0:.0f} s')
+    print(f'{"param":8s} {"true":>8s} {"mean est":>9s} {"bias/sd":>8s} {"spread/sd":>10s} '
+          f'{"mean |rel err|":>15s}')
+    for i, n in enumerate(res.names):
+        z = (est[:, i] - true[i]) / sds[:, i]
+        print(f'{n:8s} {true[i]:8.4f} {est[:, i].mean():9.4f} {z.mean():+8.2f} '
+              f'{est[:, i].std(ddof=1) / sds[:, i].mean():10.2f} '
+              f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
+
+
+if __name__ == '__main__':
+    main()
