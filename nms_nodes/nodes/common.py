@@ -164,6 +164,7 @@ class CoreNode(Node):
             self.status('armed')
         elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
             self.t_go = time.monotonic()
+            self.cpu_go = time.process_time()
             self.status('running')
             self.go(cmd)
             self._check_done()
@@ -216,7 +217,9 @@ class CoreNode(Node):
 
     def done_stats(self) -> dict:
         wall = max(self.t_done - self.t_go, 1e-9)
-        return {**self.stats.as_dict(), 'wall_s': wall, 'published': dict(self.counts)}
+        cpu = time.process_time() - getattr(self, 'cpu_go', 0.0)
+        return {**self.stats.as_dict(), 'wall_s': wall, 'cpu_s': cpu,
+                'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts)}
 
     def _check_done(self):
         if self.core is not None and self.core.done and self.state == 'running' \

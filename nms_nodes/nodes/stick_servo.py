@@ -32,6 +32,8 @@ class StickServoNode(CoreNode):
         self.realtime = False
         self.pending = deque()
         self.last_input = time.monotonic()
+        self.sent_at = np.zeros(0)
+        self.latency = []
         self.create_subscription(String, ESTOP_TOPIC.name, self._estop_msg,
                                  qos_profile(ESTOP_TOPIC.qos))
         self.create_service(Trigger, ESTOP_TOPIC.name, self._estop_srv)
@@ -44,6 +46,8 @@ class StickServoNode(CoreNode):
         self.pub_times = []
         self.late = 0
         self.consecutive_late = 0
+        self.sent_at = np.zeros(int(cmd['n_ticks']) + 1)
+        self.latency = []
         if self.pacer is not None:
             self.destroy_timer(self.pacer)
             self.pacer = None
@@ -58,10 +62,21 @@ class StickServoNode(CoreNode):
         inner = super()._data_cb(topic)
 
         def cb(msg):
-            self.last_input = time.monotonic()
+            now = time.monotonic()
+            self.last_input = now
             self.consecutive_late = 0
+            k = int(msg.data[0])
+            if k < len(self.sent_at) and self.sent_at[k] > 0.0:
+                # sample-to-moment loop latency: stick state k out, pilot moment k back
+                self.latency.append(now - self.sent_at[k])
             inner(msg)
         return cb
+
+    def publish(self, topic, rec):
+        super().publish(topic, rec)
+        k = int(rec[0])
+        if k < len(self.sent_at):
+            self.sent_at[k] = time.monotonic()
 
     def emit(self, out):
         if not self.realtime:
@@ -136,6 +151,11 @@ class StickServoNode(CoreNode):
                 self.core.hold_step()
             out['end_state'] = {'safe': True, 'x_s': float(self.core.x[0]),
                                 'xd_s': float(self.core.x[1])}
+        if self.latency:
+            lat = 1e3 * np.array(self.latency)
+            out['loop_latency_ms'] = {'p50': float(np.percentile(lat, 50)),
+                                      'p99': float(np.percentile(lat, 99)),
+                                      'max': float(lat.max())}
         if self.realtime and len(self.pub_times) > 2:
             period = np.diff(self.pub_times)
             h = 1.0 / self.values['rate_hz']

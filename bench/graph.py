@@ -1,0 +1,150 @@
+"""Node-graph benchmarks (issue 5): real-time loop, lock-step speed, recording.
+
+Runs the roll-tracking graph through the orchestrator exactly as a user would, reads the
+run manifests and prints the figures, each with its target and the ratio to it:
+
+  realtime   the graph against the wall clock at 500 Hz and 1 kHz: period jitter (p50, p99,
+             max), missed cycles, sample-to-moment loop latency, CPU per process; and a bare
+             rclpy ping-pong between two processes (the middleware's floor)
+  lockstep   a full 97 s run as a multiple of real time and against the in-process reference
+  recording  messages and bytes per second without loss, `nms bag info` time
+
+Usage: python bench/graph.py [--seconds 97] [--skip-realtime] [--out DIR]
+"""
+
+import argparse
+import json
+from pathlib import Path
+import subprocess
+import sys
+import tempfile
+import time
+
+from nms_nodes.bag import info
+from nms_nodes.node_params import reference_simulation
+
+
+def experiment(out: Path, *sets) -> dict:
+    args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(out)]
+    for s in sets:
+        args += ['--set', s]
+    res = subprocess.run(args, capture_output=True, text=True)
+    if res.returncode:
+        raise SystemExit(f'experiment failed: {res.stderr.strip()}')
+    return json.loads((out / 'run01' / 'manifest.json').read_text())
+
+
+PING = r'''
+import sys, time
+import numpy as np
+import rclpy
+from rclpy.experimental import EventsExecutor
+from std_msgs.msg import Float64MultiArray
+from nms_nodes.nodes.common import qos_profile
+from nms_msgs_py.contract import DATA_QOS
+role, n = sys.argv[1], int(sys.argv[2])
+rclpy.init()
+node = rclpy.create_node('ping_' + role)
+q = qos_profile(DATA_QOS)
+pub = node.create_publisher(Float64MultiArray, '/bench/' + role, q)
+other = 'b' if role == 'a' else 'a'
+rtt = []
+state = {'k': 0, 't': 0.0}
+def cb(msg):
+    if role == 'b':
+        pub.publish(msg)
+        return
+    rtt.append(time.perf_counter() - state['t'])
+    state['k'] += 1
+    send()
+def send():
+    m = Float64MultiArray(); m.data = [float(state['k'])] * 19
+    state['t'] = time.perf_counter(); pub.publish(m)
+node.create_subscription(Float64MultiArray, '/bench/' + other, cb, q)
+ex = EventsExecutor(); ex.add_node(node)
+end = time.monotonic() + 30
+while time.monotonic() < end and (pub.get_subscription_count() == 0
+                                  or node.count_publishers('/bench/' + other) == 0):
+    ex.spin_once(timeout_sec=0.05)
+if role == 'a':
+    time.sleep(0.5); send()
+t0 = time.monotonic()
+while time.monotonic() - t0 < 60 and (role == 'b' or len(rtt) < n):
+    ex.spin_once(timeout_sec=0.05)
+    if role == 'b' and time.monotonic() - t0 > 20 + n / 500:
+        break
+if role == 'a':
+    r = 1e3 * np.array(rtt[100:])  # the first round trips include discovery warm-up
+    print(f'{np.percentile(r, 50):.4f} {np.percentile(r, 99):.4f} {r.max():.4f} {len(rtt)}')
+'''
+
+
+def ping_pong(n: int = 5000) -> tuple[float, float, float, float]:
+    """Round-trip time (ms) p50, p99, max and round trips/s of a bare two-process ping."""
+    with tempfile.NamedTemporaryFile('w', suffix='.py', delete=False) as f:
+        f.write(PING)
+    b = subprocess.Popen([sys.executable, f.name, 'b', str(n)])
+    t0 = time.monotonic()
+    a = subprocess.run([sys.executable, f.name, 'a', str(n)], capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    b.wait(timeout=60)
+    p50, p99, mx, count = a.stdout.split()
+    return float(p50), float(p99), float(mx), int(count) / wall
+
+
+def report_realtime(m: dict, rate: float):
+    lt, st = m['loop_timing'], m['nodes']['stick_servo']['stats']
+    n = m['n_ticks']
+    missed_frac = lt['missed_cycles'] / n
+    print(f'  {rate:6.0f} Hz: period jitter p50 {lt["jitter_p50_ms"]:.3f} ms, '
+          f'p99 {lt["jitter_p99_ms"]:.3f} ms (target 0.1: {lt["jitter_p99_ms"] / 0.1:.1f}x), '
+          f'max {lt["jitter_max_ms"]:.2f} ms; missed {lt["missed_cycles"]} of {n} '
+          f'({100 * missed_frac:.3f} %), late {lt["late_ticks"]}; lost {m["lost_messages"]}')
+    lat = st.get('loop_latency_ms', {})
+    print(f'          loop latency stick->arm->stick p50 {lat.get("p50", float("nan")):.3f} '
+          f'ms, p99 {lat.get("p99", float("nan")):.3f} ms; CPU per process: ' + ', '.join(
+              f'{k} {v["stats"]["cpu_percent"]:.0f} %' for k, v in m['nodes'].items()
+              if v.get('stats') and 'cpu_percent' in v['stats']))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument('--seconds', type=float, default=97.0, help='realtime run length')
+    ap.add_argument('--skip-realtime', action='store_true')
+    ap.add_argument('--out', default=None)
+    a = ap.parse_args()
+    out = Path(a.out or tempfile.mkdtemp(prefix='nms-bench-'))
+    if not a.skip_realtime:
+        print('real-time loop (targets: 500 Hz no missed cycle, p99 jitter < 0.1 ms; '
+              '1 kHz < 0.1 % missed)')
+        p50, p99, mx, rate = ping_pong()
+        print(f'  floor: bare rclpy ping-pong, 2 processes: round trip p50 {p50:.3f} ms, '
+              f'p99 {p99:.3f} ms, max {mx:.2f} ms ({rate:.0f} round trips/s)')
+        for rate in (500.0, 1000.0):
+            m = experiment(out / f'rt{int(rate)}', 'runs=1', 'clock=realtime',
+                           f'rate_hz={rate}', 'run_in_s=0.0', f'measure_s={a.seconds}',
+                           'remnant=true', 'nodes.stick_servo.watchdog_cycles=100')
+            report_realtime(m, rate)
+    print('lock-step speed (target: >= 3x real time)')
+    m = experiment(out / 'ls', 'runs=1')
+    sim = m['n_ticks'] / m['rate_hz']
+    t0 = time.monotonic()
+    reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'])
+    ref = time.monotonic() - t0
+    print(f'  graph: {sim:.2f} s in {m["wall_s"]:.1f} s = {m["realtime_factor"]:.2f}x real '
+          f'time ({m["realtime_factor"] / 3:.2f} of the target); in-process reference '
+          f'{ref:.1f} s = {sim / ref:.1f}x real time; graph / reference = '
+          f'{m["wall_s"] / ref:.2f}')
+    print('recording')
+    tot = sum(t['count'] for t in m['topics'].values())
+    byt = sum(t['bytes'] for t in m['topics'].values())
+    print(f'  {tot} messages, {byt / 1e6:.1f} MB in {m["wall_s"]:.1f} s: '
+          f'{tot / m["wall_s"]:.0f} msg/s, {byt / m["wall_s"] / 1e6:.2f} MB/s, lost '
+          f'{m["lost_messages"]}')
+    t0 = time.monotonic()
+    info(out / 'ls' / 'run01')
+    print(f'  nms bag info on that bag: {time.monotonic() - t0:.2f} s')
+
+
+if __name__ == '__main__':
+    main()
