@@ -9,11 +9,16 @@ PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --upgrade 'pip>=23' 2>&1 | grep -v '^WARNING: Location' || true
-.venv/bin/python -m pip install -q -r requirements.txt -e '.[test]' 2>&1 \
-  | grep -v '^WARNING: Location' || true
+echo "installing nms and its pinned dependencies into .venv (log: .venv/install.log)"
+if ! { .venv/bin/python -m pip install --upgrade 'pip>=23' \
+       && .venv/bin/python -m pip install -r requirements.txt -e '.[test]'; } \
+     > .venv/install.log 2>&1; then
+  tail -n 20 .venv/install.log >&2
+  echo 'setup.sh: installation failed (see .venv/install.log)' >&2
+  exit 1
+fi
 .venv/bin/python -c 'import rclpy, rosbags, mcap, nms_nodes' \
-  || { echo 'setup.sh: installation failed' >&2; exit 1; }
+  || { echo 'setup.sh: installation is broken (see .venv/install.log)' >&2; exit 1; }
 if [ "${1:-}" != "--no-run" ]; then
   out="out/roll_tracking-$(date +%Y%m%d-%H%M%S)"
   .venv/bin/nms experiment --out "$out"

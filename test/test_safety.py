@@ -174,3 +174,24 @@ def test_two_experiments_at_once_do_not_interfere(tmp_path, domain_id):
     y = B.read_records(tmp_path / 'b' / 'run01')
     for topic in x:
         assert (x[topic] == y[topic]).all()
+
+
+def test_lockstep_results_do_not_depend_on_cpu_load(tmp_path, domain_id):
+    """Two busy loops hog both cores: the lock-step run is slower but its data are exactly
+    the reference's (results must not depend on machine load), with nothing lost."""
+    from nms_nodes.node_params import reference_simulation
+    hogs = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(2)]
+    try:
+        proc = start(tmp_path, domain_id, 'runs=1', 'run_in_s=0.5', 'measure_s=2.0')
+        rc, err = finish(proc, 300)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert rc == 0, err
+    m = B.manifest(tmp_path / 'run01')
+    assert m['lost_messages'] == 0
+    ref = reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'])
+    got = B.read_records(tmp_path / 'run01')
+    for topic in ref:
+        assert (ref[topic] == got[topic]).all(), topic
