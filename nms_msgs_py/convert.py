@@ -35,20 +35,22 @@ class RecordsError(ValueError):
     """Records that do not form complete, contiguous signals."""
 
 
-def signals_from_records(recs: dict) -> dict[str, np.ndarray]:
-    """{topic: (n, size) records sorted by tick} -> the export columns, one row per tick.
+def signals_from_records(recs: dict, columns=None) -> dict[str, np.ndarray]:
+    """{topic: (n, size) records sorted by tick} -> the export columns (or the ``columns``
+    given), one row per tick.
 
     Rows are ticks 0..N-1 where N is the shortest topic; a missing topic or a tick gap is an
     error (never silently misaligned data).
     """
     from nms_msgs_py.contract import EXPORT_COLUMNS, topic_by_name
-    topics = {tp for _, tp, _ in EXPORT_COLUMNS}
+    wanted = [c for c in EXPORT_COLUMNS if columns is None or c[0] in columns]
+    topics = {tp for _, tp, _ in wanted}
     missing = sorted(topics - set(recs))
     if missing:
         raise RecordsError(f'topic {missing[0]} missing')
     n = min(len(recs[tp]) for tp in topics)
     cols = {}
-    for col, topic, fld in EXPORT_COLUMNS:
+    for col, topic, fld in wanted:
         layout = topic_by_name(topic).layout
         rows = np.asarray(recs[topic][:n])
         if not np.array_equal(rows[:, 0], np.arange(n)):

@@ -33,12 +33,14 @@ def _reader(path: Path):
     return reader
 
 
-def read_records(path: Path) -> dict[str, np.ndarray]:
-    """{topic: (n, layout size) records sorted by tick} for every nms data topic in the bag."""
+def read_records(path: Path, topics=None) -> dict[str, np.ndarray]:
+    """{topic: (n, layout size) records sorted by tick} for every nms data topic in the bag
+    (or only ``topics``)."""
     reader = _reader(path)
     rows: dict[str, list] = {}
     try:
-        for conn, _, raw in reader.messages():
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        for conn, _, raw in reader.messages(connections=conns):
             if conn.msgtype != 'std_msgs/msg/Float64MultiArray':
                 continue
             try:
@@ -62,13 +64,14 @@ def read_records(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def signals(path: Path) -> dict[str, np.ndarray]:
-    """The export columns (SI units), one row per servo tick 0..N-1."""
-    recs = read_records(path)
+def signals(path: Path, columns=None) -> dict[str, np.ndarray]:
+    """The export columns (SI units, or only ``columns``), one row per servo tick 0..N-1."""
+    topics = {tp for c, tp, _ in EXPORT_COLUMNS if columns is None or c in columns}
+    recs = read_records(path, topics)
     if not recs:
         raise BagError(f'{path}: no nms data topics in this bag')
     try:
-        return signals_from_records(recs)
+        return signals_from_records(recs, columns)
     except RecordsError as exc:
         raise BagError(f'{path}: {exc}')
 

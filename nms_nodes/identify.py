@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import html
 import json
+import os
 from pathlib import Path
 import time
 
@@ -52,8 +53,12 @@ def _config_key(m: dict) -> str:
 
 
 def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
-    """Group runs by configuration: {key: [(bag, manifest, window signals)]}."""
-    groups: dict[str, list] = {}
+    """Group runs by configuration: {key: [(bag, manifest, window signals)]}.
+
+    Manifests are checked first (a bad run fails before any bag is read); the bags are then
+    read in parallel processes: reading is Python-bound and dominates the analysis time.
+    """
+    mans = []
     for bag in bags:
         m = manifest(bag)
         if m is None:
@@ -63,7 +68,16 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
                                       f'roll_tracking')
         if m.get('aborted'):
             raise IdentificationError(f'{bag}: run was aborted ({m["aborted"]})')
-        groups.setdefault(_config_key(m), []).append((bag, m, _window(bag, m)))
+        mans.append(m)
+    if len(bags) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(min(len(bags), os.cpu_count() or 1)) as ex:
+            windows = list(ex.map(_window, bags, mans))
+    else:
+        windows = [_window(bags[0], mans[0])] if bags else []
+    groups: dict[str, list] = {}
+    for bag, m, win in zip(bags, mans, windows):
+        groups.setdefault(_config_key(m), []).append((bag, m, win))
     return groups
 
 
@@ -82,7 +96,7 @@ def _window(bag: Path, m: dict) -> dict:
         raise IdentificationError(
             f'{bag}: measurement of {m["measurement"]["duration_s"]:g} s is too short: one '
             f'period of the disturbances is {win:g} s')
-    sig = signals(bag)
+    sig = signals(bag, SIGNALS + ('t',))  # only the topics the analysis needs
     if len(sig['t']) < n0 + n:
         raise IdentificationError(f'{bag}: recording ends before the measurement window')
     out = {k: sig[k][n0:n0 + n] for k in SIGNALS}
@@ -123,7 +137,6 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
                   detrend=detrend)
     subject, fixed = _subject_for(m0, subject_file)
     stick = _stick_for(m0)
-    weights_note = None
     if len(runs) < 2 and variance == 'runs':
         raise IdentificationError('need at least 2 runs for run-to-run variance (or use '
                                   '--variance noise)')
@@ -153,8 +166,7 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
                           'fixed': {k: v for k, v in fixed.items() if k not in res.names}},
         'method': {'free': list(res.names), 'bias_correction': bias_correction,
                    'variance': variance, 'detrend_order': detrend,
-                   'criterion': 'SPEC A6 J (weighted by var of each estimate)',
-                   'weights_note': weights_note},
+                   'criterion': 'SPEC A6 J (weighted by var of each estimate)'},
         'frequencies_rad_s': {'i_1': df.w1.tolist(), 'i_2': df.w2.tolist()},
         'H_e': {'i_1': cplx(df.H_e1, df.var_e1), 'i_2': cplx(df.H_e2, df.var_e2)},
         'H_x': {'i_1': cplx(df.H_x1, df.var_x1), 'i_2': cplx(df.H_x2, df.var_x2)},
