@@ -327,9 +327,7 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             **{k: s[k] for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL', 'tau_nI', 'dt_n')},
             **{f'im_{k}': s[k] for k in arm_keys}, 'im_m_max': 40.0,
             **{f'im_{k}': val for k, val in stick_keys.items()},
-            # same rule as roll_tracking.make_cores: motor noise only with the remnant on
-            'motor_noise_std': (s.get('motor_noise_std', 0.0) if exp.subject.pilot.remnant
-                                else 0.0),
+            'motor_noise_std': exp.subject.pilot.motor_noise,
         },
         'pilot_display': {
             'rate_hz': v['rate_hz'],

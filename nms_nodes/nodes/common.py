@@ -225,7 +225,11 @@ class CoreNode(Node):
         if self.core is not None and self.core.done and self.state == 'running' \
                 and self.output_flushed():
             self.t_done = time.monotonic()
+            self.end_run()
             self.status('done', stats=self.done_stats())
+
+    def end_run(self):
+        """Hook: the run's last step is done (e.g. the stick goes to its safe state)."""
 
     def output_flushed(self) -> bool:
         return True

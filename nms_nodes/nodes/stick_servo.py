@@ -124,19 +124,28 @@ class StickServoNode(CoreNode):
             self.status(self.state, event='estop-idle', reason=reason)
             return
         self.core = None  # no more steps from pilot moments
-        if self.pacer is not None:
-            self.destroy_timer(self.pacer)
-            self.pacer = None
-        core.safe()
-        t_safe = time.monotonic() - t0
         x_before = core.x.copy()
-        for _ in range(int(0.5 * self.values['rate_hz'])):  # brake to rest (0.5 s)
-            core.hold_step()
+        t_safe = self._safe_state(core) - t0
         self.get_logger().error(f'{reason}: safe state after {1e3 * t_safe:.2f} ms')
         self.status('error', reason=f'stick_servo: {reason}', safe={
             'react_ms': 1e3 * t_safe, 'x_s_at_fault': float(x_before[0]),
             'xd_s_at_fault': float(x_before[1]), 'x_s_rest': float(core.x[0]),
             'xd_s_rest': float(core.x[1])})
+
+    def _safe_state(self, core):
+        """Stop pacing, switch the servo to its safe state and brake to rest (0.5 s).
+        Returns the time (monotonic) at which the safe state was in force."""
+        if self.pacer is not None:
+            self.destroy_timer(self.pacer)
+            self.pacer = None
+        core.safe()
+        t_safe = time.monotonic()
+        for _ in range(int(0.5 * self.values['rate_hz'])):
+            core.hold_step()
+        return t_safe
+
+    def end_run(self):
+        self._safe_state(self.core)  # every run ends in the safe state, braked to rest
 
     # ----------------------------------------------------------------- stats
     def output_flushed(self):
@@ -145,11 +154,8 @@ class StickServoNode(CoreNode):
     def done_stats(self):
         out = super().done_stats()
         out['limit_events'] = self.core.limit_events if self.core else 0
-        if self.core is not None:  # every run ends in the safe state, braked to rest
-            self.core.safe()
-            for _ in range(int(0.5 * self.values['rate_hz'])):
-                self.core.hold_step()
-            out['end_state'] = {'safe': True, 'x_s': float(self.core.x[0]),
+        if self.core is not None:
+            out['end_state'] = {'safe': self.core.safe_state, 'x_s': float(self.core.x[0]),
                                 'xd_s': float(self.core.x[1])}
         if self.latency:
             lat = 1e3 * np.array(self.latency)
@@ -168,9 +174,6 @@ class StickServoNode(CoreNode):
                 'late_ticks': self.late,
                 'missed_cycles': int(np.sum(period > 1.5 * h)),
             }
-        if self.pacer is not None:
-            self.destroy_timer(self.pacer)
-            self.pacer = None
         return out
 
 

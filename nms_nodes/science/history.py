@@ -46,18 +46,22 @@ class HermiteHistory:
         self._d.append(float(self.der[k, 0]))
         self.count += 1
 
+    def _segment(self, q: float) -> tuple[int, float]:
+        """(j, s): q = j + s ticks with 0 <= s < 1, after checking the samples exist."""
+        j = math.floor(q)
+        s = q - j
+        last = j if s == 0.0 else j + 1
+        if last >= self.count:
+            raise IndexError(f'history: sample {last} not yet available')
+        return j, s
+
     def at1(self, q: float) -> tuple[float, float]:
         """:meth:`at` for the first signal, in Python floats (the per-stage hot path)."""
         if q < 0.0:
             return 0.0, 0.0
-        j = math.floor(q)
-        s = q - j
+        j, s = self._segment(q)
         if s == 0.0:
-            if j >= self.count:
-                raise IndexError(f'history: sample {j} not yet available')
             return self._v[j], self._d[j]
-        if j + 1 >= self.count:
-            raise IndexError(f'history: sample {j + 1} not yet available')
         h = self.h
         return _hermite(self._v[j], self._v[j + 1], self._d[j] * h, self._d[j + 1] * h, s, h)
 
@@ -74,14 +78,9 @@ class HermiteHistory:
         if q < 0.0:
             z = np.zeros(self.val.shape[1])
             return z, z
-        j = math.floor(q)
-        s = q - j
+        j, s = self._segment(q)
         if s == 0.0:
-            if j >= self.count:
-                raise IndexError(f'history: sample {j} not yet available')
             return self.val[j], self.der[j]
-        if j + 1 >= self.count:
-            raise IndexError(f'history: sample {j + 1} not yet available')
         h = self.h
         return _hermite(self.val[j], self.val[j + 1], self.der[j] * h, self.der[j + 1] * h,
                         s, h)

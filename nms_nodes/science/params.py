@@ -101,6 +101,11 @@ class PilotParams:
     remnant_corner: float = 10.0    # rad/s, first-order low-pass corner (SPEC A4)
     motor_noise_std: float = 0.0    # std of white noise added to q_m (per 500 Hz sample)
 
+    @property
+    def motor_noise(self) -> float:
+        """Motor noise in effect: like the remnant, only when the remnant is on."""
+        return self.motor_noise_std if self.remnant else 0.0
+
 
 @dataclass(frozen=True)
 class RollParams:

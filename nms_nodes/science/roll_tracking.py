@@ -39,9 +39,30 @@ class SequenceError(RuntimeError):
     """A record arrived out of order or was lost (tick gap)."""
 
 
-def _stage_times(n: int, h: float) -> np.ndarray:
-    """(n, 4) stage times (k + c) h for k = 0..n-1."""
-    return (np.arange(n)[:, None] + np.array(STAGE_C)[None, :]) * h
+class StageSignal:
+    """Values of a signal of time (s) at the RK4 stage times (k + c) h of tick k.
+
+    Computed in blocks of ticks on demand: a table for the whole run would cost start-up
+    time and memory in proportion to its length (0.8 s and ~150 MB for a 600 s run),
+    spent inside a callback while supervision waits. ``fn=None`` is a zero signal.
+    """
+
+    BLOCK = 4096
+
+    def __init__(self, fn, h: float):
+        self.fn, self.h = fn, h
+        self._start, self._rows = 0, np.zeros((0, 4))
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        i = k - self._start
+        if not 0 <= i < len(self._rows):
+            self._start = k - k % self.BLOCK
+            t = (np.arange(self._start, self._start + self.BLOCK)[:, None]
+                 + np.array(STAGE_C)[None, :]) * self.h
+            self._rows = (np.zeros_like(t) if self.fn is None
+                          else np.asarray(self.fn(t), dtype=float).reshape(t.shape))
+            i = k - self._start
+        return self._rows[i]
 
 
 def _expect(topic: str, rec: np.ndarray, expected: int) -> int:
@@ -79,15 +100,13 @@ class StickCore:
         self.p, self.run, self.mode = stick, run, mode
         self.servo = ServoModel.of(stick, mode)
         self.step_map = Rk4Map(stick_ss(self.servo), run.h)  # y = x: stages are states
-        n, h = run.n_ticks + 1, run.h
-        st = _stage_times(n, h)
-        self.i1 = run.i_1(st) if run.i_1 is not None else np.zeros((n, 4))
+        self.i1 = StageSignal(run.i_1, run.h)
         if mode == ADMITTANCE:
             self.u = self.i1
         else:
             if x_cmd is None:
                 raise ValueError('position mode needs x_cmd')
-            self.u = np.asarray(x_cmd(st), dtype=float).reshape(n, 4)
+            self.u = StageSignal(x_cmd, run.h)
         self.x = np.zeros(2)
         self.k = 0
         self.xs_prev = np.zeros(4)
@@ -106,21 +125,21 @@ class StickCore:
         hold = ServoModel.of(self.p, 1)
         self.servo = ServoModel(hold.a0, hold.a1, 0.0, hold.b_u)
         self.step_map = Rk4Map(stick_ss(self.servo), self.run.h)
-        self.u = np.full_like(self.u, self.x[0])
-        self.i1 = np.zeros_like(self.i1)
+        hold = float(self.x[0])
+        self.u = StageSignal(lambda t: np.full_like(t, hold), self.run.h)
+        self.i1 = StageSignal(None, self.run.h)
         self.safe_state = True
 
     def hold_step(self) -> np.ndarray:
         """One step in the safe state (no pilot moment); returns the new state."""
-        k = min(self.k, len(self.u) - 1)
-        x, _ = self.step_map(self.x, np.column_stack((np.zeros(4), self.u[k])))
+        x, _ = self.step_map(self.x, np.column_stack((np.zeros(4), self.u[self.k])))
         self.x = self._limit(x)
         return self.x
 
     def _record(self) -> np.ndarray:
         k, s = self.k, self.servo
         return np.concatenate((
-            [k, k * self.run.h, self.x[0], self.x[1], self.i1[k, 0], self.mode,
+            [k, k * self.run.h, self.x[0], self.x[1], self.i1[k][0], self.mode,
              s.a0, s.a1, s.b_m, s.b_u], self.u[k], self.xs_prev, [self.status]))
 
     def start(self):
@@ -293,8 +312,7 @@ class PilotCore:
         self.pilot_map = Rk4Map(pilot_ss(pilot, run.h), run.h)
         self.roll_map = Rk4Map(roll_ss(roll), run.h)
         n, h = run.n_ticks + 1, run.h
-        st = _stage_times(n, h)
-        self.i2 = run.i_2(st) if run.i_2 is not None else np.zeros((n, 4))
+        self.i2 = StageSignal(run.i_2, h)
         self.noise = run.rng(1).standard_normal(n)
         self.e_hist = HermiteHistory(n, 1, h)
         self.lag = pilot.dt_p / h
@@ -318,7 +336,7 @@ class PilotCore:
         phi, phid = self.xr
         self.e_hist.push(j, -phi, -phid)
         self.j += 1
-        out = [(DISP_T, np.array([j, j * self.run.h, phi, phid, -phi, self.i2[j, 0]]))]
+        out = [(DISP_T, np.array([j, j * self.run.h, phi, phid, -phi, self.i2[j][0]]))]
         return out + self._commands()
 
     def _commands(self):
@@ -359,7 +377,7 @@ def make_cores(subject: Subject, stick: StickParams, run: RunSpec,
         StickCore(stick, run),
         ArmCore(subject.arm, run),
         ControllerCore(subject.controller, subject.arm, stick, run,
-                       subject.pilot.motor_noise_std if subject.pilot.remnant else 0.0),
+                       subject.pilot.motor_noise),
         PilotCore(subject.pilot, roll, run),
     )
 
