@@ -27,6 +27,18 @@ class ExperimentError(RuntimeError):
     """A run could not be completed; the message is the one-line reason."""
 
 
+def _die_with_parent():
+    """In the child before exec: SIGINT when the orchestrator dies, however it dies (also
+    SIGKILL), so no node outlives it; SIGINT lets rclpy shut the node down cleanly."""
+    import ctypes
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGINT)
+
+
+def _terminated(signum, frame):
+    raise ExperimentError(f'terminated by {signal.Signals(signum).name}')
+
+
 def ros_env(domain_id: int) -> dict:
     env = dict(os.environ)
     env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
@@ -73,6 +85,8 @@ class Orchestrator:
         os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                                'RMW_IMPLEMENTATION')})
         bags = []
+        # SIGTERM/SIGHUP take the same path as a failed run: stop the nodes, close the bag
+        old = {sig: signal.signal(sig, _terminated) for sig in (signal.SIGTERM, signal.SIGHUP)}
         try:
             self._start_ros()
             self._spawn(env)
@@ -85,6 +99,8 @@ class Orchestrator:
             raise
         finally:
             self._stop_ros()
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
         self._finalise_manifests(bags)
         return bags
 
@@ -123,7 +139,8 @@ class Orchestrator:
                 # own process group: a Ctrl-C at the terminal reaches the orchestrator only,
                 # which then stops the nodes in order.
                 popen = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, start_new_session=True)
+                                         stdin=subprocess.DEVNULL, start_new_session=True,
+                                         preexec_fn=_die_with_parent)
             self.procs[name] = Proc(name, popen, log)
 
     def _on_status(self, msg):

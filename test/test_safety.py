@@ -59,6 +59,17 @@ def running(out: Path, proc) -> bool:
     return (out / 'run01').is_dir() and len(node_pids(out)) == 5
 
 
+def start_running(out, domain_id, *sets, recorded=300_000):
+    """Start an experiment and wait until its run is under way and the recorder has written
+    ``recorded`` bytes (chunks are flushed every 0.25 s): a fault then hits a moving graph."""
+    proc = start(out, domain_id, *sets)
+    wait_for(lambda: running(out, proc), 60, 'the run to start')
+    wait_for(lambda: running(out, proc) and sum(
+        f.stat().st_size for f in (out / 'run01').glob('*.mcap')) >= recorded,
+        60, f'{recorded} bytes of recording')
+    return proc
+
+
 def finish(proc, timeout=30):
     try:
         _, err = proc.communicate(timeout=timeout)
@@ -73,9 +84,7 @@ def assert_no_orphans(out):
 
 
 def test_estop_puts_stick_in_safe_state_and_aborts(tmp_path, domain_id):
-    proc = start(tmp_path, domain_id, *LONG)
-    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
-    time.sleep(1.0)  # let it run: the e-stop must hit a moving stick
+    proc = start_running(tmp_path, domain_id, *LONG)
     t0 = time.monotonic()
     res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'estop', '--domain-id',
                           str(domain_id), '--reason', 'test'], capture_output=True, text=True,
@@ -96,9 +105,7 @@ def test_estop_puts_stick_in_safe_state_and_aborts(tmp_path, domain_id):
 
 @pytest.mark.parametrize('victim', ['arm_plant', 'pilot_display'])
 def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
-    proc = start(tmp_path, domain_id, *LONG)
-    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
-    time.sleep(1.0)
+    proc = start_running(tmp_path, domain_id, *LONG)
     os.kill(node_pids(tmp_path)[victim], signal.SIGKILL)
     t0 = time.monotonic()
     wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
@@ -113,9 +120,7 @@ def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
 
 def test_hung_node_is_detected(tmp_path, domain_id):
     """SIGSTOP: the process is alive but silent; supervision aborts on the heartbeat."""
-    proc = start(tmp_path, domain_id, *LONG)
-    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
-    time.sleep(1.0)
+    proc = start_running(tmp_path, domain_id, *LONG)
     os.kill(node_pids(tmp_path)['nms_controller'], signal.SIGSTOP)
     wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
     rc, err = finish(proc)
@@ -126,10 +131,8 @@ def test_hung_node_is_detected(tmp_path, domain_id):
 def test_realtime_watchdog_trips_on_a_stalled_arm(tmp_path, domain_id):
     """Real time: the arm stops answering; within watchdog_cycles (5 = 10 ms) the stick is
     in its safe state and the run is aborted."""
-    proc = start(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
-                 'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=5')
-    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
-    time.sleep(1.0)
+    proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
+                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=5')
     os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
     rc, err = finish(proc)
     assert rc == 1 and 'watchdog: no pilot moment for 5 cycles' in err, err
@@ -139,9 +142,8 @@ def test_realtime_watchdog_trips_on_a_stalled_arm(tmp_path, domain_id):
 
 
 def test_killed_recorder_leaves_a_repairable_bag(tmp_path, domain_id):
-    proc = start(tmp_path, domain_id, *LONG)
-    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
-    time.sleep(2.0)
+    # enough recorded that the repaired bag has well over 500 ticks
+    proc = start_running(tmp_path, domain_id, *LONG, recorded=1_000_000)
     os.kill(node_pids(tmp_path)['recorder'], signal.SIGKILL)
     rc, err = finish(proc)
     assert rc == 1 and 'recorder exited' in err, err
@@ -195,3 +197,16 @@ def test_lockstep_results_do_not_depend_on_cpu_load(tmp_path, domain_id):
     got = B.read_records(tmp_path / 'run01')
     for topic in ref:
         assert (ref[topic] == got[topic]).all(), topic
+
+
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGKILL])
+def test_no_orphans_when_the_orchestrator_is_terminated_or_killed(tmp_path, domain_id, sig):
+    """SIGTERM: the normal abort path (exit 1, bag closed). SIGKILL: the nodes still go,
+    through their parent-death signal."""
+    proc = start_running(tmp_path, domain_id, *LONG)
+    proc.send_signal(sig)
+    rc, err = finish(proc)
+    if sig == signal.SIGTERM:
+        assert rc == 1 and 'terminated by SIGTERM' in err, err
+        assert 'terminated by SIGTERM' in B.manifest(tmp_path / 'run01')['aborted']
+    assert_no_orphans(tmp_path)
