@@ -47,9 +47,10 @@ def read_records(path: Path, topics=None) -> dict[str, np.ndarray]:
                 label, data = multiarray_data(raw)
             except CdrError as exc:
                 raise BagError(f'{path}: {conn.topic}: corrupt message: {exc}')
-            if label not in LAYOUTS or data.size != LAYOUTS[label].size:
+            size = LAYOUTS[label].size if label in LAYOUTS else 0
+            if not size or not data.size or data.size % size:
                 raise BagError(f'{path}: {conn.topic}: not an nms record ({label!r})')
-            rows.setdefault(conn.topic, []).append(data)
+            rows.setdefault(conn.topic, []).append(data.reshape(-1, size))  # one or a block
     except BagError:
         raise
     except Exception as exc:  # storage-level corruption surfaces as various errors
@@ -59,7 +60,7 @@ def read_records(path: Path, topics=None) -> dict[str, np.ndarray]:
         reader.close()
     out = {}
     for topic, recs in rows.items():
-        arr = np.array(recs)
+        arr = np.concatenate(recs)
         out[topic] = arr[np.argsort(arr[:, 0], kind='stable')]
     return out
 
@@ -118,7 +119,7 @@ def info(path: Path) -> str:
                   f'{m["n_ticks"]} ticks at {m["rate_hz"]:g} Hz)',
                   f'subject:  {m["config"]["subject_file"]}, '
                   f'stick {m["config"]["experiment"]["stick"]}',
-                  f'lost:     {m["lost_messages"]} messages',
+                  f'lost:     {m["lost_messages"]} records',
                   f'speed:    {m["realtime_factor"]:.2f}x real time' if m.get('realtime_factor')
                   else 'speed:    n/a']
         if m.get('loop_timing'):

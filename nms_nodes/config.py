@@ -166,6 +166,8 @@ EXPERIMENT_KEYS = {
     'stall_timeout_s': (float, 20.0, (0.5, 600.0), 'abort a run with no progress (s)'),
     'hang_timeout_s': (float, -1.0, (-1.0, 600.0), 'abort when a node is silent this long '
                        '(s); -1: 1 s in realtime, 5 s in lockstep'),
+    'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
+                    'loop (1: one message per tick)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
 }
 NODE_NAMES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
@@ -282,11 +284,11 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
     if not values['remnant']:
         sub_values = {**sub_values, 'remnant': False}
         subject = P.subject_from_values(subject.name, sub_values)
-    h = 1.0 / values['rate_hz']
-    for key in ('dt_p', 'dt_n'):
-        if sub_values[key] < h:
-            raise ConfigError(f'{sub_path}: {key}={sub_values[key]} is shorter than one '
-                              f'sample (1/{values["rate_hz"]:g} s)')
+    from nms_nodes import node_params as NP
+    for key in NP.MIN_DELAY_SAMPLES:
+        why = NP.delay_error(key, sub_values[key], values['rate_hz'])
+        if why:
+            raise ConfigError(f'{sub_path}: {why}')
     exp = Experiment(values, subject, sub_values, sub_path, stick,
                      Path(path) if path is not None else None)
     node_parameters(exp)  # validates the nodes: overrides before anything starts

@@ -143,13 +143,28 @@ def _cross_checks(node: str, v: dict) -> None:
                                  f'the same length')
             if any(k <= 0 for k in v[f'{name}_k']):
                 raise ParamError(f'{node}: {name}_k must be positive integers')
-    h = 1.0 / v['rate_hz'] if 'rate_hz' in v else None
-    for key in ('dt_p', 'dt_n'):
-        if key in v and v[key] < h:
-            raise ParamError(f'{node}: {key}={v[key]} is shorter than one sample ({h:g} s)')
+    for key in MIN_DELAY_SAMPLES:
+        why = delay_error(key, v[key], v['rate_hz']) if key in v else None
+        if why:
+            raise ParamError(f'{node}: {why}')
     for lead, lag in (('tau_fL', 'tau_fI'), ('tau_nL', 'tau_nI')):
         if lag in v and v[lag] == 0.0 and v[lead] != 0.0:
             raise ParamError(f'{node}: {lead}={v[lead]} needs {lag} > 0')
+
+
+#: Shortest delays the graph can run, in samples: the controller's step k reads x_l at
+#: (k + 1) h - dt_n, so below two samples it would wait for the arm's step k, which waits
+#: for it.
+MIN_DELAY_SAMPLES = {'dt_p': 1, 'dt_n': 2}
+
+
+def delay_error(key: str, value: float, rate_hz: float) -> str | None:
+    """Why delay ``key`` = ``value`` (s) cannot run at ``rate_hz``, or None."""
+    samples = MIN_DELAY_SAMPLES[key]
+    if value < samples / rate_hz:
+        return (f'{key}={value:g} is shorter than {samples} sample{"s" * (samples > 1)} '
+                f'({samples}/{rate_hz:g} s)')
+    return None
 
 
 # --------------------------------------------------------------- parameters -> models
@@ -228,8 +243,18 @@ def make_core(node: str, v: dict, n_ticks: int, seed: int):
 CORE_NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display')
 
 
-def reference_simulation(node_params: dict, n_ticks: int, seed: int) -> dict:
-    """In-process reference of a roll-tracking run from the nodes' own parameters."""
+def message_blocks(node_params: dict, max_block: int) -> dict[str, int]:
+    """Records per message by topic for a run (see ``roll_tracking.block_sizes``)."""
+    from nms_nodes.science import roll_tracking as rt
+    return rt.block_sizes(node_params['nms_controller']['dt_n'],
+                          node_params['pilot_display']['dt_p'],
+                          1.0 / node_params['stick_servo']['rate_hz'], max_block)
+
+
+def reference_simulation(node_params: dict, n_ticks: int, seed: int,
+                         max_block: int = 1) -> dict:
+    """In-process reference of a roll-tracking run from the nodes' own parameters, with
+    the records delivered in the graph's blocks."""
     from nms_nodes.science import roll_tracking as rt
     cores = rt.Cores(*(make_core(n, node_params[n], n_ticks, seed) for n in CORE_NODES))
-    return rt.simulate(cores)
+    return rt.simulate(cores, message_blocks(node_params, max_block))

@@ -19,6 +19,7 @@ import time
 
 from nms_nodes import __version__
 from nms_nodes import config as C
+from nms_nodes import node_params as NP
 
 NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
 
@@ -242,7 +243,7 @@ class Orchestrator:
 
         try:
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
-                       bag=str(bag))
+                       bag=str(bag), blocks=NP.message_blocks(self.params, v['block_ticks']))
             self._wait(f'run {r + 1} to arm', lambda: all(
                 p.status.get('state') == 'armed' and p.status.get('run') == r
                 for p in self.procs.values()), 10.0)

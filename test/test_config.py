@@ -227,11 +227,15 @@ def test_bad_experiment_overrides(override, words):
 
 
 def test_delay_shorter_than_a_sample(tmp_path):
-    """A delay shorter than one sample at the configured rate is rejected (dt_n = 0.005 s is
-    valid at 500 Hz, not at 100 Hz)."""
+    """A delay shorter than the graph can run is rejected: dt_n under two samples (dt_n =
+    0.005 s is valid at 500 Hz, not at 250 Hz), dt_p under one."""
     path = _write(tmp_path, 'quick.yaml', _flat_values(dt_n=0.005))
     C.load_experiment(EXPERIMENT, [f'subject={path}'])
-    with pytest.raises(C.ConfigError, match=r'dt_n=0\.005 is shorter than one sample'):
+    with pytest.raises(C.ConfigError, match=r'dt_n=0\.005 is shorter than 2 samples'):
+        C.load_experiment(EXPERIMENT, [f'subject={path}', 'rate_hz=250'])
+    path = _write(tmp_path, 'quick2.yaml', _flat_values(dt_p=0.005))
+    C.load_experiment(EXPERIMENT, [f'subject={path}'])
+    with pytest.raises(C.ConfigError, match=r'dt_p=0\.005 is shorter than 1 sample'):
         C.load_experiment(EXPERIMENT, [f'subject={path}', 'rate_hz=100'])
 
 

@@ -129,7 +129,7 @@ def test_export_npz_and_csv(short_runs, tmp_path):
 def test_bag_info(short_runs):
     res = nms('bag', 'info', str(short_runs[0] / 'run01'))
     assert res.returncode == 0, res.stderr
-    assert '/nms/stick/state' in res.stdout and 'lost:     0 messages' in res.stdout
+    assert '/nms/stick/state' in res.stdout and 'lost:     0 records' in res.stdout
 
 
 def test_realtime_holds_rate(tmp_path, domain_id):

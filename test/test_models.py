@@ -27,7 +27,7 @@ H = 1.0 / 500.0
 
 def _subject(n=3, stick=1, remnant=False, **kw):
     """A model subject from the SPEC tables in params.py (hardware n, software (n, stick))."""
-    values = dict(P.HARDWARE[n], **P.SOFTWARE[(n, stick)], remnant=remnant, **kw)
+    values = {**P.HARDWARE[n], **P.SOFTWARE[(n, stick)], 'remnant': remnant, **kw}
     return P.subject_from_values(f'subject{n}', values)
 
 
@@ -581,3 +581,27 @@ def test_closed_loop_energy_only_at_excited_bins(settled_run):
         off = np.ones(X.size, bool)
         off[i1.k] = off[i2.k] = False
         assert X[off].max() < 1e-7 * X.max(), name
+
+
+@pytest.mark.parametrize('dt_n, dt_p, max_block', [
+    (0.02, 0.27, 8), (0.021, 0.27, 300), (0.004, 0.27, 8), (0.004, 0.006, 8), (0.05, 0.01, 64),
+    (0.006, 0.006, 8)])
+def test_blocked_delivery_same_records_no_stall(dt_n, dt_p, max_block):
+    """Delivering records in block_sizes' blocks (as the nodes publish them) neither stalls
+    the graph nor changes a value, for delays down to the shortest allowed; a controller
+    block one longer than its lead does stall (the rule is tight there, and simulate()
+    detects a stall)."""
+    subj = _subject(3, 1, remnant=True, dt_n=dt_n, dt_p=dt_p)
+    stick = P.StickParams.from_table(1)
+    spec = rt.RunSpec(600, seed=4, i_1=spec_i1(P.LEVER_M), i_2=spec_i2())
+    ref = rt.simulate(rt.make_cores(subj, stick, spec))
+    blocks = rt.block_sizes(dt_n, dt_p, H, max_block)
+    assert blocks[rt.STICK_T] == blocks[rt.ARM_T] == 1 and blocks[rt.DISP_T] == max_block
+    got = rt.simulate(rt.make_cores(subj, stick, spec), blocks)
+    for topic in ref:
+        assert_array_equal(got[topic], ref[topic], err_msg=topic)
+    lead = math.floor(dt_n / H) - 1
+    lead_p = math.floor(dt_p / H) - 1
+    assert 1 <= blocks[rt.CTRL_T] <= lead and blocks[rt.CTRL_T] + blocks[rt.CMD_T] <= lead_p + 2
+    with pytest.raises(RuntimeError, match='stalled'):
+        rt.simulate(rt.make_cores(subj, stick, spec), {rt.CTRL_T: lead + 1})

@@ -308,3 +308,30 @@ def test_topics_contract():
         M.topic_by_name('/nms/nope')
     for col, topic, field in M.EXPORT_COLUMNS:
         assert field in M.topic_by_name(topic).layout.index, col
+
+
+@pytest.mark.parametrize('shape', [(14,), (1, 14), (5, 14)])
+def test_cdr_encoder_matches_rclpy(shape):
+    """MultiArrayEncoder writes what rclpy deserialises to the same dims and doubles (one
+    record: one dim; a block: two, row-major), as many bytes as rclpy writes;
+    records() returns the (n, size) block and rejects a foreign label or a ragged size."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+    rec = np.random.default_rng(3).standard_normal(shape)
+    raw = cdr.MultiArrayEncoder('nms/arm_state/1', 14)(rec)
+    msg = deserialize_message(raw, Float64MultiArray)
+    dims = [(d.label, d.size, d.stride) for d in msg.layout.dim]
+    if len(shape) == 1:
+        assert dims == [('nms/arm_state/1', 14, 14)]
+    else:
+        assert dims == [('nms/arm_state/1', shape[0], 14 * shape[0]), ('field', 14, 14)]
+    assert_array_equal(np.asarray(msg.data), rec.ravel())
+    # rclpy's own bytes can differ only in padding (it leaves it uninitialised)
+    assert len(serialize_message(msg)) == len(raw)
+    assert_array_equal(cdr.records(raw, 'nms/arm_state/1', 14), rec.reshape(-1, 14))
+    with pytest.raises(cdr.CdrError):
+        cdr.records(raw, 'nms/stick_state/1', 14)
+    with pytest.raises(cdr.CdrError):
+        cdr.records(raw, 'nms/arm_state/1', 13)
+    with pytest.raises(ValueError):
+        cdr.MultiArrayEncoder('nms/arm_state/1', 14)(np.zeros(13))

@@ -19,6 +19,7 @@ domain_id: -1              # ROS domain of this experiment; -1 picks one at rand
 connect_timeout_s: 30.0
 stall_timeout_s: 20.0       # abort a run that makes no progress
 hang_timeout_s: -1          # a silent node aborts the run: -1 = 1 s realtime, 5 s lockstep
+block_ticks: 8              # records per message off the stick-arm loop (1: one per tick)
 nodes:                     # per-node ROS parameter overrides (node: ros__parameters:)
   stick_servo:
     ros__parameters:

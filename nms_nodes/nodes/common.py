@@ -20,9 +20,10 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Float64MultiArray, String
 
-from nms_msgs_py import CONTROL_TOPIC, from_data, STATUS_TOPIC, to_data, TOPICS
+from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
+from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_msgs_py.contract import QosSpec
 from nms_nodes import node_params as NP
 
@@ -85,11 +86,11 @@ class CoreNode(Node):
                                                     qos_profile(tp.qos))
                      for tp in self.published}
         self.layouts = {tp.name: tp.layout for tp in TOPICS}
-        self._dims = {tp.name: [MultiArrayDimension(label=tp.layout.label, size=tp.layout.size,
-                                                    stride=tp.layout.size)]
-                      for tp in self.published}
+        # data go as raw CDR both ways: no Python message objects per sample
+        self._encode = {tp.name: MultiArrayEncoder(tp.layout.label, tp.layout.size)
+                        for tp in self.published}
         self.subs = [self.create_subscription(
-            Float64MultiArray, tp.name, self._data_cb(tp.name), qos_profile(tp.qos))
+            Float64MultiArray, tp.name, self._data_cb(tp.name), qos_profile(tp.qos), raw=True)
             for tp in self.inputs]
         self.status_pub = self.create_publisher(String, STATUS_TOPIC.name,
                                                 qos_profile(STATUS_TOPIC.qos))
@@ -102,6 +103,7 @@ class CoreNode(Node):
         self.exit_code = 0
         self.stats = _Stats()
         self.counts: dict[str, int] = {}
+        self.blocks: dict[str, int] = {}
         self.t_go = 0.0
         self.t_done = 0.0
         self._last_status = 0.0
@@ -160,6 +162,10 @@ class CoreNode(Node):
                                      int(cmd['seed']))
             self.stats = _Stats()
             self.counts = {tp.name: 0 for tp in self.published}
+            self.blocks = {k: int(b) for k, b in cmd.get('blocks', {}).items()}
+            self.held = {}
+            self.last_tick = {tp.name: tp.records_per_run(int(cmd['n_ticks'])) - 1
+                              for tp in self.published}
             self.prepare(cmd)
             self.status('armed')
         elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
@@ -185,12 +191,16 @@ class CoreNode(Node):
     def _data_cb(self, topic: str):
         layout = self.layouts[topic]
 
-        def cb(msg: Float64MultiArray):
+        def cb(raw: bytes):
             if self.core is None:
                 return
             t0 = time.perf_counter()
             try:
-                out = self.core.offer(topic, from_data(layout, msg.data))
+                out = []
+                for rec in records(raw, layout.label, layout.size):
+                    rec = rec.copy()
+                    self.received(topic, rec)
+                    out += self.core.offer(topic, rec)
             except Exception as exc:  # a lost/reordered sample or a model fault ends the run
                 self.status('error', reason=f'{self.NODE}: {exc}')
                 self.core = None
@@ -204,15 +214,26 @@ class CoreNode(Node):
                 self._heartbeat()
         return cb
 
+    def received(self, topic: str, rec: np.ndarray):
+        """Hook: a record arrived (before the core sees it)."""
+
     def emit(self, out):
+        """Publish records; a topic with a block size > 1 goes out in blocks of that many
+        (and with its last record), see ``roll_tracking.block_sizes``."""
         for topic, rec in out:
-            self.publish(topic, rec)
+            n = self.blocks.get(topic, 1)
+            if n == 1:
+                self.publish(topic, rec)
+                continue
+            held = self.held.setdefault(topic, [])
+            held.append(rec)
+            if len(held) >= n or int(rec[0]) == self.last_tick[topic]:
+                self.pubs[topic].publish(self._encode[topic](np.stack(held)))
+                self.counts[topic] += len(held)
+                held.clear()
 
     def publish(self, topic: str, rec: np.ndarray):
-        msg = Float64MultiArray()
-        msg.layout.dim = self._dims[topic]
-        msg.data = to_data(rec)
-        self.pubs[topic].publish(msg)
+        self.pubs[topic].publish(self._encode[topic](rec))
         self.counts[topic] += 1
 
     def done_stats(self) -> dict:

@@ -1,7 +1,8 @@
 """``recorder``: writes every nms topic of a run into a rosbag2 bag (MCAP storage).
 
 Raw CDR from the subscriptions goes straight into ``rosbags``' writer (no deserialisation);
-(tick, t) are read from the bytes to count lost, duplicated and reordered samples. The bag
+the ticks of the records in each message (one, or a block) are read from the bytes to
+count lost, duplicated and reordered records. The bag
 is closed (metadata.yaml written) when every data topic has delivered its records, or on
 ``stop``. MCAP chunks are kept small so a killed recorder loses little (see ROS2_NOTES).
 """
@@ -19,7 +20,7 @@ from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
-from nms_msgs_py.cdr import CdrError, multiarray_data
+from nms_msgs_py.cdr import CdrError, records
 from nms_nodes.nodes.common import descriptor, qos_profile, run
 from nms_nodes import node_params as NP
 
@@ -35,9 +36,8 @@ class _TopicLog:
         self.first_ns = None
         self.last_ns = None
 
-    def add(self, tick: int, size: int, now: int):
+    def add(self, tick: int, now: int):
         self.count += 1
-        self.bytes += size
         self.first_ns = self.first_ns or now
         self.last_ns = now
         if tick >= self.next_tick:
@@ -142,11 +142,13 @@ class RecorderNode(Node):
             self.writer.write(self.conns[name], now, raw)
             if is_data:
                 try:
-                    tick = int(multiarray_data(raw)[1][0])
-                except (CdrError, IndexError):
-                    tick = -1
+                    ticks = records(raw, tp.layout.label, tp.layout.size)[:, 0]
+                except CdrError:
+                    ticks = (-1,)
                 log = self.logs[name]
-                log.add(tick, len(raw), now)
+                log.bytes += len(raw)
+                for tick in ticks:
+                    log.add(int(tick), now)
                 if time.monotonic() - self._last_status > 0.2:  # see CoreNode._data_cb
                     self._heartbeat()
                     self._flush()

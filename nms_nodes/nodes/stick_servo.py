@@ -58,19 +58,14 @@ class StickServoNode(CoreNode):
             self.pacer = self.create_timer(1.0 / self.values['rate_hz'], self._pace)
         super().go(cmd)
 
-    def _data_cb(self, topic):
-        inner = super()._data_cb(topic)
-
-        def cb(msg):
-            now = time.monotonic()
-            self.last_input = now
-            self.consecutive_late = 0
-            k = int(msg.data[0])
-            if k < len(self.sent_at) and self.sent_at[k] > 0.0:
-                # sample-to-moment loop latency: stick state k out, pilot moment k back
-                self.latency.append(now - self.sent_at[k])
-            inner(msg)
-        return cb
+    def received(self, topic, rec):
+        now = time.monotonic()
+        self.last_input = now
+        self.consecutive_late = 0
+        k = int(rec[0])
+        if k < len(self.sent_at) and self.sent_at[k] > 0.0:
+            # sample-to-moment loop latency: stick state k out, pilot moment k back
+            self.latency.append(now - self.sent_at[k])
 
     def publish(self, topic, rec):
         super().publish(topic, rec)

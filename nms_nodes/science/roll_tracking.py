@@ -65,6 +65,31 @@ class StageSignal:
         return self._rows[i]
 
 
+def lead_ticks(delay_s: float, h: float) -> int:
+    """Ticks by which a core behind a pure delay runs ahead of the input it delays: output k
+    needs input records up to k - lead (the last stage of step k reads the input at
+    (k + 1) h - delay). ``delay_s / h`` is the cores' own expression for the lag."""
+    return max(0, math.floor(delay_s / h) - 1)
+
+
+def block_sizes(dt_n: float, dt_p: float, h: float, max_block: int) -> dict[str, int]:
+    """Records per message for each topic, at most ``max_block``, such that no cycle of the
+    graph waits for a record held back in an unfinished block.
+
+    The stick and the arm form a loop with no delay: one record per message. The controller
+    (neural delay dt_n) holds back at most B_c - 1 records on the arm -> controller -> arm
+    cycle; the pilot's hold-back B_p - 1 and the controller's share the stick -> pilot ->
+    controller -> arm -> stick cycle. Sufficient for no wait (worst case, both hold-backs
+    full): B_c <= lead_c and B_c + B_p <= lead_p + 2 (the tests show the first is tight).
+    Each block takes at most half its lead, so the other half stays as slack that absorbs
+    scheduling delays in real time. The display state feeds no cycle.
+    """
+    lead_c, lead_p = lead_ticks(dt_n, h), lead_ticks(dt_p, h)
+    b_c = max(1, min(max_block, lead_c // 2, lead_p // 2))
+    b_p = max(1, min(max_block, (lead_p + 2 - b_c) // 2))
+    return {STICK_T: 1, ARM_T: 1, CTRL_T: b_c, CMD_T: b_p, DISP_T: max_block}
+
+
 def _expect(topic: str, rec: np.ndarray, expected: int) -> int:
     k = int(rec[0])
     if k != expected:
@@ -382,18 +407,36 @@ def make_cores(subject: Subject, stick: StickParams, run: RunSpec,
     )
 
 
-def simulate(cores: Cores) -> dict[str, np.ndarray]:
+def simulate(cores: Cores, blocks: dict[str, int] | None = None) -> dict[str, np.ndarray]:
     """In-process reference simulation: deliver records between cores until all are done.
 
-    Returns {topic: (n_records, layout size) array} in publication order.
+    ``blocks`` ({topic: n}) delivers a topic's records n at a time, as the nodes publish
+    them (a block also ends with the topic's last record); a wiring or block rule that
+    would make the graph wait forever raises RuntimeError. Returns {topic: (n_records,
+    layout size) array} in publication order.
     """
-    queue = deque(cores.stick_servo.start() + cores.pilot_display.start())
+    from nms_msgs_py import topic_by_name
+    blocks = blocks or {}
+    last = {tp: topic_by_name(tp).records_per_run(cores.stick_servo.run.n_ticks) - 1
+            for tp in cores.consumers.keys() | {DISP_T}}
+    pending: dict[str, list] = {}
+    queue: deque = deque()
+
+    def emit(out):
+        for topic, rec in out:
+            held = pending.setdefault(topic, [])
+            held.append(rec)
+            if len(held) >= blocks.get(topic, 1) or int(rec[0]) == last[topic]:
+                queue.extend((topic, r) for r in held)
+                held.clear()
+
+    emit(cores.stick_servo.start() + cores.pilot_display.start())
     recs: dict[str, list] = {}
     while queue:
         topic, rec = queue.popleft()
         recs.setdefault(topic, []).append(rec)
         for core in cores.consumers.get(topic, ()):
-            queue.extend(core.offer(topic, rec))
+            emit(core.offer(topic, rec))
     if not all(getattr(cores, n).done for n in
                ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display')):
         raise RuntimeError('reference simulation stalled')  # a wiring error, never data
