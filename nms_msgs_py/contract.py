@@ -167,7 +167,7 @@ CONTROL_TOPIC = Topic(
     ('*',), 'per run', 'JSON commands: {"cmd": "start"|"stop"|"shutdown", "run": ...}')
 STATUS_TOPIC = Topic(
     '/nms/status', STRING, None, QosSpec('reliable', 'volatile', 200), '*',
-    ('orchestrator',), '2 Hz + events', 'JSON node status: {"node", "state", "run", ...}')
+    ('orchestrator',), '10 Hz + events', 'JSON node status: {"node", "state", "run", ...}')
 
 
 ESTOP_TOPIC = Topic(

@@ -164,8 +164,10 @@ EXPERIMENT_KEYS = {
     'domain_id': (int, -1, (-1, 232), 'ROS domain; -1: pick a free one'),
     'connect_timeout_s': (float, 30.0, (1.0, 600.0), 'wait for the graph to connect (s)'),
     'stall_timeout_s': (float, 20.0, (0.5, 600.0), 'abort a run with no progress (s)'),
-    'hang_timeout_s': (float, -1.0, (-1.0, 600.0), 'abort when a node is silent this long '
-                       '(s); -1: 1 s in realtime, 5 s in lockstep'),
+    'hang_timeout_s': (float, 0.8, (0.3, 600.0), 'abort when a node is silent this long (s); '
+                       'nodes report at 10 Hz'),
+    'rt_priority': (int, 40, (0, 98), 'realtime clock: SCHED_FIFO priority of the four loop '
+                    'nodes where the system allows it (0: normal scheduling)'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
@@ -318,7 +320,7 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'moment_rate_limit_Nm_s': st.moment_rate_limit,
             'servo_bandwidth_hz': st.servo_bandwidth / (2 * math.pi),
             'servo_zeta': st.servo_zeta,
-            'watchdog_cycles': 5, 'lockstep_watchdog_s': 2.0,
+            'watchdog_cycles': 8, 'lockstep_watchdog_s': 2.0,
             'i1_enabled': v['disturbance_i1'], 'i1_window_s': WINDOW_S,
             'i1_k': [int(r[0]) for r in tab], 'i1_phase_rad': [r[1] for r in tab],
             'i1_amp_N': [r[2] for r in tab],

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 
+from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC
 from nms_nodes import __version__
 from nms_nodes import config as C
 from nms_nodes import node_params as NP
@@ -40,11 +41,35 @@ def _terminated(signum, frame):
     raise ExperimentError(f'terminated by {signal.Signals(signum).name}')
 
 
-def ros_env(domain_id: int) -> dict:
+# Fast DDS repairs a lost reliable sample when the writer's periodic heartbeat makes the
+# reader ask for it: every 3 s by default. A status sample dropped under full load then
+# arrived 2-3 s late, which a sub-second supervision reads as a hang; an e-stop message
+# could be as late. The low-rate topics that supervision and safety depend on get a 50 ms
+# heartbeat (rmw_fastrtps applies a profile named after the topic). The data topics keep
+# the default: a short period on them cost real-time cycles, and their own flow carries
+# piggy-backed heartbeats.
+_FAST_TOPICS = (STATUS_TOPIC.name, CONTROL_TOPIC.name, ESTOP_TOPIC.name)
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<!-- written by nms for every participant of this experiment -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+""" + ''.join(f"""  <data_writer profile_name="{topic}">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+""" for topic in _FAST_TOPICS) + '</profiles>\n'
+PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
+def ros_env(domain_id: int, profile: Path | None = None) -> dict:
+    """Environment of the experiment's processes: its domain, localhost discovery, Fast DDS,
+    and nms' Fast DDS profile unless the user names one."""
     env = dict(os.environ)
     env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
     env.pop('ROS_STATIC_PEERS', None)
+    if profile is not None and not any(env.get(k) for k in PROFILE_VARS):
+        env.update({k: str(profile) for k in PROFILE_VARS})
     return env
 
 
@@ -82,9 +107,12 @@ class Orchestrator:
             raise ExperimentError(f'{self.out}: already holds runs; choose a new --out')
         (self.out / 'params').mkdir(parents=True, exist_ok=True)
         (self.out / 'logs').mkdir(exist_ok=True)
-        env = ros_env(self.exp.values['domain_id'])
+        profile = self.out / 'params' / 'fastdds.xml'
+        profile.write_text(FASTDDS_PROFILE)
+        env = ros_env(self.exp.values['domain_id'], profile)
         os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                               'RMW_IMPLEMENTATION')})
+                                               'RMW_IMPLEMENTATION', *PROFILE_VARS)
+                           if k in env})
         bags = []
         # SIGTERM/SIGHUP take the same path as a failed run: stop the nodes, close the bag
         old = {sig: signal.signal(sig, _terminated) for sig in (signal.SIGTERM, signal.SIGHUP)}
@@ -109,7 +137,6 @@ class Orchestrator:
         import rclpy
         from rclpy.experimental import EventsExecutor
         from std_msgs.msg import String
-        from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC
         from nms_nodes.nodes.common import qos_profile
         self._rclpy, self._String = rclpy, String
         self.context = rclpy.Context()
@@ -165,16 +192,11 @@ class Orchestrator:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
-    def _hang_timeout(self) -> float:
-        # Nodes report at 5 Hz. Under lock-step load the whole graph can pause for ~2-3 s
-        # (DDS reliable repair), so lock-step waits longer; in real time 1 s, and the stick's
-        # own watchdog (a few cycles) is what protects the person.
-        v = self.exp.values['hang_timeout_s']
-        return v if v > 0 else (1.0 if self.exp.values['clock'] == 'realtime' else 5.0)
-
     def _check_procs(self):
         now = time.monotonic()
-        limit = self._hang_timeout()
+        # nodes report at 10 Hz, also from their data path when busy; in real time the
+        # stick's own watchdog (a few cycles) is what protects the person
+        limit = self.exp.values['hang_timeout_s']
         for p in self.procs.values():
             seen = p.status.get('received')
             if seen is not None and now - seen > limit:
@@ -241,9 +263,11 @@ class Orchestrator:
                 and self.procs['recorder'].report.get('run') == r \
                 and all(p.report.get('run') == r for p in self.procs.values())
 
+        t0 = time.monotonic()
         try:
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
-                       bag=str(bag), blocks=NP.message_blocks(self.params, v['block_ticks']))
+                       bag=str(bag), blocks=NP.message_blocks(self.params, v['block_ticks']),
+                       rt_priority=v['rt_priority'])
             self._wait(f'run {r + 1} to arm', lambda: all(
                 p.status.get('state') == 'armed' and p.status.get('run') == r
                 for p in self.procs.values()), 10.0)
@@ -251,13 +275,15 @@ class Orchestrator:
             self._send(cmd='go', run=r)
             self._wait(f'run {r + 1}', finished, v['stall_timeout_s'], progress)
         except ExperimentError as exc:
-            # stop the others, let the recorder close the bag, record why
+            # stop the others, let the recorder close the bag, record why and when
+            t_abort = time.time()
             self._send(cmd='stop', run=r, reason=str(exc))
             end = time.monotonic() + 2.0
             while time.monotonic() < end and not self.procs['recorder'].report.get('topics') \
                     and self.procs['recorder'].popen.poll() is None:
                 self._spin(0.05)
-            self._write_manifest(bag, r, seed, time.monotonic() - t0, aborted=str(exc))
+            self._write_manifest(bag, r, seed, time.monotonic() - t0, aborted=str(exc),
+                                 aborted_at=t_abort)
             raise ExperimentError(f'run {r + 1}: {exc}')
         wall = time.monotonic() - t0
         self._write_manifest(bag, r, seed, wall)
@@ -266,7 +292,8 @@ class Orchestrator:
                   f'({sim_s / wall:.2f}x real time) -> {bag}')
         return bag
 
-    def _write_manifest(self, bag: Path, r: int, seed: int, wall: float, aborted=None):
+    def _write_manifest(self, bag: Path, r: int, seed: int, wall: float, aborted=None,
+                        aborted_at=None):
         rec = self.procs['recorder'].report
         nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
                      'stats': p.report.get('stats')} for n, p in self.procs.items()}
@@ -290,6 +317,7 @@ class Orchestrator:
             'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
             'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
             'aborted': aborted,
+            'aborted_at': aborted_at,  # Unix time of the abort decision
             'faults': {n: p.fault for n, p in self.procs.items() if p.fault},
             'config': {'experiment': self.exp.values, 'subject': self.exp.subject_values,
                        'subject_file': str(self.exp.subject_path),
@@ -353,7 +381,6 @@ def send_estop(domain_id: int, reason: str, timeout: float = 10.0) -> int:
     from rclpy.experimental import EventsExecutor
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
-    from nms_msgs_py import ESTOP_TOPIC
     from nms_nodes.nodes.common import qos_profile
     ctx = rclpy.Context()
     rclpy.init(context=ctx)

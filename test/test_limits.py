@@ -2,6 +2,7 @@
 
 import math
 
+from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
@@ -34,9 +35,7 @@ def test_rate_limits(limit, flag, field):
     h = 1.0 / 500
     if field:
         acc = np.abs(np.diff(recs[:, STICK_STATE.index[field]])) / h
-        braking = status[1:] & rt.POSITION_LIMIT > 0   # braking onto an end stop
-        assert acc[~braking].max() <= 50.0 * (1 + 1e-9)
-        assert acc.max() <= 2.0 * 50.0
+        assert acc.max() <= 50.0 * (1 + 1e-9)   # braking onto an end stop included
     # every limit still holds
     assert np.abs(recs[:, STICK_STATE.index['x_s']]).max() <= stick.position_limit + 1e-12
 
@@ -50,11 +49,10 @@ def test_all_limits_hold_under_random_abuse():
     assert np.abs(x).max() <= math.radians(22.0) + 1e-12
     assert np.abs(v).max() <= stick.velocity_limit + 1e-12
     acc = np.abs(np.diff(v)) / h
-    # away from the end stops the acceleration limit holds exactly; braking onto a stop the
-    # position limit takes precedence and the sampled braking curve may exceed it (< 2x)
-    braking = recs[1:, STICK_STATE.index['status']].astype(int) & rt.POSITION_LIMIT > 0
-    assert acc[~braking].max() <= stick.acceleration_limit * (1 + 1e-9)
-    assert acc.max() <= 2.0 * stick.acceleration_limit
+    # the acceleration limit holds everywhere, braking onto the end stops included
+    status = recs[1:, STICK_STATE.index['status']].astype(int)
+    assert np.any(status & rt.POSITION_LIMIT)   # the stops were reached
+    assert acc.max() <= stick.acceleration_limit * (1 + 1e-9)
 
 
 def test_safe_state_brakes_to_rest():
@@ -62,6 +60,27 @@ def test_safe_state_brakes_to_rest():
     core, recs = drive(stick, [5.0] * 100)
     assert abs(core.x[1]) > 0.1   # moving
     core.safe()
-    for _ in range(250):
-        core.hold_step()
+    v = [core.x[1]] + [core.hold_step()[1] for _ in range(250)]
     assert abs(core.x[1]) < 1e-6 and core.safe_state
+    assert (np.abs(np.diff(v)) * 500.0).max() <= stick.acceleration_limit * (1 + 1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(stick_no=st.sampled_from([1, 2, 3]),
+       accel=st.floats(20.0, 5000.0), vmax_deg=st.floats(20.0, 600.0),
+       xmax_deg=st.floats(1.0, 22.0), amp=st.floats(1.0, 300.0),
+       seed=st.integers(0, 2 ** 16), hold=st.integers(1, 50))
+def test_envelope_holds_for_any_moment_sequence(stick_no, accel, vmax_deg, xmax_deg, amp,
+                                                seed, hold):
+    """Property: for any limits and any pilot moment sequence (random levels held for
+    ``hold`` ticks), the published states never leave the envelope: |x| <= x_max,
+    |v| <= v_max, |dv/dt| <= a_max, the end stops included."""
+    stick = P.StickParams.from_table(stick_no, acceleration_limit=accel,
+                                     velocity_limit=math.radians(vmax_deg),
+                                     position_limit=math.radians(xmax_deg))
+    levels = np.random.default_rng(seed).uniform(-amp, amp, 1 + 600 // hold)
+    _, recs = drive(stick, np.repeat(levels, hold)[:600])
+    x, v = recs[:, STICK_STATE.index['x_s']], recs[:, STICK_STATE.index['xd_s']]
+    assert np.abs(x).max() <= stick.position_limit * (1 + 1e-12)
+    assert np.abs(v).max() <= stick.velocity_limit * (1 + 1e-12)
+    assert (np.abs(np.diff(v)) * 500.0).max() <= accel * (1 + 1e-9)

@@ -373,7 +373,8 @@ def test_damped_stick_loses_energy_monotonically(stick_no):
 # ----------------------------------------------------------------------------- limits
 def test_position_limit():
     """A huge pilot moment drives the stick to its end stop: |x_s| never exceeds 22 deg,
-    the position flag is set, and the stick rests on the stop."""
+    the position flag is set, and the stick comes to rest at the stop (within the braking
+    curve's margin a h^2 / 8 = 0.5 mrad)."""
     stick = P.StickParams.from_table(1)
     lim = math.radians(22.0)
     assert stick.position_limit == pytest.approx(lim, rel=1e-15)
@@ -382,7 +383,9 @@ def test_position_limit():
         x = recs[:, STICK_STATE.index['x_s']]
         status = recs[:, STICK_STATE.index['status']].astype(int)
         assert np.max(np.abs(x)) <= lim
-        assert x[-1] == sign * lim and recs[-1, STICK_STATE.index['xd_s']] == 0.0
+        margin = stick.acceleration_limit * H * H / 8.0
+        assert lim - margin <= sign * x[-1] <= lim
+        assert recs[-1, STICK_STATE.index['xd_s']] == 0.0
         assert np.any(status & rt.POSITION_LIMIT)
         assert not np.any(status & (rt.VELOCITY_LIMIT | rt.MOMENT_LIMIT))
         assert core.limit_events == np.count_nonzero(status)

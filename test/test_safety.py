@@ -106,38 +106,49 @@ def test_estop_puts_stick_in_safe_state_and_aborts(tmp_path, domain_id):
 @pytest.mark.parametrize('victim', ['arm_plant', 'pilot_display'])
 def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
     proc = start_running(tmp_path, domain_id, *LONG)
+    t_kill = time.time()
     os.kill(node_pids(tmp_path)[victim], signal.SIGKILL)
     t0 = time.monotonic()
     wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
     rc, err = finish(proc)
     assert rc == 1 and f'{victim} exited with code -9' in err, err
-    assert time.monotonic() - t0 < 8.0   # abort ~1 s; the rest is closing and clean-up
+    assert time.monotonic() - t0 < 8.0   # the abort, closing the bag and clean-up
     m = B.manifest(tmp_path / 'run01')
+    assert m['aborted_at'] - t_kill < 1.0  # the abort decision
     assert victim in m['aborted']
     B.info(tmp_path / 'run01')
     assert_no_orphans(tmp_path)
 
 
-def test_hung_node_is_detected(tmp_path, domain_id):
-    """SIGSTOP: the process is alive but silent; supervision aborts on the heartbeat."""
-    proc = start_running(tmp_path, domain_id, *LONG)
-    os.kill(node_pids(tmp_path)['nms_controller'], signal.SIGSTOP)
+@pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
+def test_hung_node_is_detected_within_a_second(tmp_path, domain_id, clock):
+    """SIGSTOP: the process is alive but silent; supervision (or, in real time, the stick's
+    watchdog, which is faster) decides to abort less than 1 s after the hang."""
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}')
+    pid = node_pids(tmp_path)['nms_controller']
+    env = Path(f'/proc/{pid}/environ').read_bytes().split(b'\0')  # nms' Fast DDS profile
+    assert f'FASTRTPS_DEFAULT_PROFILES_FILE={tmp_path}/params/fastdds.xml'.encode() in env
+    t_hang = time.time()
+    os.kill(pid, signal.SIGSTOP)
     wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
     rc, err = finish(proc)
     assert rc == 1 and ('nms_controller stopped responding' in err or 'watchdog' in err), err
+    m = B.manifest(tmp_path / 'run01')
+    assert m['aborted_at'] - t_hang < 1.0, m['aborted']
     assert_no_orphans(tmp_path)
 
 
 def test_realtime_watchdog_trips_on_a_stalled_arm(tmp_path, domain_id):
-    """Real time: the arm stops answering; within watchdog_cycles (5 = 10 ms) the stick is
-    in its safe state and the run is aborted."""
+    """Real time: the arm stops answering; after watchdog_cycles (8 = 16 ms, so that the
+    normal scheduling delays of a loaded 2-core machine do not trip it) the stick enters its
+    safe state: detection plus reaction < 20 ms, braked to rest, run aborted."""
     proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
-                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=5')
+                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=8')
     os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
     rc, err = finish(proc)
-    assert rc == 1 and 'watchdog: no pilot moment for 5 cycles' in err, err
+    assert rc == 1 and 'watchdog: no pilot moment for 8 cycles' in err, err
     safe = B.manifest(tmp_path / 'run01')['faults']['stick_servo']['safe']
-    assert safe['react_ms'] < 20.0 and abs(safe['xd_s_rest']) < 1e-3
+    assert 8 * 2.0 + safe['react_ms'] < 20.0 and abs(safe['xd_s_rest']) < 1e-3
     assert_no_orphans(tmp_path)
 
 

@@ -18,7 +18,8 @@ lever_m: 0.35              # elbow-to-grip lever r [choice]
 domain_id: -1              # ROS domain of this experiment; -1 picks one at random
 connect_timeout_s: 30.0
 stall_timeout_s: 20.0       # abort a run that makes no progress
-hang_timeout_s: -1          # a silent node aborts the run: -1 = 1 s realtime, 5 s lockstep
+hang_timeout_s: 0.8         # a node silent this long aborts the run (nodes report at 10 Hz)
+rt_priority: 40             # realtime: SCHED_FIFO priority of the loop nodes, if allowed; 0 off
 block_ticks: 8              # records per message off the stick-arm loop (1: one per tick)
 nodes:                     # per-node ROS parameter overrides (node: ros__parameters:)
   stick_servo:

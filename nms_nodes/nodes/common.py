@@ -2,7 +2,7 @@
 
 Run control (``/nms/control``, JSON): ``prepare`` builds the core for a run (ticks, seed,
 clock), each node answers ``armed``; ``go`` starts the data flow; ``stop`` drops the run;
-``shutdown`` ends the process. Status (``/nms/status``) is published at 5 Hz and on
+``shutdown`` ends the process. Status (``/nms/status``) is published at 10 Hz and on
 events; the orchestrator treats a node silent for ``hang_timeout_s`` as hung.
 """
 
@@ -26,6 +26,8 @@ from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_msgs_py.contract import QosSpec
 from nms_nodes import node_params as NP
+
+HEARTBEAT_S = 0.1  # status period; the orchestrator aborts after hang_timeout_s (0.8 s)
 
 _TYPES = {
     'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
@@ -54,6 +56,19 @@ def descriptor(spec: NP.Spec) -> ParameterDescriptor:
     if spec.choices:
         d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
     return d
+
+
+def realtime_priority(priority: int) -> str:
+    """Put every thread of this process (the executor and Fast DDS' receive threads) under
+    SCHED_FIFO at ``priority`` (0: back to SCHED_OTHER). Returns what was done; where the
+    system does not allow it (no CAP_SYS_NICE / rtprio limit) the run goes on without."""
+    policy = os.SCHED_FIFO if priority > 0 else os.SCHED_OTHER
+    try:
+        for tid in os.listdir('/proc/self/task'):
+            os.sched_setscheduler(int(tid), policy, os.sched_param(max(priority, 0)))
+    except (OSError, AttributeError) as exc:
+        return f'not permitted ({exc.__class__.__name__}: {exc})'
+    return f'SCHED_FIFO {priority}' if priority > 0 else 'SCHED_OTHER'
 
 
 class _Stats:
@@ -104,10 +119,11 @@ class CoreNode(Node):
         self.stats = _Stats()
         self.counts: dict[str, int] = {}
         self.blocks: dict[str, int] = {}
+        self.sched = 'SCHED_OTHER'
         self.t_go = 0.0
         self.t_done = 0.0
         self._last_status = 0.0
-        self.heartbeat = self.create_timer(0.2, self._heartbeat)  # supervision: 1 s
+        self.heartbeat = self.create_timer(HEARTBEAT_S, self._heartbeat)
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> dict:
@@ -161,6 +177,9 @@ class CoreNode(Node):
             self.core = NP.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                      int(cmd['seed']))
             self.stats = _Stats()
+            prio = int(cmd.get('rt_priority', 0)) if cmd.get('clock') == 'realtime' else 0
+            if prio or self.sched != 'SCHED_OTHER':
+                self.sched = realtime_priority(prio)
             self.counts = {tp.name: 0 for tp in self.published}
             self.blocks = {k: int(b) for k, b in cmd.get('blocks', {}).items()}
             self.held = {}
@@ -210,7 +229,7 @@ class CoreNode(Node):
             self._check_done()
             # under lock-step load the executor serves timers late (seconds): a busy node
             # also reports from its data path, so supervision sees it alive
-            if time.monotonic() - self._last_status > 0.2:
+            if time.monotonic() - self._last_status > HEARTBEAT_S:
                 self._heartbeat()
         return cb
 
@@ -240,7 +259,8 @@ class CoreNode(Node):
         wall = max(self.t_done - self.t_go, 1e-9)
         cpu = time.process_time() - getattr(self, 'cpu_go', 0.0)
         return {**self.stats.as_dict(), 'wall_s': wall, 'cpu_s': cpu,
-                'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts)}
+                'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts),
+                'scheduling': self.sched}
 
     def _check_done(self):
         if self.core is not None and self.core.done and self.state == 'running' \

@@ -21,8 +21,11 @@ from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import CdrError, records
-from nms_nodes.nodes.common import descriptor, qos_profile, run
+from nms_nodes.nodes.common import descriptor, HEARTBEAT_S, qos_profile, run
 from nms_nodes import node_params as NP
+
+
+FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
 
 
 class _TopicLog:
@@ -79,10 +82,11 @@ class RecorderNode(Node):
         self.state = 'connecting'
         self.finished = False
         self.exit_code = 0
-        self.create_timer(0.2, self._heartbeat)
+        self.create_timer(HEARTBEAT_S, self._heartbeat)
         # Close MCAP chunks often (rosbags closes them at 1 MiB, ~2 s here): a recorder
         # killed with SIGKILL then loses at most the last 0.25 s (nms bag repair).
-        self.create_timer(0.25, self._flush)
+        self.create_timer(FLUSH_S, self._flush)
+        self._last_flush = 0.0
 
     def status(self, state=None, **extra):
         if state:
@@ -102,6 +106,7 @@ class RecorderNode(Node):
         self.status()
 
     def _flush(self):
+        self._last_flush = time.monotonic()
         storage = getattr(self.writer, 'storage', None)
         if storage is not None and storage.chunk.msgs:
             storage.close_chunk()
@@ -149,8 +154,10 @@ class RecorderNode(Node):
                 log.bytes += len(raw)
                 for tick in ticks:
                     log.add(int(tick), now)
-                if time.monotonic() - self._last_status > 0.2:  # see CoreNode._data_cb
+                now_m = time.monotonic()
+                if now_m - self._last_status > HEARTBEAT_S:  # see CoreNode._data_cb
                     self._heartbeat()
+                if now_m - self._last_flush > FLUSH_S:
                     self._flush()
                 if all(lg.count >= lg.expected for lg in self.logs.values()):
                     self._close()

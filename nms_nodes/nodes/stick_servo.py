@@ -46,6 +46,7 @@ class StickServoNode(CoreNode):
         self.pub_times = []
         self.late = 0
         self.consecutive_late = 0
+        self.max_late_run = 0
         self.sent_at = np.zeros(int(cmd['n_ticks']) + 1)
         self.latency = []
         if self.pacer is not None:
@@ -85,6 +86,7 @@ class StickServoNode(CoreNode):
             if not self.core.done:
                 self.late += 1
                 self.consecutive_late += 1
+                self.max_late_run = max(self.max_late_run, self.consecutive_late)
                 if self.consecutive_late >= self.values['watchdog_cycles']:
                     self.fault(f'watchdog: no pilot moment for {self.consecutive_late} cycles')
             return
@@ -167,6 +169,7 @@ class StickServoNode(CoreNode):
                 'jitter_p99_ms': 1e3 * float(np.percentile(dev, 99)),
                 'jitter_max_ms': 1e3 * float(dev.max()),
                 'late_ticks': self.late,
+                'longest_late_run': self.max_late_run,  # what the watchdog compares
                 'missed_cycles': int(np.sum(period > 1.5 * h)),
             }
         return out

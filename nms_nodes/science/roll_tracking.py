@@ -157,6 +157,7 @@ class StickCore:
 
     def hold_step(self) -> np.ndarray:
         """One step in the safe state (no pilot moment); returns the new state."""
+        self.status = 0
         x, _ = self.step_map(self.x, np.column_stack((np.zeros(4), self.u[self.k])))
         self.x = self._limit(x)
         return self.x
@@ -185,40 +186,55 @@ class StickCore:
             self.status |= MOMENT_RATE_LIMIT
         self.m_last = ms[-1]
         u = np.column_stack((ms, self.u[self.k]))
-        v0 = self.x[1]
         x, xs = self.step_map(self.x, u)
-        self.x = self._limit(x, v0)
+        self.x = self._limit(x)
+        self.limit_events += self.status != 0
         self.xs_prev = xs[:, 0]
         self.k += 1
         return [(STICK_T, self._record())]
 
-    def _limit(self, x: np.ndarray, v0: float | None = None) -> np.ndarray:
-        # Hard end stops, rate and acceleration limits: the servo never leaves its envelope,
-        # whatever the model computed; the arm re-synchronises from the published state.
+    def _limit(self, x: np.ndarray) -> np.ndarray:
+        """The model's next state, kept inside the servo's envelope (end stops, velocity,
+        acceleration); the arm re-synchronises from the published state.
+
+        Inside the envelope the model's state stands. Otherwise the velocity is clipped to
+        [v0 - a h, v0 + a h], to +-v_max and to the braking curve, and the position follows
+        the clipped velocity (trapezoid). The braking curve is the largest speed towards a
+        stop from which braking at a, in steps of h, comes to rest before the stop:
+        v^2 / (2 a) + a h^2 / 8 <= distance left (the a h^2 / 8 covers the last partial
+        step). Full braking keeps a state on the curve, so the stops are never hit and the
+        acceleration limit holds everywhere.
+        """
         xl, vl, al = self.p.position_limit, self.p.velocity_limit, self.p.acceleration_limit
-        if v0 is not None:
-            dv = al * self.run.h
-            if abs(x[1] - v0) > dv:
-                x = np.array([x[0], v0 + math.copysign(dv, x[1] - v0)])
-                self.status |= ACCEL_LIMIT
-        if x[0] * x[1] > 0.0:
-            # braking envelope: towards an end stop never faster than the acceleration limit
-            # can stop, so the stop is reached at rest rather than hit
-            # discrete-time braking curve: stopping at a h per step covers exactly the distance
-            ah = al * self.run.h
-            vb = math.sqrt(0.25 * ah * ah + 2.0 * al * max(xl - abs(x[0]), 0.0)) - 0.5 * ah
-            if abs(x[1]) > vb:
-                x = np.array([x[0], math.copysign(vb, x[1])])
-                self.status |= POSITION_LIMIT
-        if abs(x[0]) > xl:  # last resort
-            x = np.array([math.copysign(xl, x[0]), 0.0 if x[0] * x[1] > 0 else x[1]])
+        h = self.run.h
+        x0, v0 = float(self.x[0]), float(self.x[1])
+        xm, vm = float(x[0]), float(x[1])
+        lo, hi = max(v0 - al * h, -vl), min(v0 + al * h, vl)
+        # braking curve for the trapezoid position x0 + (v0 + v) h / 2, both directions
+        margin = al * h * h / 8.0
+
+        def v_brake(dist):  # largest v >= 0 with v^2 / (2 a) + v h / 2 <= dist
+            return al * (math.sqrt(0.25 * h * h + 2.0 * max(dist, 0.0) / al) - 0.5 * h)
+
+        up = v_brake(xl - x0 - 0.5 * v0 * h - margin)
+        down = -v_brake(xl + x0 + 0.5 * v0 * h - margin)
+        inside = (lo <= vm <= hi and abs(xm) <= xl
+                  and vm * vm / (2.0 * al) + margin <= xl - xm * math.copysign(1.0, vm))
+        if inside:
+            return x
+        v = min(max(vm, lo), hi)
+        if v != vm:
+            self.status |= ACCEL_LIMIT if abs(vm - v0) > al * h else VELOCITY_LIMIT
+        vb = min(max(v, down), up)  # the end stops come first
+        if vb != v:
             self.status |= POSITION_LIMIT
-        if abs(x[1]) > vl:
-            x = np.array([x[0], math.copysign(vl, x[1])])
-            self.status |= VELOCITY_LIMIT
-        if self.status:
-            self.limit_events += 1
-        return x
+        xn = x0 + 0.5 * (v0 + vb) * h
+        if abs(xn) > xl:  # only from a state that started outside the envelope
+            xn, vb = math.copysign(xl, xn), 0.0
+            self.status |= POSITION_LIMIT
+        if not self.status & (ACCEL_LIMIT | VELOCITY_LIMIT | POSITION_LIMIT):
+            self.status |= POSITION_LIMIT  # the model's position was past the curve
+        return np.array([xn, vb])
 
 
 class ArmCore:
