@@ -99,7 +99,8 @@ def report_realtime(m: dict, rate: float):
     print(f'  {rate:6.0f} Hz: period jitter p50 {lt["jitter_p50_ms"]:.3f} ms, '
           f'p99 {lt["jitter_p99_ms"]:.3f} ms (target 0.1: {lt["jitter_p99_ms"] / 0.1:.1f}x), '
           f'max {lt["jitter_max_ms"]:.2f} ms; missed {lt["missed_cycles"]} of {n} '
-          f'({100 * missed_frac:.3f} %), late {lt["late_ticks"]}; lost {m["lost_messages"]}')
+          f'({100 * missed_frac:.3f} %), late {lt["late_ticks"]} (longest run '
+          f'{lt.get("longest_late_run")}); lost {m["lost_messages"]}; {st.get("scheduling")}')
     lat = st.get('loop_latency_ms', {})
     print(f'          loop latency stick->arm->stick p50 {lat.get("p50", float("nan")):.3f} '
           f'ms, p99 {lat.get("p99", float("nan")):.3f} ms; CPU per process: ' + ', '.join(
@@ -126,20 +127,22 @@ def main():
                            'remnant=true', 'nodes.stick_servo.watchdog_cycles=100')
             report_realtime(m, rate)
     print('lock-step speed (target: >= 3x real time)')
+    one = experiment(out / 'ls1', 'runs=1', 'block_ticks=1')
+    print(f'  one record per message (block_ticks=1): {one["realtime_factor"]:.2f}x real time')
     m = experiment(out / 'ls', 'runs=1')
     sim = m['n_ticks'] / m['rate_hz']
     t0 = time.monotonic()
     reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'])
     ref = time.monotonic() - t0
-    print(f'  graph: {sim:.2f} s in {m["wall_s"]:.1f} s = {m["realtime_factor"]:.2f}x real '
-          f'time ({m["realtime_factor"] / 3:.2f} of the target); in-process reference '
-          f'{ref:.1f} s = {sim / ref:.1f}x real time; graph / reference = '
-          f'{m["wall_s"] / ref:.2f}')
+    print(f'  graph, blocks of up to 8: {sim:.2f} s in {m["wall_s"]:.1f} s = '
+          f'{m["realtime_factor"]:.2f}x real time ({m["realtime_factor"] / 3:.2f} of the '
+          f'target); in-process reference {ref:.1f} s = {sim / ref:.1f}x real time; '
+          f'graph / reference = {m["wall_s"] / ref:.2f}')
     print('recording')
     tot = sum(t['count'] for t in m['topics'].values())
     byt = sum(t['bytes'] for t in m['topics'].values())
-    print(f'  {tot} messages, {byt / 1e6:.1f} MB in {m["wall_s"]:.1f} s: '
-          f'{tot / m["wall_s"]:.0f} msg/s, {byt / m["wall_s"] / 1e6:.2f} MB/s, lost '
+    print(f'  {tot} records, {byt / 1e6:.1f} MB in {m["wall_s"]:.1f} s: '
+          f'{tot / m["wall_s"]:.0f} records/s, {byt / m["wall_s"] / 1e6:.2f} MB/s, lost '
           f'{m["lost_messages"]}')
     t0 = time.monotonic()
     info(out / 'ls' / 'run01')

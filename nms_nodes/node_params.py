@@ -67,6 +67,9 @@ SPECS: dict[str, dict[str, Spec]] = {
         'servo_zeta': Spec('double', 'position-mode loop damping ratio', 0.1, 5.0),
         'watchdog_cycles': Spec('int', 'realtime: cycles without a pilot moment before the '
                                 'safe state', 1, 100),
+        'rate_fault_fraction': Spec('double', 'realtime: fraction of late cycles in any 1 s '
+                                    'that stops the run (the loop misses its rate)', 0.01,
+                                    1.0),
         'lockstep_watchdog_s': Spec('double', 'lockstep: seconds without a pilot moment '
                                     'before the safe state', 0.1, 600.0),
         **_multisine('i1', 'amp_N', 'N at the grip'),

@@ -221,3 +221,31 @@ def test_no_orphans_when_the_orchestrator_is_terminated_or_killed(tmp_path, doma
         assert rc == 1 and 'terminated by SIGTERM' in err, err
         assert 'terminated by SIGTERM' in B.manifest(tmp_path / 'run01')['aborted']
     assert_no_orphans(tmp_path)
+
+
+def test_realtime_loop_missing_its_rate_aborts(tmp_path, domain_id):
+    """Real time: the arm is slowed (SIGSTOP 8 ms / SIGCONT 6 ms, so it misses about half the
+    cycles but never the watchdog's 8 in a row); rate supervision stops the run: safe state,
+    one-line reason, no orphans."""
+    proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
+                         'measure_s=600.0')
+    arm = node_pids(tmp_path)['arm_plant']
+    t_end = time.monotonic() + 20.0
+    try:
+        while proc.poll() is None and time.monotonic() < t_end:  # the fault being injected
+            os.kill(arm, signal.SIGSTOP)
+            time.sleep(0.008)
+            os.kill(arm, signal.SIGCONT)
+            time.sleep(0.006)
+    except ProcessLookupError:  # the abort has ended the arm
+        pass
+    finally:
+        try:
+            os.kill(arm, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    rc, err = finish(proc)
+    assert rc == 1 and 'stick_servo: rate:' in err and 'cycles late' in err, err
+    m = B.manifest(tmp_path / 'run01')
+    assert abs(m['faults']['stick_servo']['safe']['xd_s_rest']) < 1e-3
+    assert_no_orphans(tmp_path)

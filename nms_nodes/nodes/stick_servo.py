@@ -7,7 +7,9 @@ and late ticks (moment not yet there when the timer fires) are reported.
 Safety: the stick enters its safe state (no disturbance, pilot moment ignored, braked to
 rest on a critically damped position hold) on an emergency stop (topic or Trigger service
 ``/nms/estop``), when the watchdog sees no pilot moment for ``watchdog_cycles`` cycles
-(real time) or ``lockstep_watchdog_s`` (lock-step), and at the end of every run. Position,
+(real time) or ``lockstep_watchdog_s`` (lock-step), when more than ``rate_fault_fraction``
+of the cycles in any second are late (the loop misses its rate), and at the end of every
+run. Position,
 rate and moment limits are enforced every cycle by the core.
 """
 
@@ -47,6 +49,10 @@ class StickServoNode(CoreNode):
         self.late = 0
         self.consecutive_late = 0
         self.max_late_run = 0
+        # rate supervision: late cycles among the last second's
+        self.late_window = deque(maxlen=max(1, int(round(self.values['rate_hz']))))
+        self.late_in_window = 0
+        self.max_late_in_window = 0
         self.sent_at = np.zeros(int(cmd['n_ticks']) + 1)
         self.latency = []
         if self.pacer is not None:
@@ -82,13 +88,24 @@ class StickServoNode(CoreNode):
     def _pace(self):
         if self.core is None:
             return
+        late = not self.pending and not self.core.done
+        if len(self.late_window) == self.late_window.maxlen:
+            self.late_in_window -= self.late_window[0]
+        self.late_window.append(late)
+        self.late_in_window += late
+        self.max_late_in_window = max(self.max_late_in_window, self.late_in_window)
+        if late:
+            self.late += 1
+            self.consecutive_late += 1
+            self.max_late_run = max(self.max_late_run, self.consecutive_late)
+            if self.consecutive_late >= self.values['watchdog_cycles']:
+                self.fault(f'watchdog: no pilot moment for {self.consecutive_late} cycles')
+            elif self.late_in_window > self.values['rate_fault_fraction'] * \
+                    self.late_window.maxlen:
+                self.fault(f'rate: {self.late_in_window} of the last '
+                           f'{self.late_window.maxlen} cycles late')
+            return
         if not self.pending:
-            if not self.core.done:
-                self.late += 1
-                self.consecutive_late += 1
-                self.max_late_run = max(self.max_late_run, self.consecutive_late)
-                if self.consecutive_late >= self.values['watchdog_cycles']:
-                    self.fault(f'watchdog: no pilot moment for {self.consecutive_late} cycles')
             return
         topic, rec = self.pending.popleft()
         self.publish(topic, rec)
@@ -170,6 +187,7 @@ class StickServoNode(CoreNode):
                 'jitter_max_ms': 1e3 * float(dev.max()),
                 'late_ticks': self.late,
                 'longest_late_run': self.max_late_run,  # what the watchdog compares
+                'most_late_per_s': self.max_late_in_window,  # what rate supervision compares
                 'missed_cycles': int(np.sum(period > 1.5 * h)),
             }
         return out
