@@ -3,7 +3,8 @@
 Repeats the 8-run experiment of one configuration with independent remnant seeds and
 prints, per parameter, the mean of (estimate - true)/sd (bias in sd units; ~0 if unbiased),
 the spread of the estimates divided by the mean reported sd (1 if the Fisher sd is right),
-and the mean relative error. Usage: python bench/identification_mc.py S ST [--reps 10]
+and the mean relative error.
+Usage: python bench/identification_mc.py S ST [--reps 10] [--variance runs|noise|pooled]
 """
 
 import argparse
@@ -30,6 +31,10 @@ def main():
     ap.add_argument('stick', type=int)
     ap.add_argument('--reps', type=int, default=10)
     ap.add_argument('--runs', type=int, default=8)
+    ap.add_argument('--variance', nargs='+', default=['runs'],
+                    choices=('runs', 'noise', 'pooled'),
+                    help='how the describing-function variances (the fit weights) are made; '
+                         'several: each on the same simulated runs')
     a = ap.parse_args()
     key = (a.subject, a.stick)
     subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
@@ -38,23 +43,25 @@ def main():
     seeds = [(key, 1000 + i) for i in range(a.reps * a.runs)]
     with ProcessPoolExecutor(2) as ex:
         runs = list(ex.map(_run, seeds))
-    est, sds = [], []
-    for r in range(a.reps):
-        df = estimate(runs[r * a.runs:(r + 1) * a.runs], spec_i1(stick.lever).k, spec_i2().k)
-        res = fit(df, subj, stick)
-        est.append(res.values)
-        sds.append(res.sd)
-    est, sds = np.array(est), np.array(sds)
-    true = np.array([P.SOFTWARE[key][n] for n in res.names])
-    print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs in {time.time() - t0:.0f} s')
-    print(f'{"param":8s} {"true":>8s} {"mean est":>9s} {"bias/sd":>8s} {"spread/sd":>10s} '
-          f'{"mean |rel err|":>15s}')
-    for i, n in enumerate(res.names):
-        z = (est[:, i] - true[i]) / sds[:, i]
-        print(f'{n:8s} {true[i]:8.4f} {est[:, i].mean():9.4f} {z.mean():+8.2f} '
-              f'{est[:, i].std(ddof=1) / sds[:, i].mean():10.2f} '
-              f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
-
+    for variance in a.variance:
+        est, sds = [], []
+        for r in range(a.reps):
+            df = estimate(runs[r * a.runs:(r + 1) * a.runs], spec_i1(stick.lever).k,
+                          spec_i2().k, variance=variance)
+            res = fit(df, subj, stick)
+            est.append(res.values)
+            sds.append(res.sd)
+        est, sds = np.array(est), np.array(sds)
+        true = np.array([P.SOFTWARE[key][n] for n in res.names])
+        print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs ({time.time() - t0:.0f} s), '
+              f'variance from {variance}')
+        print(f'{"param":8s} {"true":>8s} {"mean est":>9s} {"bias/sd":>8s} {"spread/sd":>10s} '
+              f'{"mean |rel err|":>15s}')
+        for i, n in enumerate(res.names):
+            z = (est[:, i] - true[i]) / sds[:, i]
+            print(f'{n:8s} {true[i]:8.4f} {est[:, i].mean():9.4f} {z.mean():+8.2f} '
+                  f'{est[:, i].std(ddof=1) / sds[:, i].mean():10.2f} '
+                  f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
 
 if __name__ == '__main__':
     main()

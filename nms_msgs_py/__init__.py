@@ -6,6 +6,12 @@ Custom .msg packages cannot be built from PyPI, so every data topic carries a
 Every record starts with ``tick`` (sample counter, exact in a double up to 2**53) and ``t``
 (sample time in s, ``tick * dt``), so a lost or reordered message is detected from the tick.
 
+A message holds one record (``dim = [(label, size, size)]``) or a block of ``n`` consecutive
+records (``dim = [(label, n, n * size), ('field', size, size)]``, row-major);
+:func:`nms_msgs_py.cdr.records` returns either as an ``(n, size)`` array and
+:class:`nms_msgs_py.cdr.MultiArrayEncoder` writes them. Which topics go in blocks, and how
+long, is decided per run (``nms_nodes.science.roll_tracking.block_sizes``).
+
 This module imports no ROS code: offline tools and tests use it with rclpy absent.
 """
 
