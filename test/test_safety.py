@@ -249,3 +249,19 @@ def test_realtime_loop_missing_its_rate_aborts(tmp_path, domain_id):
     m = B.manifest(tmp_path / 'run01')
     assert abs(m['faults']['stick_servo']['safe']['xd_s_rest']) < 1e-3
     assert_no_orphans(tmp_path)
+
+
+def test_exit_deadline_ends_a_stuck_process():
+    """A node whose teardown hangs (here: a sleep, as rclpy's would in C) still exits after
+    the deadline, with its own exit code and its Python stack in its log."""
+    script = ('import time, types\n'
+              'from nms_nodes.nodes.common import exit_deadline\n'
+              'node = types.SimpleNamespace(exit_code=7)\n'
+              'exit_deadline(node, 0.3)\n'
+              'exit_deadline(node, 60.0)  # armed once: the first deadline stands\n'
+              'time.sleep(60)\n')
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 7 and time.monotonic() - t0 < 20
+    assert 'time.sleep(60)' in res.stderr or '<string>' in res.stderr, res.stderr

@@ -8,9 +8,11 @@ events; the orchestrator treats a node silent for ``hang_timeout_s`` as hung.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import os
 import sys
+import threading
 import time
 
 import numpy as np
@@ -28,6 +30,7 @@ from nms_msgs_py.contract import QosSpec
 from nms_nodes import node_params as NP
 
 HEARTBEAT_S = 0.1  # status period; the orchestrator aborts after hang_timeout_s (0.8 s)
+TEARDOWN_S = 3.0   # longest a node may take to destroy its ROS objects after its last run
 
 _TYPES = {
     'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
@@ -199,6 +202,7 @@ class CoreNode(Node):
                 self.status('ready')
         elif op == 'shutdown':
             self.finished = True
+            exit_deadline(self, TEARDOWN_S)
 
     def prepare(self, cmd: dict):
         """Hook: per-run set-up beyond the core (e.g. pacing)."""
@@ -276,6 +280,22 @@ class CoreNode(Node):
         return True
 
 
+def exit_deadline(node, seconds: float):
+    """End the process ``seconds`` from now whatever it is doing (once armed, for good).
+
+    rclpy with Fast DDS can deadlock in its teardown now and then (seen once in ~25 full
+    test runs: SIGINT and SIGTERM no longer reached Python, the orchestrator had to SIGKILL).
+    Armed when the orchestrator asks for shutdown, with the work done: a stuck process logs
+    its Python stack to its log and exits with its own exit code.
+    """
+    if getattr(node, '_exit_timer', None) is not None:
+        return
+    faulthandler.dump_traceback_later(seconds, exit=False)
+    node._exit_timer = threading.Timer(seconds + 0.5, lambda: os._exit(node.exit_code))
+    node._exit_timer.daemon = True
+    node._exit_timer.start()
+
+
 def run(node_cls, args=None) -> int:
     """Process entry: init, build the node (parameter errors: one line, exit 2), spin until
     ``node.finished``; ``node.on_exit()`` (if any) runs before the node is destroyed."""
@@ -298,6 +318,7 @@ def run(node_cls, args=None) -> int:
     finally:
         if hasattr(node, 'on_exit'):
             node.on_exit()
+        exit_deadline(node, TEARDOWN_S)
         node.destroy_node()
         rclpy.try_shutdown()
     return node.exit_code

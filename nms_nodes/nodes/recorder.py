@@ -21,7 +21,8 @@ from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import CdrError, records
-from nms_nodes.nodes.common import descriptor, HEARTBEAT_S, qos_profile, run
+from nms_nodes.nodes.common import (descriptor, exit_deadline, HEARTBEAT_S, qos_profile, run,
+                                    TEARDOWN_S)
 from nms_nodes import node_params as NP
 
 
@@ -187,6 +188,7 @@ class RecorderNode(Node):
         elif op == 'shutdown':
             self._close(aborted='shutdown')
             self.finished = True
+            exit_deadline(self, TEARDOWN_S)
 
 
 def main(args=None):
