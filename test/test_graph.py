@@ -62,6 +62,13 @@ def test_runs_are_bags_with_manifest(short_runs):
         assert m['config']['experiment']['subject'] == 'subject3'
         assert m['config']['subject']['K_p'] == 0.52
         assert m['software']['nms']
+    # every state transition of every node is in its log, in order
+    for node in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display'):
+        log = (out / 'logs' / f'{node}.log').read_text()
+        steps = ['connecting -> ready', 'ready -> armed (run 0)', 'armed -> running (run 0)',
+                 'running -> done (run 0)', 'done -> armed (run 1)', 'running -> done (run 1)']
+        at = [log.find(f'state {t}') for t in steps]
+        assert -1 not in at and at == sorted(at), (node, log)
 
 
 def test_bag_readable_by_anyreader_and_mcap(short_runs):

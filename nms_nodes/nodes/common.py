@@ -74,6 +74,16 @@ def realtime_priority(priority: int) -> str:
     return f'SCHED_FIFO {priority}' if priority > 0 else 'SCHED_OTHER'
 
 
+def log_transition(node, body: dict):
+    """Log a change of the node's state to its log (the status topic, recorded in every
+    bag, carries each state anyway)."""
+    if body['state'] != getattr(node, '_logged_state', None):
+        why = f': {body["reason"]}' if 'reason' in body else ''
+        node.get_logger().info(f'state {getattr(node, "_logged_state", None)} -> '
+                               f'{body["state"]} (run {body["run"]}){why}')
+        node._logged_state = body['state']
+
+
 class _Stats:
     """Running statistics of per-step compute time (s)."""
 
@@ -159,6 +169,7 @@ class CoreNode(Node):
                 'tick': getattr(self.core, 'k', None), **extra}
         if self.state == 'error':
             body.setdefault('reason', getattr(self, 'reason', f'{self.NODE}: error'))
+        log_transition(self, body)
         self.status_pub.publish(String(data=json.dumps(body)))
         self._last_status = time.monotonic()
 

@@ -21,8 +21,8 @@ from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import CdrError, records
-from nms_nodes.nodes.common import (descriptor, exit_deadline, HEARTBEAT_S, qos_profile, run,
-                                    TEARDOWN_S)
+from nms_nodes.nodes.common import (descriptor, exit_deadline, HEARTBEAT_S, log_transition,
+                                    qos_profile, run, TEARDOWN_S)
 from nms_nodes import node_params as NP
 
 
@@ -96,6 +96,7 @@ class RecorderNode(Node):
                 'run': self.run['run'] if self.run else None,
                 'tick': min((lg.next_tick for lg in self.logs.values()), default=None),
                 **extra}
+        log_transition(self, body)
         self.status_pub.publish(String(data=json.dumps(body)))
         self._last_status = time.monotonic()
 
