@@ -62,6 +62,8 @@ def test_runs_are_bags_with_manifest(short_runs):
         assert m['config']['experiment']['subject'] == 'subject3'
         assert m['config']['subject']['K_p'] == 0.52
         assert m['software']['nms']
+        end = m['nodes']['stick_servo']['stats']['end_state']  # each run ends safe, at rest
+        assert end['safe'] and abs(end['xd_s']) < 1e-3
     # every state transition of every node is in its log, in order
     for node in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display'):
         log = (out / 'logs' / f'{node}.log').read_text()
