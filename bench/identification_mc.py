@@ -4,11 +4,13 @@ Repeats the 8-run experiment of one configuration with independent remnant seeds
 prints, per parameter, the mean of (estimate - true)/sd (bias in sd units; ~0 if unbiased),
 the spread of the estimates divided by the mean reported sd (1 if the Fisher sd is right),
 and the mean relative error.
-Usage: python bench/identification_mc.py S ST [--reps 10] [--variance runs|noise|pooled]
+Usage: python bench/identification_mc.py S ST [--reps 10] [--variance runs|noise|pooled ...]
+       [--skip-low N ...]
 """
 
 import argparse
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 import time
 
 import numpy as np
@@ -35,6 +37,8 @@ def main():
                     choices=('runs', 'noise', 'pooled'),
                     help='how the describing-function variances (the fit weights) are made; '
                          'several: each on the same simulated runs')
+    ap.add_argument('--skip-low', type=int, nargs='+', default=[0],
+                    help='leave the lowest N frequency pairs out of J (several: each)')
     a = ap.parse_args()
     key = (a.subject, a.stick)
     subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
@@ -43,18 +47,22 @@ def main():
     seeds = [(key, 1000 + i) for i in range(a.reps * a.runs)]
     with ProcessPoolExecutor(2) as ex:
         runs = list(ex.map(_run, seeds))
-    for variance in a.variance:
+    for variance, skip in [(v, n) for v in a.variance for n in a.skip_low]:
         est, sds = [], []
         for r in range(a.reps):
             df = estimate(runs[r * a.runs:(r + 1) * a.runs], spec_i1(stick.lever).k,
                           spec_i2().k, variance=variance)
+            if skip:  # a huge variance takes a pair out of J
+                df = replace(df, **{n: np.where(np.arange(len(getattr(df, n))) < skip, 1e30,
+                                                getattr(df, n))
+                                    for n in ('var_e1', 'var_x1', 'var_e2', 'var_x2')})
             res = fit(df, subj, stick)
             est.append(res.values)
             sds.append(res.sd)
         est, sds = np.array(est), np.array(sds)
         true = np.array([P.SOFTWARE[key][n] for n in res.names])
         print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs ({time.time() - t0:.0f} s), '
-              f'variance from {variance}')
+              f'variance from {variance}, lowest {skip} pairs left out')
         print(f'{"param":8s} {"true":>8s} {"mean est":>9s} {"bias/sd":>8s} {"spread/sd":>10s} '
               f'{"mean |rel err|":>15s}')
         for i, n in enumerate(res.names):
@@ -62,6 +70,9 @@ def main():
             print(f'{n:8s} {true[i]:8.4f} {est[:, i].mean():9.4f} {z.mean():+8.2f} '
                   f'{est[:, i].std(ddof=1) / sds[:, i].mean():10.2f} '
                   f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
+        z = (est - true) / sds
+        print(f'within 2 sd: {np.mean(np.abs(z) <= 2):.2f}, within 15 %: '
+              f'{np.mean(np.abs(est / true - 1) <= 0.15):.2f}')
 
 if __name__ == '__main__':
     main()
