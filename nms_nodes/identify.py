@@ -23,7 +23,8 @@ from nms_nodes.node_params import i1_signal, i2_signal
 from nms_nodes.science import params as P
 from nms_nodes.science.closed_form import H_e_H_x
 from nms_nodes.science.describing import estimate
-from nms_nodes.science.identification import FREE_DEFAULT, fit, IdentificationError
+from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_warnings,
+                                             IdentificationError)
 from nms_nodes.science.stability import closed_loop
 
 SIGNALS = ('e', 'x_s', 'm_s', 'i_1', 'i_2')
@@ -172,6 +173,7 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         'H_x': {'i_1': cplx(df.H_x1, df.var_x1), 'i_2': cplx(df.H_x2, df.var_x2)},
         'parameters': params,
         'correlation': {'names': list(res.names), 'matrix': res.corr.tolist()},
+        'warnings': fit_warnings(res),
         'J': res.J, 'n_residuals': res.n_residuals, 'iterations': res.iterations,
         'stability': res.stability.as_dict(),
         'true_stability': true_stab,
@@ -263,8 +265,9 @@ def write_report(result: dict, out: Path) -> list[Path]:
     md += [f'| {" | ".join(r)} |' for r in rows]
     verdict = 'stable' if st['stable'] else 'UNSTABLE'
     md += ['', f'Closed loop with the fitted values: **{verdict}**'
-           f' (largest real part of the roots {st["max_real_part"]:.3f} 1/s).', '',
-           '![Bode plots](bode.png)', '']
+           f' (largest real part of the roots {st["max_real_part"]:.3f} 1/s).', '']
+    md += [f'- Warning: {w}' for w in result.get('warnings', [])]
+    md += ['', '![Bode plots](bode.png)', '']
     (out / 'summary.md').write_text('\n'.join(md))
     tr = ''.join('<tr>' + ''.join(f'<td>{html.escape(c)}</td>' for c in r) + '</tr>'
                  for r in rows)
@@ -311,4 +314,5 @@ def summary_text(res: dict) -> str:
         t = p.get('true')
         lines.append(f'  {n:8s} {p["value"]:10.4f} {p["sd"]:9.4f} '
                      + (f'{t:9.4f} {(p["value"] - t) / p["sd"]:+6.2f}' if t is not None else ''))
+    lines += [f'  warning: {w}' for w in res.get('warnings', [])]
     return '\n'.join(lines)

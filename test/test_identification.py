@@ -6,8 +6,8 @@ import pytest
 
 from nms_nodes.science import params as P
 from nms_nodes.science.describing import DescribingFunctions, estimate
-from nms_nodes.science.identification import (FREE_DEFAULT, fit, IdentificationError,
-                                              model_df)
+from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_warnings,
+                                              IdentificationError, model_df)
 from nms_nodes.science.multisine import spec_i1, spec_i2
 from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
 from nms_nodes.science.stability import closed_loop, pade
@@ -76,6 +76,25 @@ def test_fit_sd_scales_with_noise():
     a = fit(_df_from_model(subj, stick, 0.01), subj, stick)
     b = fit(_df_from_model(subj, stick, 0.02), subj, stick)
     assert_allclose(b.sd / a.sd, 2.0, rtol=1e-3)
+
+
+def test_fit_warnings_say_what_the_data_do_not_determine():
+    """Clean data: no warning. A value on its search bound, an inseparable pair and a
+    parameter with a large relative sd each get a warning naming it (a real S2 st1 data set
+    gave K_p = 100 at the bound with K_f = 0.002, the global minimum of J)."""
+    from dataclasses import replace
+    subj, stick = subject((3, 1)), P.StickParams.from_table(1)
+    res = fit(_df_from_model(subj, stick, 0.01), subj, stick)
+    assert fit_warnings(res) == []
+    corr = res.corr.copy()
+    corr[0, 4] = corr[4, 0] = -0.995
+    bad = replace(res, values=np.array([100.0, 0.2, 1.0, 0.4, 0.002]),
+                  sd=np.array([1.0, 0.01, 0.01, 0.01, 0.005]), corr=corr)
+    w = fit_warnings(bad)
+    assert any(x.startswith('K_p = 100 is at its search bound') for x in w), w
+    assert any('K_p and K_f are nearly interchangeable' in x and '-0.995' in x for x in w), w
+    assert any(x.startswith('K_f: sd is 250 %') for x in w), w
+    assert len(w) == 3
 
 
 def test_fit_configurable_free_set():

@@ -72,6 +72,38 @@ class Fit:
     model: tuple  # (H_e1, H_x1, H_e2, H_x2) at the optimum, as compared with the data
 
 
+def bounds(name: str) -> tuple[float, float]:
+    """Search box of a free parameter (natural units)."""
+    return (0.01 if name == 'dt_p' else 1e-3,
+            2.0 if name.startswith(('tau', 'dt')) else 100.0)
+
+
+def fit_warnings(fit: 'Fit', corr_limit: float = 0.99, rel_sd_limit: float = 0.5) -> list:
+    """What a user must know before trusting the values: a parameter on its search bound,
+    pairs the data cannot separate (|correlation| > corr_limit), and parameters whose sd is
+    more than ``rel_sd_limit`` of their value. The values are still the minimum of J; these
+    say which of them the data do not determine."""
+    out = []
+    for i, n in enumerate(fit.names):
+        lo, hi = bounds(n)
+        v = fit.values[i]
+        if v <= lo * 1.01 or v >= hi / 1.01:
+            out.append(f'{n} = {v:.4g} is at its search bound [{lo:g}, {hi:g}]: the data '
+                       f'do not determine it')
+    for i in range(len(fit.names)):
+        for j in range(i + 1, len(fit.names)):
+            c = fit.corr[i, j]
+            if abs(c) > corr_limit:
+                out.append(f'{fit.names[i]} and {fit.names[j]} are nearly interchangeable in '
+                           f'these data (correlation {c:+.3f}): trust their combination more '
+                           f'than either')
+    for i, n in enumerate(fit.names):
+        if fit.sd[i] > rel_sd_limit * abs(fit.values[i]):
+            out.append(f'{n}: sd is {100 * fit.sd[i] / abs(fit.values[i]):.0f} % of the '
+                       f'value: not identified at this noise level (more runs help)')
+    return out
+
+
 def _weights(df: DescribingFunctions):
     var = np.concatenate([df.var_e1, df.var_x1, df.var_e2, df.var_x2])
     if not np.all(np.isfinite(var)) or np.any(var <= 0):
@@ -97,8 +129,7 @@ def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
     data = np.concatenate([df.H_e1, df.H_x1, df.H_e2, df.H_x2])
     s0 = {**START, **(start or {})}
     x0 = np.log([s0[n] for n in free])
-    lo = np.log([1e-3 if n != 'dt_p' else 0.01 for n in free])
-    hi = np.log([100.0 if not n.startswith(('tau', 'dt')) else 2.0 for n in free])
+    lo, hi = (np.log(b) for b in zip(*(bounds(n) for n in free)))
 
     def model(theta):
         subj = with_values(subject, dict(zip(free, theta)))
