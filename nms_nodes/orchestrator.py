@@ -196,12 +196,7 @@ class Orchestrator:
         now = time.monotonic()
         # nodes report at 10 Hz, also from their data path when busy; in real time the
         # stick's own watchdog (a few cycles) is what protects the person
-        limit = self.exp.values['hang_timeout_s']
         for p in self.procs.values():
-            seen = p.status.get('received')
-            if seen is not None and now - seen > limit:
-                raise ExperimentError(f'{p.name} stopped responding (no status for '
-                                      f'{now - seen:.1f} s)')
             rc = p.popen.poll()
             if rc is not None:
                 tail = p.tail()
@@ -209,6 +204,15 @@ class Orchestrator:
                                       + (f': {tail}' if tail else ''))
             if p.fault:
                 raise ExperimentError(p.fault.get('reason', f'{p.name} reported an error'))
+        limit = self.exp.values['hang_timeout_s']
+        silent = [(now - p.status['received'], p.name) for p in self.procs.values()
+                  if p.status.get('received') is not None]
+        quiet, name = max(silent, default=(0.0, ''))
+        if quiet > limit:
+            # one stopped process can silence others (seen: the stick fell silent after the
+            # controller was stopped, likely through Fast DDS shared memory): the one
+            # silent longest is the cause
+            raise ExperimentError(f'{name} stopped responding (no status for {quiet:.1f} s)')
 
     def _wait(self, what: str, cond, timeout: float, progress=None):
         end = time.monotonic() + timeout
