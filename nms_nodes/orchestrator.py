@@ -267,7 +267,6 @@ class Orchestrator:
                 and self.procs['recorder'].report.get('run') == r \
                 and all(p.report.get('run') == r for p in self.procs.values())
 
-        t0 = time.monotonic()
         try:
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
                        bag=str(bag), blocks=NP.message_blocks(self.params, v['block_ticks']),

@@ -28,6 +28,7 @@ from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_msgs_py.contract import QosSpec
 from nms_nodes import node_params as NP
+from nms_nodes.science.roll_tracking import Blocker
 
 HEARTBEAT_S = 0.1  # status period; the orchestrator aborts after hang_timeout_s (0.8 s)
 TEARDOWN_S = 3.0   # longest a node may take to destroy its ROS objects after its last run
@@ -131,7 +132,7 @@ class CoreNode(Node):
         self.exit_code = 0
         self.stats = _Stats()
         self.counts: dict[str, int] = {}
-        self.blocks: dict[str, int] = {}
+        self.blocker = Blocker({}, 0)
         self.sched = 'SCHED_OTHER'
         self.t_go = 0.0
         self.t_done = 0.0
@@ -195,10 +196,8 @@ class CoreNode(Node):
             if prio or self.sched != 'SCHED_OTHER':
                 self.sched = realtime_priority(prio)
             self.counts = {tp.name: 0 for tp in self.published}
-            self.blocks = {k: int(b) for k, b in cmd.get('blocks', {}).items()}
-            self.held = {}
-            self.last_tick = {tp.name: tp.records_per_run(int(cmd['n_ticks'])) - 1
-                              for tp in self.published}
+            self.blocker = Blocker({k: int(b) for k, b in cmd.get('blocks', {}).items()},
+                                   int(cmd['n_ticks']))
             self.prepare(cmd)
             self.status('armed')
         elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
@@ -255,16 +254,12 @@ class CoreNode(Node):
         """Publish records; a topic with a block size > 1 goes out in blocks of that many
         (and with its last record), see ``roll_tracking.block_sizes``."""
         for topic, rec in out:
-            n = self.blocks.get(topic, 1)
-            if n == 1:
-                self.publish(topic, rec)
-                continue
-            held = self.held.setdefault(topic, [])
-            held.append(rec)
-            if len(held) >= n or int(rec[0]) == self.last_tick[topic]:
-                self.pubs[topic].publish(self._encode[topic](np.stack(held)))
-                self.counts[topic] += len(held)
-                held.clear()
+            ready = self.blocker.add(topic, rec)
+            if len(ready) == 1:
+                self.publish(topic, ready[0])
+            elif ready:
+                self.pubs[topic].publish(self._encode[topic](np.stack(ready)))
+                self.counts[topic] += len(ready)
 
     def publish(self, topic: str, rec: np.ndarray):
         self.pubs[topic].publish(self._encode[topic](rec))

@@ -9,8 +9,8 @@ rest on a critically damped position hold) on an emergency stop (topic or Trigge
 ``/nms/estop``), when the watchdog sees no pilot moment for ``watchdog_cycles`` cycles
 (real time) or ``lockstep_watchdog_s`` (lock-step), when more than ``rate_fault_fraction``
 of the cycles in any second are late (the loop misses its rate), and at the end of every
-run. Position,
-rate and moment limits are enforced every cycle by the core.
+run. The core enforces the position, velocity, acceleration, moment and moment-rate limits
+every cycle.
 """
 
 from collections import deque

@@ -90,6 +90,30 @@ def block_sizes(dt_n: float, dt_p: float, h: float, max_block: int) -> dict[str,
     return {STICK_T: 1, ARM_T: 1, CTRL_T: b_c, CMD_T: b_p, DISP_T: max_block}
 
 
+class Blocker:
+    """Groups a run's outgoing records into the messages they go out in: a topic's records
+    are held until ``sizes[topic]`` (default 1) are there or the topic's last record of the
+    run is; the nodes and :func:`simulate` share this rule."""
+
+    def __init__(self, sizes: dict[str, int], n_ticks: int):
+        from nms_msgs_py import topic_by_name
+        self.sizes, self.n_ticks, self._topic = sizes, n_ticks, topic_by_name
+        self._held: dict[str, list] = {}
+        self._last: dict[str, int] = {}
+
+    def add(self, topic: str, rec: np.ndarray) -> list[np.ndarray]:
+        """Hold ``rec``; returns the records to send now (none, or a whole block)."""
+        last = self._last.get(topic)
+        if last is None:
+            last = self._last[topic] = self._topic(topic).records_per_run(self.n_ticks) - 1
+        held = self._held.setdefault(topic, [])
+        held.append(rec)
+        if len(held) < self.sizes.get(topic, 1) and int(rec[0]) != last:
+            return []
+        self._held[topic] = []
+        return held
+
+
 def _expect(topic: str, rec: np.ndarray, expected: int) -> int:
     k = int(rec[0])
     if k != expected:
@@ -210,18 +234,18 @@ class StickCore:
         x0, v0 = float(self.x[0]), float(self.x[1])
         xm, vm = float(x[0]), float(x[1])
         lo, hi = max(v0 - al * h, -vl), min(v0 + al * h, vl)
-        # braking curve for the trapezoid position x0 + (v0 + v) h / 2, both directions
         margin = al * h * h / 8.0
+        inside = (lo <= vm <= hi and abs(xm) <= xl
+                  and vm * vm / (2.0 * al) + margin <= xl - xm * math.copysign(1.0, vm))
+        if inside:
+            return x
 
+        # braking curve for the trapezoid position x0 + (v0 + v) h / 2, both directions
         def v_brake(dist):  # largest v >= 0 with v^2 / (2 a) + v h / 2 <= dist
             return al * (math.sqrt(0.25 * h * h + 2.0 * max(dist, 0.0) / al) - 0.5 * h)
 
         up = v_brake(xl - x0 - 0.5 * v0 * h - margin)
         down = -v_brake(xl + x0 + 0.5 * v0 * h - margin)
-        inside = (lo <= vm <= hi and abs(xm) <= xl
-                  and vm * vm / (2.0 * al) + margin <= xl - xm * math.copysign(1.0, vm))
-        if inside:
-            return x
         v = min(max(vm, lo), hi)
         if v != vm:
             self.status |= ACCEL_LIMIT if abs(vm - v0) > al * h else VELOCITY_LIMIT
@@ -431,20 +455,12 @@ def simulate(cores: Cores, blocks: dict[str, int] | None = None) -> dict[str, np
     would make the graph wait forever raises RuntimeError. Returns {topic: (n_records,
     layout size) array} in publication order.
     """
-    from nms_msgs_py import topic_by_name
-    blocks = blocks or {}
-    last = {tp: topic_by_name(tp).records_per_run(cores.stick_servo.run.n_ticks) - 1
-            for tp in cores.consumers.keys() | {DISP_T}}
-    pending: dict[str, list] = {}
+    blocker = Blocker(blocks or {}, cores.stick_servo.run.n_ticks)
     queue: deque = deque()
 
     def emit(out):
         for topic, rec in out:
-            held = pending.setdefault(topic, [])
-            held.append(rec)
-            if len(held) >= blocks.get(topic, 1) or int(rec[0]) == last[topic]:
-                queue.extend((topic, r) for r in held)
-                held.clear()
+            queue.extend((topic, r) for r in blocker.add(topic, rec))
 
     emit(cores.stick_servo.start() + cores.pilot_display.start())
     recs: dict[str, list] = {}
