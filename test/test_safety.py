@@ -265,3 +265,18 @@ def test_exit_deadline_ends_a_stuck_process():
                          timeout=30)
     assert res.returncode == 7 and time.monotonic() - t0 < 20
     assert 'time.sleep(60)' in res.stderr or '<string>' in res.stderr, res.stderr
+
+
+def test_exit_deadline_ends_a_process_stuck_with_the_gil():
+    """Teardown stuck inside a call that holds the GIL (here a catastrophic regex, as a C
+    destructor waiting on a lock would): the stack still reaches the log and SIGALRM ends
+    the process."""
+    script = ('import re, types\n'
+              'from nms_nodes.nodes.common import exit_deadline\n'
+              'node = types.SimpleNamespace(exit_code=0)\n'
+              'exit_deadline(node, 0.3)\n'
+              "re.match('(a+)+$', 'a' * 60 + 'b')\n")
+    res = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == -signal.SIGALRM, (res.returncode, res.stderr)
+    assert 'Timeout' in res.stderr and '<string>' in res.stderr, res.stderr

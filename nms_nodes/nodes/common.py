@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import faulthandler
 import json
+import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -289,10 +291,12 @@ class CoreNode(Node):
 def exit_deadline(node, seconds: float):
     """End the process ``seconds`` from now whatever it is doing (once armed, for good).
 
-    rclpy with Fast DDS can deadlock in its teardown now and then (seen once in ~25 full
+    rclpy with Fast DDS can deadlock in its teardown now and then (seen twice in ~30 full
     test runs: SIGINT and SIGTERM no longer reached Python, the orchestrator had to SIGKILL).
     Armed when the orchestrator asks for shutdown, with the work done: a stuck process logs
-    its Python stack to its log and exits with its own exit code.
+    its Python stack to its log (faulthandler's own thread, no GIL needed) and exits with
+    its own exit code. If the stuck call holds the GIL, that exit cannot run either; SIGALRM
+    (no Python handler: the kernel ends the process) is the last resort.
     """
     if getattr(node, '_exit_timer', None) is not None:
         return
@@ -300,11 +304,13 @@ def exit_deadline(node, seconds: float):
     node._exit_timer = threading.Timer(seconds + 0.5, lambda: os._exit(node.exit_code))
     node._exit_timer.daemon = True
     node._exit_timer.start()
+    signal.alarm(math.ceil(seconds) + 2)
 
 
 def run(node_cls, args=None) -> int:
-    """Process entry: init, build the node (parameter errors: one line, exit 2), spin until
-    ``node.finished``; ``node.on_exit()`` (if any) runs before the node is destroyed."""
+    """Process entry: init, build the node (parameter errors: one line, returns 2), spin
+    until ``node.finished``; ``node.on_exit()`` (if any) runs before the node is destroyed,
+    then the process ends with the node's exit code (``os._exit``, see below)."""
     rclpy.init(args=args)
     try:
         node = node_cls()
@@ -327,4 +333,9 @@ def run(node_cls, args=None) -> int:
         exit_deadline(node, TEARDOWN_S)
         node.destroy_node()
         rclpy.try_shutdown()
-    return node.exit_code
+    # Leave without Python destroying rclpy's remaining objects: one such destructor (an
+    # event handler's, as run() returned) deadlocked with the GIL held, in a recorder
+    # whose bag was already closed.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(node.exit_code)
