@@ -2,9 +2,11 @@
 
 For each configuration, 8 runs (remnant on, seeds 1..8, SPEC A6 protocol) are simulated
 in-process (the node graph reproduces these bit for bit, see test/test_graph.py), then the
-describing functions and the fit of ``nms identify roll-tracking`` are applied. Prints, per
-parameter, (estimate - true) / sd and the relative error, and the fraction within 2 sd and
-within 15 %. Usage: python bench/identification.py [--runs 8] [--jobs 2]
+describing functions and the fit of ``nms identify roll-tracking`` are applied, with SPEC
+A6's J and with the ML criterion. Prints, per parameter, (estimate - true) / sd and the
+relative error, the fraction within 2 sd and within 15 %, and the closed-form Cramer-Rao
+sd with the probability it gives of landing within 15 % (what any unbiased estimator can do
+with these runs). Usage: python bench/identification.py [--runs 8] [--jobs 2]
 """
 
 import argparse
@@ -14,8 +16,12 @@ import time
 
 from nms_msgs_py.convert import signals_from_records
 from nms_nodes.science import params as P
-from nms_nodes.science.describing import estimate
-from nms_nodes.science.identification import fit, FREE_DEFAULT
+import numpy as np
+from scipy.stats import norm
+
+from nms_nodes.science.cramer_rao import bound
+from nms_nodes.science.describing import estimate, stick_responses
+from nms_nodes.science.identification import fit, fit_responses, FREE_DEFAULT
 from nms_nodes.science.multisine import spec_i1, spec_i2
 from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
 from nms_nodes.science.stability import closed_loop
@@ -43,33 +49,53 @@ def main():
     with ProcessPoolExecutor(a.jobs) as ex:
         done = list(ex.map(_run, [(k, s) for k in keys for s in range(1, a.runs + 1)]))
     print(f'simulated {len(done)} runs in {time.time() - t0:.0f} s')
-    within2 = within15 = total = 0
-    print(f'{"config":8s} ' + ' '.join(f'{n:>16s}' for n in FREE_DEFAULT) + '   J')
+    p_all = 1.0
+    print('Cramer-Rao sd (% of the true value) for these runs, and P(|error| <= 15 %) at it')
     for key in keys:
-        runs = [r for k, r in done if k == key]
         subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
         stick = P.StickParams.from_table(key[1])
-        t1 = time.time()
-        df = estimate(runs, spec_i1(stick.lever).k, spec_i2().k,
-                      variance='runs' if len(runs) >= 6 else 'pooled')
-        res = fit(df, subj, stick)
-        cells = []
-        for n, v, sd in zip(res.names, res.values, res.sd):
-            tv = P.SOFTWARE[key][n]
-            z, rel = (v - tv) / sd, (v - tv) / tv
-            within2 += abs(z) <= 2
-            within15 += abs(rel) <= 0.15
-            total += 1
-            cells.append(f'{z:+5.1f}sd {100 * rel:+5.0f}%')
-        print(f'S{key[0]} st{key[1]}  ' + ' '.join(f'{c:>16s}' for c in cells)
-              + f'  {res.J:5.1f}  ({time.time() - t1:.1f} s)')
+        b = bound(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs)
+        rel = b.cr / b.values
+        p15 = 2 * norm.cdf(0.15 / rel) - 1
+        p_all *= np.prod(p15)
+        need = int(np.ceil(a.runs * (rel.max() * 1.96 / 0.15) ** 2))
+        print(f'S{key[0]} st{key[1]}  ' + ' '.join(f'{n} {100 * r:5.1f}% ({p:.2f})'
+                                                  for n, r, p in zip(b.names, rel, p15))
+              + f'   runs for 95 % within 15 %: {need}')
+    print(f'P(all {len(keys) * 5} within 15 %) for an efficient unbiased estimator: '
+          f'{p_all:.1e}')
+    for criterion in ('spec', 'ml'):
+        within2 = within15 = total = 0
+        print(f'\ncriterion {criterion}')
+        print(f'{"config":8s} ' + ' '.join(f'{n:>16s}' for n in FREE_DEFAULT) + '   J')
+        for key in keys:
+            runs = [r for k, r in done if k == key]
+            subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
+            stick = P.StickParams.from_table(key[1])
+            k1, k2 = spec_i1(stick.lever).k, spec_i2().k
+            t1 = time.time()
+            if criterion == 'ml':
+                res = fit_responses(stick_responses(runs, k1, k2), subj, stick)
+            else:
+                df = estimate(runs, k1, k2, variance='runs' if len(runs) >= 6 else 'pooled')
+                res = fit(df, subj, stick)
+            cells = []
+            for n, v, sd in zip(res.names, res.values, res.sd):
+                tv = P.SOFTWARE[key][n]
+                z, rel = (v - tv) / sd, (v - tv) / tv
+                within2 += abs(z) <= 2
+                within15 += abs(rel) <= 0.15
+                total += 1
+                cells.append(f'{z:+5.1f}sd {100 * rel:+5.0f}%')
+            print(f'S{key[0]} st{key[1]}  ' + ' '.join(f'{c:>16s}' for c in cells)
+                  + f'  {res.J:5.1f}  ({time.time() - t1:.1f} s)')
+        print(f'within 2 sd: {within2}/{total} = {within2 / total:.2f}; '
+              f'within 15 %: {within15}/{total} = {within15 / total:.2f}')
     for key in P.UNSTABLE_COLUMNS:
         subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
         st = closed_loop(subj, P.StickParams.from_table(key[1]))
         print(f'S{key[0]} st{key[1]}  stability check: {"stable" if st.stable else "UNSTABLE"}'
               f' (max Re {st.max_real:+.3f} 1/s)')
-    print(f'within 2 sd: {within2}/{total} = {within2 / total:.2f}; '
-          f'within 15 %: {within15}/{total} = {within15 / total:.2f}')
 
 
 if __name__ == '__main__':

@@ -3,9 +3,11 @@
 Repeats the 8-run experiment of one configuration with independent remnant seeds and
 prints, per parameter, the mean of (estimate - true)/sd (bias in sd units; ~0 if unbiased),
 the spread of the estimates divided by the mean reported sd (1 if the Fisher sd is right),
-and the mean relative error.
+the efficiency (spread / the closed-form Cramer-Rao sd, 1 at best) and the mean relative
+error, for SPEC A6's J (``spec``, with each --variance and --skip-low) and for the
+maximum-likelihood criterion on the stick responses (``ml``).
 Usage: python bench/identification_mc.py S ST [--reps 10] [--variance runs|noise|pooled ...]
-       [--skip-low N ...]
+       [--skip-low N ...] [--criterion spec ml]
 """
 
 import argparse
@@ -16,8 +18,9 @@ import time
 import numpy as np
 
 from nms_nodes.science import params as P
-from nms_nodes.science.describing import estimate
-from nms_nodes.science.identification import fit
+from nms_nodes.science.cramer_rao import bound
+from nms_nodes.science.describing import estimate, stick_responses
+from nms_nodes.science.identification import fit, fit_responses
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
 from identification import _run as _run_keyed  # noqa: E402  (bench/ is the script dir)
@@ -39,6 +42,7 @@ def main():
                          'several: each on the same simulated runs')
     ap.add_argument('--skip-low', type=int, nargs='+', default=[0],
                     help='leave the lowest N frequency pairs out of J (several: each)')
+    ap.add_argument('--criterion', nargs='+', default=['spec', 'ml'], choices=('spec', 'ml'))
     a = ap.parse_args()
     key = (a.subject, a.stick)
     subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
@@ -47,32 +51,44 @@ def main():
     seeds = [(key, 1000 + i) for i in range(a.reps * a.runs)]
     with ProcessPoolExecutor(2) as ex:
         runs = list(ex.map(_run, seeds))
-    for variance, skip in [(v, n) for v in a.variance for n in a.skip_low]:
+    cr = bound(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs)
+    cases = [('spec', v, n) for v in a.variance for n in a.skip_low] * ('spec' in a.criterion)
+    cases += [('ml', None, 0)] * ('ml' in a.criterion)
+    for criterion, variance, skip in cases:
         est, sds = [], []
         for r in range(a.reps):
-            df = estimate(runs[r * a.runs:(r + 1) * a.runs], spec_i1(stick.lever).k,
-                          spec_i2().k, variance=variance)
-            if skip:  # a huge variance takes a pair out of J
-                df = replace(df, **{n: np.where(np.arange(len(getattr(df, n))) < skip, 1e30,
-                                                getattr(df, n))
-                                    for n in ('var_e1', 'var_x1', 'var_e2', 'var_x2')})
-            res = fit(df, subj, stick)
+            group = runs[r * a.runs:(r + 1) * a.runs]
+            k1, k2 = spec_i1(stick.lever).k, spec_i2().k
+            if criterion == 'ml':
+                res = fit_responses(stick_responses(group, k1, k2), subj, stick)
+            else:
+                df = estimate(group, k1, k2, variance=variance)
+                if skip:  # a huge variance takes a pair out of J
+                    df = replace(df, **{n: np.where(np.arange(len(getattr(df, n))) < skip,
+                                                    1e30, getattr(df, n))
+                                        for n in ('var_e1', 'var_x1', 'var_e2', 'var_x2')})
+                res = fit(df, subj, stick)
             est.append(res.values)
             sds.append(res.sd)
         est, sds = np.array(est), np.array(sds)
         true = np.array([P.SOFTWARE[key][n] for n in res.names])
+        what = ('maximum likelihood on the stick responses' if criterion == 'ml' else
+                f"SPEC A6's J, variance from {variance}, lowest {skip} pairs left out")
         print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs ({time.time() - t0:.0f} s), '
-              f'variance from {variance}, lowest {skip} pairs left out')
+              f'{what}')
         print(f'{"param":8s} {"true":>8s} {"mean est":>9s} {"bias/sd":>8s} {"spread/sd":>10s} '
-              f'{"mean |rel err|":>15s}')
+              f'{"CR sd %":>8s} {"spread/CR":>10s} {"mean |rel err|":>15s}')
         for i, n in enumerate(res.names):
             z = (est[:, i] - true[i]) / sds[:, i]
+            spread = est[:, i].std(ddof=1)
             print(f'{n:8s} {true[i]:8.4f} {est[:, i].mean():9.4f} {z.mean():+8.2f} '
-                  f'{est[:, i].std(ddof=1) / sds[:, i].mean():10.2f} '
+                  f'{spread / sds[:, i].mean():10.2f} {100 * cr.cr[i] / true[i]:8.1f} '
+                  f'{spread / cr.cr[i]:10.2f} '
                   f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
         z = (est - true) / sds
         print(f'within 2 sd: {np.mean(np.abs(z) <= 2):.2f}, within 15 %: '
               f'{np.mean(np.abs(est / true - 1) <= 0.15):.2f}')
+
 
 if __name__ == '__main__':
     main()

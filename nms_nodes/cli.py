@@ -37,7 +37,8 @@ def _identify(args) -> int:
     kw = {'free': free} if free else {}
     run_identify(args.bags, Path(args.out), report=Path(args.report) if args.report else None,
                  table=Path(args.table) if args.table else None, subject_file=args.subject,
-                 bias_correction=not args.no_bias_correction, variance=args.variance, **kw)
+                 bias_correction=not args.no_bias_correction, variance=args.variance,
+                 criterion=args.criterion, **kw)
     print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
     return 0
 
@@ -82,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument('--variance', choices=('auto', 'runs', 'noise', 'pooled'), default='auto',
                     help='variance of the estimates: run-to-run scatter, remnant at '
                     'non-excited bins, or both (auto: runs with 6+ runs, else pooled)')
+    rt.add_argument('--criterion', choices=('spec', 'ml'), default='spec',
+                    help="fit criterion: SPEC A6's J over the describing functions (spec), "
+                    'or the likelihood of the stick responses (ml: reaches the Cramer-Rao '
+                    'bound, several times tighter for some parameters)')
     rt.add_argument('--no-bias-correction', action='store_true',
                     help='compare with the closed form itself, not as seen by the estimator')
     rt.set_defaults(func=_identify)

@@ -166,8 +166,9 @@ EXPERIMENT_KEYS = {
     'stall_timeout_s': (float, 20.0, (0.5, 600.0), 'abort a run with no progress (s)'),
     'hang_timeout_s': (float, 0.8, (0.3, 600.0), 'abort when a node is silent this long (s); '
                        'nodes report at 10 Hz'),
-    'rt_priority': (int, 40, (0, 98), 'realtime clock: SCHED_FIFO priority of the four loop '
-                    'nodes where the system allows it (0: normal scheduling)'),
+    'rt_priority': (int, 40, (0, 97), 'realtime clock: SCHED_FIFO priority of the four loop '
+                    'nodes where the system allows it (0: normal scheduling); the stick runs '
+                    '2 and the arm 1 above it'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),

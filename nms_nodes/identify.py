@@ -22,12 +22,17 @@ from nms_nodes.bag import BagError, manifest, signals
 from nms_nodes.node_params import i1_signal, i2_signal
 from nms_nodes.science import params as P
 from nms_nodes.science.closed_form import H_e_H_x
-from nms_nodes.science.describing import estimate
-from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_warnings,
+from nms_nodes.science.describing import estimate, stick_responses
+from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_responses, fit_warnings,
                                              IdentificationError)
 from nms_nodes.science.stability import closed_loop
 
 SIGNALS = ('e', 'x_s', 'm_s', 'i_1', 'i_2')
+CRITERIA = {
+    'spec': "SPEC A6 J over the describing functions (each weighted by its variance)",
+    'ml': 'maximum likelihood: the x_s responses to i_1 and i_2, each weighted by its '
+          'variance (run scatter pooled with the neighbouring non-excited bins)',
+}
 
 
 def find_bags(paths) -> list[Path]:
@@ -123,8 +128,17 @@ def _stick_for(m: dict) -> P.StickParams:
 
 
 def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
-             bias_correction: bool = True, variance: str = 'auto', detrend: int = 3) -> dict:
-    """Identify one configuration; returns the results dictionary (JSON-ready)."""
+             bias_correction: bool = True, variance: str = 'auto', detrend: int = 3,
+             criterion: str = 'spec') -> dict:
+    """Identify one configuration; returns the results dictionary (JSON-ready).
+
+    criterion: 'spec' (SPEC A6's J over the describing functions) or 'ml' (the likelihood of
+    the stick responses, which reaches the Cramer-Rao bound; see ``fit_responses``). The
+    describing functions are estimated and reported either way.
+    """
+    if criterion not in CRITERIA:
+        raise IdentificationError(f'criterion must be one of {", ".join(CRITERIA)}, got '
+                                  f'{criterion!r}')
     t0 = time.monotonic()
     m0 = runs[0][1]
     npar = m0['config']['node_parameters']
@@ -141,15 +155,27 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
     if len(runs) < 2 and variance == 'runs':
         raise IdentificationError('need at least 2 runs for run-to-run variance (or use '
                                   '--variance noise)')
-    res = fit(df, subject, stick, free=free, bias_correction=bias_correction)
+    sr = None
+    if criterion == 'ml':
+        if len(runs) < 2:
+            raise IdentificationError('criterion ml needs at least 2 runs')
+        sr = stick_responses([r[2] for r in runs], i1.k, i2.k, window, detrend=detrend)
+        res = fit_responses(sr, subject, stick, free=free)
+    else:
+        res = fit(df, subject, stick, free=free, bias_correction=bias_correction)
     if not res.converged:
         raise IdentificationError(f'fit did not converge: {res.message}')
     if not np.all(np.isfinite(res.sd)):
         raise IdentificationError('fit is not identifiable (infinite standard deviation)')
     truth = m0['config']['subject'] if subject_file is None else None
-    true_stab = None
+    true_stab, cr = None, None
     if truth is not None:
-        true_stab = closed_loop(P.subject_from_values('true', truth), stick).as_dict()
+        true_subject = P.subject_from_values('true', truth)
+        true_stab = closed_loop(true_subject, stick).as_dict()
+        if true_subject.pilot.remnant and true_subject.pilot.remnant_std > 0 \
+                and true_subject.pilot.motor_noise == 0 and true_stab['stable']:
+            from nms_nodes.science.cramer_rao import bound
+            cr = bound(true_subject, stick, i1, i2, len(runs), free=res.names).cr
 
     def cplx(h, v):
         return [{'re': float(a.real), 'im': float(a.imag), 'var': float(b)}
@@ -159,6 +185,14 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         params[name] = {'value': float(res.values[i]), 'sd': float(res.sd[i])}
         if truth is not None:
             params[name]['true'] = float(truth[name])
+        if cr is not None:  # what any unbiased estimator could do with these runs
+            params[name]['cramer_rao_sd'] = float(cr[i])
+    extra = {}
+    if sr is not None:
+        extra['stick_responses'] = {
+            'i_1': cplx(sr.y1, sr.var1), 'i_2': cplx(sr.y2, sr.var2),
+            'model': {'i_1': cplx(res.model[0], np.zeros(len(sr.y1))),
+                      'i_2': cplx(res.model[1], np.zeros(len(sr.y2)))}}
     return {
         'format': 'nms-identification/1', 'software': __version__,
         'analysis': 'roll_tracking', 'bags': [str(r[0]) for r in runs], 'n_runs': len(runs),
@@ -167,18 +201,30 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
                           'fixed': {k: v for k, v in fixed.items() if k not in res.names}},
         'method': {'free': list(res.names), 'bias_correction': bias_correction,
                    'variance': variance, 'detrend_order': detrend,
-                   'criterion': 'SPEC A6 J (weighted by var of each estimate)'},
+                   'criterion': criterion, 'criterion_text': CRITERIA[criterion]},
         'frequencies_rad_s': {'i_1': df.w1.tolist(), 'i_2': df.w2.tolist()},
         'H_e': {'i_1': cplx(df.H_e1, df.var_e1), 'i_2': cplx(df.H_e2, df.var_e2)},
         'H_x': {'i_1': cplx(df.H_x1, df.var_x1), 'i_2': cplx(df.H_x2, df.var_x2)},
         'parameters': params,
         'correlation': {'names': list(res.names), 'matrix': res.corr.tolist()},
-        'warnings': fit_warnings(res),
+        'warnings': fit_warnings(res) + _below_bound(res, cr, criterion),
         'J': res.J, 'n_residuals': res.n_residuals, 'iterations': res.iterations,
         'stability': res.stability.as_dict(),
         'true_stability': true_stab,
+        **extra,
         'wall_s': time.monotonic() - t0,
     }
+
+
+def _below_bound(res, cr, criterion) -> list:
+    """A reported sd under the Cramer-Rao bound (known for model subjects) is wrong."""
+    if cr is None:
+        return []
+    why = ("SPEC's J counts 60 correlated estimates as independent; --criterion ml gives an "
+           'sd that holds' if criterion == 'spec' else 'the variance estimate is low')
+    return [f'{n}: the reported sd {sd:.3g} is below the Cramer-Rao bound {c:.3g} for these '
+            f'runs, so it is too small ({why})'
+            for n, sd, c in zip(res.names, res.sd, cr) if sd < 0.9 * c]
 
 
 def label(result: dict) -> str:
@@ -256,12 +302,15 @@ def write_report(result: dict, out: Path) -> list[Path]:
         true = p.get('true')
         rows.append((n, f'{p["value"]:.4g}', f'{p["sd"]:.2g}',
                      '' if true is None else f'{true:.4g}',
-                     '' if true is None else f'{(p["value"] - true) / p["sd"]:+.2f}'))
+                     '' if true is None else f'{(p["value"] - true) / p["sd"]:+.2f}',
+                     f'{p["cramer_rao_sd"]:.2g}' if 'cramer_rao_sd' in p else ''))
     st = result['stability']
     md = [f'# Roll-tracking identification: {label(result)}', '',
           f'{result["n_runs"]} runs; free parameters {", ".join(result["method"]["free"])}; '
+          f'criterion {result["method"]["criterion"]} ({result["method"]["criterion_text"]}); '
           f'J = {result["J"]:.1f} over {result["n_residuals"]} residuals.', '',
-          '| parameter | estimate | sd | true | (est - true)/sd |', '|---|---|---|---|---|']
+          '| parameter | estimate | sd | true | (est - true)/sd | Cramer-Rao sd |',
+          '|---|---|---|---|---|---|']
     md += [f'| {" | ".join(r)} |' for r in rows]
     verdict = 'stable' if st['stable'] else 'UNSTABLE'
     md += ['', f'Closed loop with the fitted values: **{verdict}**'
@@ -277,18 +326,20 @@ def write_report(result: dict, out: Path) -> list[Path]:
         f'<p>{result["n_runs"]} runs, J = {result["J"]:.1f}; closed loop '
         f'{"stable" if st["stable"] else "UNSTABLE"}.</p><table border="1" cellpadding="4">'
         f'<tr><th>parameter</th><th>estimate</th><th>sd</th><th>true</th>'
-        f'<th>(est-true)/sd</th></tr>{tr}</table><p><img src="bode.png" width="900"></p>')
+        f'<th>(est-true)/sd</th><th>Cramer-Rao sd</th></tr>{tr}</table>'
+        f'<p><img src="bode.png" width="900"></p>')
     return [png, out / 'summary.md', out / 'summary.html']
 
 
 def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | None = None,
                  free=FREE_DEFAULT, subject_file=None, bias_correction=True,
-                 variance='auto', echo=print) -> list[dict]:
+                 variance='auto', criterion='spec', echo=print) -> list[dict]:
     groups = load_runs(find_bags(paths))
     results = []
     for runs in groups.values():
         res = identify(runs, free=free, subject_file=subject_file,
-                       bias_correction=bias_correction, variance=variance)
+                       bias_correction=bias_correction, variance=variance,
+                       criterion=criterion)
         results.append(res)
         echo(summary_text(res))
     out = Path(out)
@@ -307,12 +358,19 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
 
 
 def summary_text(res: dict) -> str:
-    lines = [f'{label(res)}: {res["n_runs"]} runs, J = {res["J"]:.1f}, closed loop '
-             f'{"stable" if res["stability"]["stable"] else "UNSTABLE"}']
-    lines.append(f'  {"param":8s} {"estimate":>10s} {"sd":>9s} {"true":>9s} {"z":>6s}')
+    crit = res.get('method', {}).get('criterion', 'spec')
+    lines = [f'{label(res)}: {res["n_runs"]} runs, criterion {crit}, J = {res["J"]:.1f}, '
+             f'closed loop {"stable" if res["stability"]["stable"] else "UNSTABLE"}']
+    has_cr = any('cramer_rao_sd' in p for p in res['parameters'].values())
+    lines.append(f'  {"param":8s} {"estimate":>10s} {"sd":>9s} {"true":>9s} {"z":>6s}'
+                 + (f' {"CR sd":>9s}' if has_cr else ''))
     for n, p in res['parameters'].items():
         t = p.get('true')
         lines.append(f'  {n:8s} {p["value"]:10.4f} {p["sd"]:9.4f} '
-                     + (f'{t:9.4f} {(p["value"] - t) / p["sd"]:+6.2f}' if t is not None else ''))
+                     + (f'{t:9.4f} {(p["value"] - t) / p["sd"]:+6.2f}' if t is not None else '')
+                     + (f' {p["cramer_rao_sd"]:9.4f}' if 'cramer_rao_sd' in p else ''))
+    if has_cr:
+        lines.append('  CR sd: the Cramer-Rao bound at the true values for these runs (the '
+                     'least sd any unbiased estimator can have)')
     lines += [f'  warning: {w}' for w in res.get('warnings', [])]
     return '\n'.join(lines)

@@ -209,3 +209,41 @@ def test_identification_node_reports_errors(short_runs, tmp_path, domain_id):
         capture_output=True, text=True, timeout=120, env=env)
     assert res.returncode == 2
     assert 'too short' in res.stderr + res.stdout
+
+
+@pytest.mark.slow
+def test_identify_end_to_end_both_criteria(tmp_path, domain_id):
+    """Two full-length runs through the graph, then ``nms identify`` as a user runs it: SPEC's
+    J with report and table, and the ML criterion. results.json holds what the issue lists
+    (frequencies, H_e/H_x with variance, values with sd, J, stability) plus the true values
+    and the Cramer-Rao sd of a model subject; the ML sd is close to that bound. SPEC's J,
+    which counts 60 correlated estimates as independent, can report an sd below the bound:
+    it then says so in a warning."""
+    experiment(tmp_path / 'runs', domain_id, 'runs=2', timeout=900)
+    for crit in ('spec', 'ml'):
+        out = tmp_path / f'{crit}.json'
+        res = nms('identify', 'roll-tracking', str(tmp_path / 'runs'), '--out', str(out),
+                  '--criterion', crit, '--report', str(tmp_path / f'rep_{crit}'),
+                  '--table', str(tmp_path / f'{crit}.csv'))
+        assert res.returncode == 0, res.stderr
+        assert f'criterion {crit}' in res.stdout and 'CR sd' in res.stdout
+        r = json.loads(out.read_text())
+        assert r['n_runs'] == 2 and r['method']['criterion'] == crit
+        assert len(r['frequencies_rad_s']['i_1']) == len(r['frequencies_rad_s']['i_2']) == 15
+        for h in ('H_e', 'H_x'):
+            assert all(p['var'] > 0 for k in ('i_1', 'i_2') for p in r[h][k])
+        assert set(r['parameters']) == {'K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f'}
+        for n, p in r['parameters'].items():
+            assert p['sd'] > 0 and p['cramer_rao_sd'] > 0
+            if crit == 'ml':  # an efficient estimator reports about the bound
+                assert abs(p['value'] - p['true']) < 4 * p['sd'], (n, p)
+                assert 0.5 < p['sd'] / p['cramer_rao_sd'] < 2.0, (n, p)
+            below = p['sd'] < 0.9 * p['cramer_rao_sd']
+            assert below == any(w.startswith(f'{n}: the reported sd') for w in r['warnings'])
+        assert r['stability']['stable'] is True and r['J'] > 0
+        assert ('stick_responses' in r) == (crit == 'ml')
+        rows = (tmp_path / f'{crit}.csv').read_text().splitlines()
+        assert rows[0].startswith('param,') and len(rows) == 1 + 5 + 2
+        rep = tmp_path / f'rep_{crit}'
+        assert (rep / 'bode.png').stat().st_size > 10000
+        assert 'Cramer-Rao sd' in (rep / 'summary.md').read_text()

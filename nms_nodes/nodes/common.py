@@ -32,6 +32,11 @@ from nms_msgs_py.contract import QosSpec
 from nms_nodes import node_params as NP
 from nms_nodes.science.roll_tracking import Blocker
 
+#: SCHED_FIFO rank above ``rt_priority``: the pace-maker first, then the other end of the
+#: sample-accurate stick-arm exchange; controller and pilot have ticks of lead to spare. At
+#: one priority a tick waited whenever both cores ran other loop nodes (FIFO peers do not
+#: preempt each other).
+RT_RANK = {'stick_servo': 2, 'arm_plant': 1}
 HEARTBEAT_S = 0.1  # status period; the orchestrator aborts after hang_timeout_s (0.8 s)
 TEARDOWN_S = 3.0   # longest a node may take to destroy its ROS objects after its last run
 
@@ -195,6 +200,7 @@ class CoreNode(Node):
                                      int(cmd['seed']))
             self.stats = _Stats()
             prio = int(cmd.get('rt_priority', 0)) if cmd.get('clock') == 'realtime' else 0
+            prio = prio and prio + RT_RANK.get(self.NODE, 0)
             if prio or self.sched != 'SCHED_OTHER':
                 self.sched = realtime_priority(prio)
             self.counts = {tp.name: 0 for tp in self.published}

@@ -29,6 +29,8 @@ class IdentificationNode(Node):
             'out': (ParameterType.PARAMETER_STRING, 'results.json', 'results file'),
             'free': (ParameterType.PARAMETER_STRING_ARRAY,
                      ['K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f'], 'free parameters'),
+            'criterion': (ParameterType.PARAMETER_STRING, 'spec', 'fit criterion: spec (SPEC '
+                          "A6's J) or ml (likelihood of the stick responses)"),
             'keep_alive': (ParameterType.PARAMETER_BOOL, False, 'stay up after publishing'),
         }
         for key, (typ, default, doc) in d.items():
@@ -44,9 +46,11 @@ class IdentificationNode(Node):
     def _run(self):
         self.timer.cancel()
         from nms_nodes.identify import run_identify
-        p = {k: self.get_parameter(k).value for k in ('bags', 'out', 'free', 'keep_alive')}
+        p = {k: self.get_parameter(k).value
+             for k in ('bags', 'out', 'free', 'criterion', 'keep_alive')}
         try:
             results = run_identify(list(p['bags']), p['out'], free=tuple(p['free']),
+                                   criterion=p['criterion'],
                                    echo=lambda s: self.get_logger().info(s))
             body = results[0] if len(results) == 1 else results
         except Exception as exc:  # reported as one line, like the CLI

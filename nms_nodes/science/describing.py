@@ -189,3 +189,69 @@ def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S, *, variance: st
         var = [np.full(len(k1), np.nan), np.full(len(k1), np.nan),
                np.full(len(k2), np.nan), np.full(len(k2), np.nan)]
     return DescribingFunctions(w1, w2, He1, Hx1, He2, Hx2, *var)
+
+
+@dataclass(frozen=True)
+class StickResponses:
+    """x_s's response to each disturbance, averaged over the runs: y1 = X_s / I_1 at w1,
+    y2 = X_s / I_2 at w2 (complex, (n,)), and the variance of each (var1, var2).
+
+    With the remnant the one noise source, the noise of e and m_s at an excited frequency
+    is a fixed multiple of that of x_s (e = -H_c (x_s + i_2), m_s = Z_s x_s - i_1 hold
+    exactly), so these 2n numbers carry all the data's information on the parameters
+    (see :mod:`nms_nodes.science.cramer_rao`).
+    """
+
+    w1: np.ndarray
+    w2: np.ndarray
+    y1: np.ndarray
+    y2: np.ndarray
+    var1: np.ndarray
+    var2: np.ndarray
+    dof: np.ndarray  # (2n,) degrees of freedom of each variance (var1 then var2)
+
+
+def neighbour_halfwidth(k: int) -> int:
+    """Non-excited bins on each side that estimate the noise at bin k: +-8 % of the
+    frequency (at least 4 bins), narrow enough for the spectrum to be flat across it."""
+    return max(4, int(0.08 * k))
+
+
+def stick_responses(runs: list[dict], k1, k2, window: float = WINDOW_S, *,
+                    detrend: int = 3) -> StickResponses:
+    """Run-averaged x_s responses and their variance (``runs`` as for :func:`estimate`).
+
+    The variance pools two independent estimates by their degrees of freedom: the
+    run-to-run scatter at the excited bin (2 (R - 1) dof, needs 2+ runs) and the noise of
+    the run average at the non-excited bins around it (2 per bin; see
+    :func:`neighbour_halfwidth`). Weights from 14 dof alone (8 runs) scatter by +-38 % and
+    cost the fit efficiency; pooled they are good to about +-15 %.
+    """
+    k1, k2 = np.asarray(k1), np.asarray(k2)
+    kx = np.concatenate([k1, k2])
+    xs = np.array([remove_drift(r['x_s'], kx, detrend) for r in runs])
+    X = np.fft.rfft(xs, axis=-1)                                   # (R, bins)
+    Xa = X.mean(axis=0)
+    excited = np.zeros(X.shape[1], bool)
+    excited[kx] = True
+    excited[0] = True
+    R = len(runs)
+    out = []
+    for k, name in ((k1, 'i_1'), (k2, 'i_2')):
+        I = np.fft.rfft(np.mean([r[name] for r in runs], axis=0))[k]
+        y = Xa[k] / I
+        var, dof = [], []
+        for j, kk in enumerate(k):
+            h = neighbour_halfwidth(int(kk))
+            nb = [b for b in range(kk - h, kk + h + 1) if 0 < b < X.shape[1] and not excited[b]]
+            v_nb, d_nb = np.mean(np.abs(Xa[nb]) ** 2), 2 * len(nb)
+            v_run, d_run = 0.0, 0
+            if R > 1:
+                v_run = np.sum(np.abs(X[:, kk] - Xa[kk]) ** 2) / (R - 1) / R
+                d_run = 2 * (R - 1)
+            var.append((d_nb * v_nb + d_run * v_run) / (d_nb + d_run) / np.abs(I[j]) ** 2)
+            dof.append(d_nb + d_run)
+        out.append((y, np.array(var), np.array(dof)))
+    w1, w2 = 2 * np.pi * k1 / window, 2 * np.pi * k2 / window
+    return StickResponses(w1, w2, out[0][0], out[1][0], out[0][1], out[1][1],
+                          np.concatenate([out[0][2], out[1][2]]))

@@ -17,7 +17,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from nms_nodes.science.closed_form import H_e_H_x, responses
-from nms_nodes.science.describing import DescribingFunctions, from_responses
+from nms_nodes.science.describing import (DescribingFunctions, from_responses,
+                                          StickResponses)
 from nms_nodes.science.params import RollParams, StickParams, Subject
 from nms_nodes.science.stability import closed_loop, Stability
 
@@ -112,34 +113,21 @@ def _weights(df: DescribingFunctions):
     return 1.0 / np.sqrt(var / 2.0)  # real and imaginary parts each carry var/2
 
 
-def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
-        free=FREE_DEFAULT, start: dict | None = None, bias_correction: bool = True,
-        roll: RollParams = RollParams(), max_nfev: int = 400) -> Fit:
-    """Weighted Gauss-Newton (trust-region, scipy.optimize.least_squares) fit of SPEC A2-A4.
-
-    ``subject`` supplies the fixed parameters (hardware and the non-free software values).
-    Parameters are searched in log space (all are positive), bounded to a physical box.
-    """
+def _check_free(free) -> tuple:
     free = tuple(free)
     bad = [n for n in free if n not in FITTABLE]
     if bad or not free:
         raise IdentificationError(f'cannot fit {bad or "nothing"}; fittable: '
                                   f'{", ".join(FITTABLE)}')
-    wts = _weights(df)
-    data = np.concatenate([df.H_e1, df.H_x1, df.H_e2, df.H_x2])
+    return free
+
+
+def _minimise(resid, free, start, max_nfev, subject, stick, roll, model) -> Fit:
+    """Multi-start trust-region Gauss-Newton on whitened residuals ``resid(log theta)``;
+    sd and correlations from the Fisher information at the optimum."""
     s0 = {**START, **(start or {})}
     x0 = np.log([s0[n] for n in free])
     lo, hi = (np.log(b) for b in zip(*(bounds(n) for n in free)))
-
-    def model(theta):
-        subj = with_values(subject, dict(zip(free, theta)))
-        return np.concatenate(model_df(subj, stick, df.w1, df.w2,
-                                       bias_correction=bias_correction, roll=roll))
-
-    def resid(x):
-        d = (data - model(np.exp(x))) * wts
-        return np.concatenate([d.real, d.imag])
-
     # Multi-start: the criterion has local minima (a gain traded against a delay); the
     # starts are the generic start and the same scaled down and up, never the true values.
     sol = None
@@ -161,7 +149,66 @@ def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     corr = cov / np.outer(sd, sd)
     subj = with_values(subject, dict(zip(free, theta)))
-    J = float(np.sum(sol.fun ** 2) / 2.0)  # SPEC's J: |.|^2 / var, both parts
+    J = float(np.sum(sol.fun ** 2) / 2.0)  # |.|^2 / var, both parts
     return Fit(free, theta, sd, corr, J, sol.fun.size, int(sol.nfev), bool(sol.success),
-               str(sol.message), subj, closed_loop(subj, stick, roll),
-               tuple(np.split(model(theta), 4)))
+               str(sol.message), subj, closed_loop(subj, stick, roll), model(theta))
+
+
+def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
+        free=FREE_DEFAULT, start: dict | None = None, bias_correction: bool = True,
+        roll: RollParams = RollParams(), max_nfev: int = 400) -> Fit:
+    """Weighted Gauss-Newton (trust-region, scipy.optimize.least_squares) fit of SPEC A2-A4
+    minimising SPEC A6's J over the describing functions.
+
+    ``subject`` supplies the fixed parameters (hardware and the non-free software values).
+    Parameters are searched in log space (all are positive), bounded to a physical box.
+    """
+    free = _check_free(free)
+    wts = _weights(df)
+    data = np.concatenate([df.H_e1, df.H_x1, df.H_e2, df.H_x2])
+
+    def model(theta):
+        subj = with_values(subject, dict(zip(free, theta)))
+        return np.concatenate(model_df(subj, stick, df.w1, df.w2,
+                                       bias_correction=bias_correction, roll=roll))
+
+    def resid(x):
+        d = (data - model(np.exp(x))) * wts
+        return np.concatenate([d.real, d.imag])
+
+    return _minimise(resid, free, start, max_nfev, subject, stick, roll,
+                     lambda th: tuple(np.split(model(th), 4)))
+
+
+def fit_responses(sr: StickResponses, subject: Subject, stick: StickParams, *,
+                  free=FREE_DEFAULT, start: dict | None = None,
+                  roll: RollParams = RollParams(), max_nfev: int = 400) -> Fit:
+    """Maximum-likelihood fit (criterion ``ml``): the closed-loop model's x_s responses to
+    i_1 and i_2 against the measured ones, each weighted by its variance,
+
+        J_ml = sum_j |y1^ - y1~|^2 / var y1^ + |y2^ - y2~|^2 / var y2^.
+
+    These 30 numbers carry all the information (:class:`StickResponses`) and their errors
+    are independent, so J_ml is the likelihood and the estimator reaches the Cramer-Rao
+    bound (:mod:`nms_nodes.science.cramer_rao`); SPEC A6's J weighs 60 correlated
+    describing-function estimates as if independent and does not. Fit.model holds
+    (y1~, y2~).
+    """
+    free = _check_free(free)
+    var = np.concatenate([sr.var1, sr.var2])
+    if not np.all(np.isfinite(var)) or np.any(var <= 0):
+        raise IdentificationError('stick responses have no usable variance')
+    wts = 1.0 / np.sqrt(var / 2.0)
+    data = np.concatenate([sr.y1, sr.y2])
+
+    def model(theta):
+        subj = with_values(subject, dict(zip(free, theta)))
+        return np.concatenate([responses(sr.w1, subj, stick, roll).xs_i1,
+                               responses(sr.w2, subj, stick, roll).xs_i2])
+
+    def resid(x):
+        d = (data - model(np.exp(x))) * wts
+        return np.concatenate([d.real, d.imag])
+
+    return _minimise(resid, free, start, max_nfev, subject, stick, roll,
+                     lambda th: tuple(np.split(model(th), 2)))

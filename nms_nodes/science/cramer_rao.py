@@ -1,0 +1,172 @@
+"""Cramer-Rao bound of the roll-tracking identification, in closed form (SPEC A4, A6).
+
+What the data can tell at all, before any estimator: with the remnant the only noise, the
+three recorded signals carry one noise source, so at every excited frequency the noise of
+(e, x_s, m_s) is fully coherent (e = -H_c x_s and m_s = Z_s x_s - i_1 hold exactly). The
+information is that of x_s's response to each disturbance,
+
+    y_1(w_1j) = X_s / I_1 (to i_1),   y_2(w_2j) = X_s / I_2 (to i_2),
+
+each with circular complex noise of variance
+
+    var y = 8 pi S_r(w) |T_x(w)|^2 / (R W a^2)
+
+(S_r: two-sided remnant spectrum, rad^2 per rad/s; T_x: closed loop from the remnant added
+to x_t to x_s; R runs averaged; W the window, s; a the sine's amplitude). The bound is the
+inverse Fisher information 2 Re(G^H C^-1 G) of these 30 numbers, G = dy/dtheta.
+
+The same noise pushed through the two-input estimator (its complex Jacobian: the estimator
+is holomorphic in the responses, the spline acting on log of them) gives the covariance of
+the describing functions, and with it the covariance of SPEC A6's fit, whose J weighs the
+60 estimates with their variances alone (a sandwich: the estimates are correlated).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nms_nodes.science.closed_form import responses, stick_impedance
+from nms_nodes.science.describing import from_responses
+from nms_nodes.science.identification import FREE_DEFAULT, with_values
+from nms_nodes.science.multisine import Multisine
+from nms_nodes.science.params import RollParams, StickParams, Subject
+
+
+def remnant_psd(w, subject: Subject) -> np.ndarray:
+    """Two-sided spectrum (rad^2 per rad/s) of the remnant r: first-order low-pass with
+    std ``remnant_std`` (the 500 Hz hold is neglected: w_c h = 0.02)."""
+    p = subject.pilot
+    wc = p.remnant_corner
+    return p.remnant_std ** 2 * (wc / np.pi) / (np.asarray(w) ** 2 + wc ** 2)
+
+
+def remnant_to_signals(w, subject: Subject, stick: StickParams,
+                       roll: RollParams = RollParams()) -> dict:
+    """Closed-loop responses of e, x_s, m_s to the remnant r added to x_t (SPEC A4)."""
+    w = np.asarray(w, dtype=float)
+    s = 1j * w
+    r = responses(w, subject, stick, roll)
+    p = subject.pilot
+    H_p = p.K_p * (1 + p.tau_pL * s) / (1 + p.tau_pI * s) * np.exp(-s * p.dt_p)
+    H_c = roll.K_a / (s * (1.0 + roll.tau_a * s))
+    Z_s = stick_impedance(s, stick)
+    x_s = (r.H_e / H_p) / (Z_s + r.H_e * H_c - r.H_x)
+    return {'e': -H_c * x_s, 'x_s': x_s, 'm_s': Z_s * x_s}
+
+
+def remnant_variance_of_xt(subject: Subject, stick: StickParams, i_1: Multisine,
+                           i_2: Multisine, roll: RollParams = RollParams()) -> tuple:
+    """(linear, remnant) parts of var(x_t) in a run: SPEC A4's remnant calibration."""
+    def H_p(w):
+        p, s = subject.pilot, 1j * w
+        return p.K_p * (1 + p.tau_pL * s) / (1 + p.tau_pI * s) * np.exp(-s * p.dt_p)
+    r1, r2 = responses(i_1.w, subject, stick, roll), responses(i_2.w, subject, stick, roll)
+    lin = (np.sum(np.abs(H_p(i_1.w) * r1.e_i1 * i_1.amp) ** 2)
+           + np.sum(np.abs(H_p(i_2.w) * r2.e_i2 * i_2.amp) ** 2)) / 2
+    w = np.logspace(-3, 4, 40000)
+    s = 1j * w
+    r = responses(w, subject, stick, roll)
+    H_c = roll.K_a / (s * (1.0 + roll.tau_a * s))
+    Z_s = stick_impedance(s, stick)
+    T_t = (Z_s - r.H_x) / (Z_s + r.H_e * H_c - r.H_x)  # r -> x_t
+    rem = 2 * np.trapezoid(np.abs(T_t) ** 2 * remnant_psd(w, subject), w)
+    return float(lin), float(rem)
+
+
+@dataclass(frozen=True)
+class Bound:
+    """Standard deviations (natural units) of the free parameters for R averaged runs.
+
+    cr: the Cramer-Rao bound (any unbiased estimator); fit: SPEC A6's J with the true
+    variances as weights (linearised); df_var: (60,) variance of the describing functions
+    (He1, Hx1, He2, Hx2, 15 each); corr: correlations at the bound.
+    """
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    cr: np.ndarray
+    fit: np.ndarray
+    corr: np.ndarray
+    df_var: np.ndarray
+
+
+def _jac(f, theta, rel=1e-6):
+    cols = []
+    for i in range(len(theta)):
+        d = np.zeros(len(theta))
+        d[i] = rel * abs(theta[i])
+        cols.append((f(theta + d) - f(theta - d)) / (2 * d[i]))
+    return np.array(cols).T
+
+
+def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
+          n_runs: int, *, free=FREE_DEFAULT, roll: RollParams = RollParams()) -> Bound:
+    """Cramer-Rao bound and the fit's covariance at ``subject``'s parameters (closed form).
+
+    ``subject`` carries the remnant intensity; motor noise (a second source) is not covered.
+    """
+    if subject.pilot.motor_noise > 0:
+        raise ValueError('the bound covers the remnant only: set motor_noise_std to 0')
+    if not subject.pilot.remnant or subject.pilot.remnant_std <= 0:
+        raise ValueError('no remnant: the noise-free data determine the parameters exactly')
+    free = tuple(free)
+    theta0 = np.array([getattr(subject.pilot, n, None) if hasattr(subject.pilot, n)
+                       else getattr(subject.controller, n) for n in free], float)
+    w1, w2 = i_1.w, i_2.w
+    W = i_1.window
+
+    def noise_var(w, amp):
+        T = remnant_to_signals(w, subject, stick, roll)['x_s']
+        return 8 * np.pi * remnant_psd(w, subject) * np.abs(T) ** 2 / (n_runs * W * amp ** 2)
+
+    var_y = np.concatenate([noise_var(w1, i_1.amp), noise_var(w2, i_2.amp)])
+
+    def y(theta):
+        sub = with_values(subject, dict(zip(free, theta)))
+        return np.concatenate([responses(w1, sub, stick, roll).xs_i1,
+                               responses(w2, sub, stick, roll).xs_i2])
+
+    G = _jac(y, theta0) / np.sqrt(var_y)[:, None]
+    F = 2 * np.real(G.conj().T @ G)
+    cov_cr = np.linalg.inv(F)
+
+    # noise of every response is a fixed multiple of that of y (one noise source)
+    ratio = {}
+    for tag, w in (('1', w1), ('2', w2)):
+        T = remnant_to_signals(w, subject, stick, roll)
+        ratio[tag] = {n: T[n] / T['x_s'] for n in ('e', 'x_s', 'm_s')}
+    r1, r2 = responses(w1, subject, stick, roll), responses(w2, subject, stick, roll)
+    R1 = {'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1}
+    R2 = {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2}
+    base = np.concatenate(from_responses(w1, w2, R1, R2))
+    n1 = len(w1)
+    Jy = np.zeros((base.size, var_y.size), complex)
+    for j in range(var_y.size):
+        eps = 1e-7 * abs(R1['x_s'][j] if j < n1 else R2['x_s'][j - n1])
+        P1 = {n: v.copy() for n, v in R1.items()}
+        P2 = {n: v.copy() for n, v in R2.items()}
+        P, rt, jj = (P1, ratio['1'], j) if j < n1 else (P2, ratio['2'], j - n1)
+        for n in P:
+            P[n][jj] += eps * rt[n][jj]
+        Jy[:, j] = (np.concatenate(from_responses(w1, w2, P1, P2)) - base) / eps
+    cov_df = (Jy * var_y[None, :]) @ Jy.conj().T             # circular: E[d d^H]
+    df_var = np.real(np.diag(cov_df))
+
+    def model(theta):
+        sub = with_values(subject, dict(zip(free, theta)))
+        r1, r2 = responses(w1, sub, stick, roll), responses(w2, sub, stick, roll)
+        return np.concatenate(from_responses(
+            w1, w2, {'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1},
+            {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2}))
+
+    Gm = _jac(model, theta0)
+    Wd = 1.0 / df_var
+    A = 2 * np.real(Gm.conj().T @ (Wd[:, None] * Gm))
+    B = 2 * np.real(Gm.conj().T @ (Wd[:, None] * cov_df * Wd[None, :]) @ Gm)
+    Ai = np.linalg.inv(A)
+    cov_fit = Ai @ B @ Ai
+    sd = np.sqrt(np.diag(cov_cr))
+    return Bound(free, theta0, sd, np.sqrt(np.diag(cov_fit)), cov_cr / np.outer(sd, sd),
+                 df_var)
