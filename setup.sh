@@ -23,5 +23,8 @@ if [ "${1:-}" != "--no-run" ]; then
   out="out/roll_tracking-$(date +%Y%m%d-%H%M%S)"
   .venv/bin/nms experiment --out "$out"
   .venv/bin/nms identify roll-tracking "$out" --out "$out/results.json" --report "$out/report"
-  echo "bags: $out/run*/  results: $out/results.json  report: $out/report/summary.html"
+  .venv/bin/nms identify roll-tracking "$out" --out "$out/results_ml.json" --criterion ml \
+    --report "$out/report_ml"
+  echo "bags: $out/run*/  results: $out/results.json (SPEC's J), $out/results_ml.json (ML)" \
+       " reports: $out/report/summary.html, $out/report_ml/summary.html"
 fi

@@ -9,6 +9,7 @@ events; the orchestrator treats a node silent for ``hang_timeout_s`` as hung.
 from __future__ import annotations
 
 import faulthandler
+import gc
 import json
 import math
 import os
@@ -108,6 +109,31 @@ class _Stats:
                 'compute_max_us': 1e6 * self.max}
 
 
+class _GcPauses:
+    """Pauses of Python's cyclic garbage collector, per generation (a real-time loop must
+    know whether the GC, rather than the middleware, made a cycle late)."""
+
+    def __init__(self):
+        self.t0 = 0.0
+        self.reset()
+        gc.callbacks.append(self._cb)
+
+    def reset(self):
+        self.count = [0, 0, 0]
+        self.max_ms = [0.0, 0.0, 0.0]
+
+    def _cb(self, phase, info):
+        if phase == 'start':
+            self.t0 = time.perf_counter()
+            return
+        g = info['generation']
+        self.count[g] += 1
+        self.max_ms[g] = max(self.max_ms[g], 1e3 * (time.perf_counter() - self.t0))
+
+    def as_dict(self):
+        return {'collections': list(self.count), 'max_pause_ms': list(self.max_ms)}
+
+
 class CoreNode(Node):
     """A node that runs one science core per run; subclasses set NODE and may pace output."""
 
@@ -138,6 +164,7 @@ class CoreNode(Node):
         self.finished = False
         self.exit_code = 0
         self.stats = _Stats()
+        self.gc_pauses = _GcPauses()
         self.counts: dict[str, int] = {}
         self.blocker = Blocker({}, 0)
         self.sched = 'SCHED_OTHER'
@@ -211,6 +238,7 @@ class CoreNode(Node):
         elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
             self.t_go = time.monotonic()
             self.cpu_go = time.process_time()
+            self.gc_pauses.reset()
             self.status('running')
             self.go(cmd)
             self._check_done()
@@ -278,7 +306,7 @@ class CoreNode(Node):
         cpu = time.process_time() - getattr(self, 'cpu_go', 0.0)
         return {**self.stats.as_dict(), 'wall_s': wall, 'cpu_s': cpu,
                 'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts),
-                'scheduling': self.sched}
+                'scheduling': self.sched, 'gc': self.gc_pauses.as_dict()}
 
     def _check_done(self):
         if self.core is not None and self.core.done and self.state == 'running' \

@@ -2,7 +2,9 @@
 
 Lock-step: a new stick state is published as soon as the pilot moment of the step has
 arrived. Real time: it is published on a wall-clock timer at ``rate_hz``; the period jitter
-and late ticks (moment not yet there when the timer fires) are reported.
+and late ticks (moment not yet there when the timer fires) are reported. A state whose tick
+has passed goes out as soon as its moment arrives, not one period later: the arm then
+answers sooner, so one late moment does not make the next one late too.
 
 Safety: the stick enters its safe state (no disturbance, pilot moment ignored, braked to
 rest on a critically damped position hold) on an emergency stop (topic or Trigger service
@@ -47,6 +49,8 @@ class StickServoNode(CoreNode):
         self.pending = deque()
         self.pub_times = []
         self.late = 0
+        self.overdue = False  # a tick passed with no state to send: send on arrival
+        self.wake_times = []
         self.consecutive_late = 0
         self.max_late_run = 0
         # rate supervision: late cycles among the last second's
@@ -84,11 +88,22 @@ class StickServoNode(CoreNode):
         if not self.realtime:
             return super().emit(out)
         self.pending.extend(out)
+        if self.overdue and self.pending and self.core is not None:
+            self.overdue = False
+            self._send()
+
+    def _send(self):
+        topic, rec = self.pending.popleft()
+        self.publish(topic, rec)
+        self.pub_times.append(time.monotonic())
+        self._check_done()
 
     def _pace(self):
         if self.core is None:
             return
+        self.wake_times.append(time.monotonic())
         late = not self.pending and not self.core.done
+        self.overdue = late
         if len(self.late_window) == self.late_window.maxlen:
             self.late_in_window -= self.late_window[0]
         self.late_window.append(late)
@@ -105,12 +120,8 @@ class StickServoNode(CoreNode):
                 self.fault(f'rate: {self.late_in_window} of the last '
                            f'{self.late_window.maxlen} cycles late')
             return
-        if not self.pending:
-            return
-        topic, rec = self.pending.popleft()
-        self.publish(topic, rec)
-        self.pub_times.append(time.monotonic())
-        self._check_done()
+        if self.pending:
+            self._send()
 
     def _lockstep_watchdog(self):
         if self.core is None or self.realtime or self.state != 'running' or self.core.done:
@@ -190,6 +201,8 @@ class StickServoNode(CoreNode):
                 'most_late_per_s': self.max_late_in_window,  # what rate supervision compares
                 'missed_cycles': int(np.sum(period > 1.5 * h)),
             }
+            wake = np.abs(np.diff(self.wake_times) - h)  # the pacing timer alone
+            out['period']['timer_jitter_p99_ms'] = 1e3 * float(np.percentile(wake, 99))
         return out
 
 

@@ -34,6 +34,16 @@ class Responses:
     ms_i2: np.ndarray
 
 
+def pilot_response(s, pilot: PilotParams):
+    """H_p = K_p (1 + tau_pL s) / (1 + tau_pI s) e^(-dt_p s) (SPEC A4)."""
+    return _lead_lag(s, pilot.K_p, pilot.tau_pL, pilot.tau_pI) * np.exp(-s * pilot.dt_p)
+
+
+def roll_response(s, roll: RollParams):
+    """H_c = K_a / (s (1 + tau_a s)) (SPEC A4)."""
+    return roll.K_a / (s * (1.0 + roll.tau_a * s))
+
+
 def arm_terms(s, arm: ArmParams):
     """(Z_c, P, D): skin impedance, activation->force, limb dynamic stiffness with x_s fixed."""
     Z_c = arm.K_c + arm.B_c * s
@@ -62,7 +72,7 @@ def H_e_H_x(w, arm: ArmParams, ctrl: ControllerParams, pilot: PilotParams,
     G_q = internal_model(s, arm, stick)
     H_f = _lead_lag(s, ctrl.K_f, ctrl.tau_fL, ctrl.tau_fI)
     H_n = _lead_lag(s, ctrl.K_n, ctrl.tau_nL, ctrl.tau_nI) * np.exp(-s * ctrl.dt_n)
-    H_p = _lead_lag(s, pilot.K_p, pilot.tau_pL, pilot.tau_pI) * np.exp(-s * pilot.dt_p)
+    H_p = pilot_response(s, pilot)
     S_f = H_f / (1.0 + G_q * H_f)
     den = D + P * H_n
     H_e = Z_c * P * S_f * (1.0 + H_n * G_q) * H_p / den
@@ -76,7 +86,7 @@ def responses(w, subject: Subject, stick: StickParams,
     w = np.asarray(w, dtype=float)
     s = 1j * w
     H_e, H_x = H_e_H_x(w, subject.arm, subject.controller, subject.pilot, stick)
-    H_c = roll.K_a / (s * (1.0 + roll.tau_a * s))
+    H_c = roll_response(s, roll)
     Z_s = stick_impedance(s, stick)
     den = Z_s + H_e * H_c - H_x
     xs_i1, xs_i2 = 1.0 / den, -H_e * H_c / den

@@ -27,9 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nms_nodes.science.closed_form import responses, stick_impedance
+from nms_nodes.science.closed_form import (pilot_response, responses, roll_response,
+                                           stick_impedance)
 from nms_nodes.science.describing import from_responses
-from nms_nodes.science.identification import FREE_DEFAULT, with_values
+from nms_nodes.science.identification import FREE_DEFAULT, model_df, with_values
 from nms_nodes.science.multisine import Multisine
 from nms_nodes.science.params import RollParams, StickParams, Subject
 
@@ -44,33 +45,26 @@ def remnant_psd(w, subject: Subject) -> np.ndarray:
 
 def remnant_to_signals(w, subject: Subject, stick: StickParams,
                        roll: RollParams = RollParams()) -> dict:
-    """Closed-loop responses of e, x_s, m_s to the remnant r added to x_t (SPEC A4)."""
+    """Closed-loop responses of x_t, e, x_s, m_s to the remnant r added to x_t (SPEC A4)."""
     w = np.asarray(w, dtype=float)
     s = 1j * w
     r = responses(w, subject, stick, roll)
-    p = subject.pilot
-    H_p = p.K_p * (1 + p.tau_pL * s) / (1 + p.tau_pI * s) * np.exp(-s * p.dt_p)
-    H_c = roll.K_a / (s * (1.0 + roll.tau_a * s))
+    H_c = roll_response(s, roll)
     Z_s = stick_impedance(s, stick)
-    x_s = (r.H_e / H_p) / (Z_s + r.H_e * H_c - r.H_x)
-    return {'e': -H_c * x_s, 'x_s': x_s, 'm_s': Z_s * x_s}
+    den = Z_s + r.H_e * H_c - r.H_x
+    x_s = (r.H_e / pilot_response(s, subject.pilot)) / den
+    return {'x_t': (Z_s - r.H_x) / den, 'e': -H_c * x_s, 'x_s': x_s, 'm_s': Z_s * x_s}
 
 
 def remnant_variance_of_xt(subject: Subject, stick: StickParams, i_1: Multisine,
                            i_2: Multisine, roll: RollParams = RollParams()) -> tuple:
     """(linear, remnant) parts of var(x_t) in a run: SPEC A4's remnant calibration."""
-    def H_p(w):
-        p, s = subject.pilot, 1j * w
-        return p.K_p * (1 + p.tau_pL * s) / (1 + p.tau_pI * s) * np.exp(-s * p.dt_p)
     r1, r2 = responses(i_1.w, subject, stick, roll), responses(i_2.w, subject, stick, roll)
-    lin = (np.sum(np.abs(H_p(i_1.w) * r1.e_i1 * i_1.amp) ** 2)
-           + np.sum(np.abs(H_p(i_2.w) * r2.e_i2 * i_2.amp) ** 2)) / 2
+    H_p1, H_p2 = (pilot_response(1j * w, subject.pilot) for w in (i_1.w, i_2.w))
+    lin = (np.sum(np.abs(H_p1 * r1.e_i1 * i_1.amp) ** 2)
+           + np.sum(np.abs(H_p2 * r2.e_i2 * i_2.amp) ** 2)) / 2
     w = np.logspace(-3, 4, 40000)
-    s = 1j * w
-    r = responses(w, subject, stick, roll)
-    H_c = roll.K_a / (s * (1.0 + roll.tau_a * s))
-    Z_s = stick_impedance(s, stick)
-    T_t = (Z_s - r.H_x) / (Z_s + r.H_e * H_c - r.H_x)  # r -> x_t
+    T_t = remnant_to_signals(w, subject, stick, roll)['x_t']
     rem = 2 * np.trapezoid(np.abs(T_t) ** 2 * remnant_psd(w, subject), w)
     return float(lin), float(rem)
 
@@ -112,8 +106,8 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
     if not subject.pilot.remnant or subject.pilot.remnant_std <= 0:
         raise ValueError('no remnant: the noise-free data determine the parameters exactly')
     free = tuple(free)
-    theta0 = np.array([getattr(subject.pilot, n, None) if hasattr(subject.pilot, n)
-                       else getattr(subject.controller, n) for n in free], float)
+    theta0 = np.array([getattr(subject.pilot if hasattr(subject.pilot, n)
+                               else subject.controller, n) for n in free], float)
     w1, w2 = i_1.w, i_2.w
     W = i_1.window
 
@@ -154,12 +148,9 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
     cov_df = (Jy * var_y[None, :]) @ Jy.conj().T             # circular: E[d d^H]
     df_var = np.real(np.diag(cov_df))
 
-    def model(theta):
+    def model(theta):  # what SPEC's J compares: the model as the estimator sees it
         sub = with_values(subject, dict(zip(free, theta)))
-        r1, r2 = responses(w1, sub, stick, roll), responses(w2, sub, stick, roll)
-        return np.concatenate(from_responses(
-            w1, w2, {'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1},
-            {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2}))
+        return np.concatenate(model_df(sub, stick, w1, w2, roll=roll))
 
     Gm = _jac(model, theta0)
     Wd = 1.0 / df_var
