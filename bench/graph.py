@@ -101,6 +101,11 @@ def report_realtime(m: dict, rate: float):
           f'max {lt["jitter_max_ms"]:.2f} ms; missed {lt["missed_cycles"]} of {n} '
           f'({100 * missed_frac:.3f} %), late {lt["late_ticks"]} (longest run '
           f'{lt.get("longest_late_run")}); lost {m["lost_messages"]}; {st.get("scheduling")}')
+    timer = st.get('period', {}).get('timer_jitter_p99_ms', float('nan'))
+    print(f'          pacing timer alone: jitter p99 {timer:.3f} ms; GC collections in the '
+          f'run: ' + ', '.join(
+              f'{k} {sum(v["stats"]["gc"]["collections"])}' for k, v in m['nodes'].items()
+              if v.get('stats') and 'gc' in v['stats']))
     lat = st.get('loop_latency_ms', {})
     print(f'          loop latency stick->arm->stick p50 {lat.get("p50", float("nan")):.3f} '
           f'ms, p99 {lat.get("p99", float("nan")):.3f} ms; CPU per process: ' + ', '.join(

@@ -168,15 +168,18 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
     if not np.all(np.isfinite(res.sd)):
         raise IdentificationError('fit is not identifiable (infinite standard deviation)')
     truth = m0['config']['subject'] if subject_file is None else None
-    true_stab, cr = None, None
+    true_stab, cr, cr_fit = None, None, None
     if truth is not None:
         true_subject = P.subject_from_values('true', truth)
         true_stab = closed_loop(true_subject, stick).as_dict()
         if true_subject.pilot.remnant and true_subject.pilot.remnant_std > 0 \
                 and true_subject.pilot.motor_noise == 0 and true_stab['stable']:
             from nms_nodes.science.cramer_rao import bound
+            from nms_nodes.science.identification import with_values
             cr = bound(true_subject, stick, i1, i2, len(runs), free=res.names).cr
-
+            if res.stability.stable:  # the Fisher sd is taken there: compare like with like
+                at_fit = with_values(true_subject, dict(zip(res.names, res.values)))
+                cr_fit = bound(at_fit, stick, i1, i2, len(runs), free=res.names).cr
     def cplx(h, v):
         return [{'re': float(a.real), 'im': float(a.imag), 'var': float(b)}
                 for a, b in zip(h, v)]
@@ -187,6 +190,8 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
             params[name]['true'] = float(truth[name])
         if cr is not None:  # what any unbiased estimator could do with these runs
             params[name]['cramer_rao_sd'] = float(cr[i])
+        if cr_fit is not None:  # the same at the estimate, where the reported sd is taken
+            params[name]['cramer_rao_sd_at_estimate'] = float(cr_fit[i])
     extra = {}
     if sr is not None:
         extra['stick_responses'] = {
@@ -207,7 +212,7 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         'H_x': {'i_1': cplx(df.H_x1, df.var_x1), 'i_2': cplx(df.H_x2, df.var_x2)},
         'parameters': params,
         'correlation': {'names': list(res.names), 'matrix': res.corr.tolist()},
-        'warnings': fit_warnings(res) + _below_bound(res, cr, criterion),
+        'warnings': fit_warnings(res) + _below_bound(res, cr_fit, criterion),
         'J': res.J, 'n_residuals': res.n_residuals, 'iterations': res.iterations,
         'stability': res.stability.as_dict(),
         'true_stability': true_stab,
@@ -217,13 +222,14 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
 
 
 def _below_bound(res, cr, criterion) -> list:
-    """A reported sd under the Cramer-Rao bound (known for model subjects) is wrong."""
+    """A reported sd under the Cramer-Rao bound at the fitted values (known for model
+    subjects: the remnant's intensity is recorded) is wrong."""
     if cr is None:
         return []
     why = ("SPEC's J counts 60 correlated estimates as independent; --criterion ml gives an "
            'sd that holds' if criterion == 'spec' else 'the variance estimate is low')
-    return [f'{n}: the reported sd {sd:.3g} is below the Cramer-Rao bound {c:.3g} for these '
-            f'runs, so it is too small ({why})'
+    return [f'{n}: the reported sd {sd:.3g} is below the Cramer-Rao bound {c:.3g} at the '
+            f'fitted values for these runs, so it is too small ({why})'
             for n, sd, c in zip(res.names, res.sd, cr) if sd < 0.9 * c]
 
 

@@ -238,7 +238,7 @@ def test_identify_end_to_end_both_criteria(tmp_path, domain_id):
             if crit == 'ml':  # an efficient estimator reports about the bound
                 assert abs(p['value'] - p['true']) < 4 * p['sd'], (n, p)
                 assert 0.5 < p['sd'] / p['cramer_rao_sd'] < 2.0, (n, p)
-            below = p['sd'] < 0.9 * p['cramer_rao_sd']
+            below = p['sd'] < 0.9 * p['cramer_rao_sd_at_estimate']
             assert below == any(w.startswith(f'{n}: the reported sd') for w in r['warnings'])
         assert r['stability']['stable'] is True and r['J'] > 0
         assert ('stick_responses' in r) == (crit == 'ml')
