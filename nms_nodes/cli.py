@@ -18,6 +18,37 @@ def _experiment(args) -> int:
     return 0
 
 
+def _design(args) -> int:
+    """Cramer-Rao bound of the roll-tracking identification for an experiment file."""
+    from nms_nodes.config import config_dir, ConfigError, load_experiment, node_parameters
+    from nms_nodes.node_params import i1_signal, i2_signal
+    from nms_nodes.science.cramer_rao import bound, design_text
+    from nms_nodes.science.identification import check_free, FREE_DEFAULT
+    from nms_nodes.science.stability import closed_loop
+    path = args.file or config_dir() / 'experiments' / 'roll_tracking.yaml'
+    exp = load_experiment(path, args.set)
+    npar = node_parameters(exp)
+    i1, i2 = i1_signal(npar['stick_servo']), i2_signal(npar['pilot_display'])
+    if i1 is None or i2 is None:
+        raise ConfigError('design: both disturbances must be on (no excitation)')
+    pil = exp.subject.pilot
+    if not pil.remnant or pil.remnant_std <= 0:
+        raise ConfigError('design: remnant is off: noise-free data determine the parameters '
+                          'exactly')
+    if pil.motor_noise > 0:
+        raise ConfigError('design: the bound covers the remnant only (motor_noise_std > 0)')
+    if not closed_loop(exp.subject, exp.stick).stable:
+        raise ConfigError(f'design: {exp.subject_path.stem} with stick {exp.values["stick"]} '
+                          f'is closed-loop unstable: nothing to identify')
+    free = check_free(args.free.split(',')) if args.free else FREE_DEFAULT
+    runs = exp.values['runs']
+    b = bound(exp.subject, exp.stick, i1, i2, runs, free=free)
+    print(f'{exp.subject_path.stem}, stick {exp.values["stick"]}, remnant_std '
+          f'{pil.remnant_std:g} rad')
+    print(design_text(b, runs, args.target))
+    return 0
+
+
 def _bag_export(args) -> int:
     from nms_nodes.bag import export
     out = export(Path(args.bag), Path(args.out))
@@ -69,6 +100,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help='override a key, e.g. runs=2, stick=3, clock=realtime, '
                    'nodes.stick_servo.position_limit_deg=20')
     e.set_defaults(func=_experiment)
+    g = sub.add_parser('design', help='how precise an identification can be, before running '
+                       'it (Cramer-Rao bound)')
+    gsub = g.add_subparsers(dest='analysis', required=True)
+    gr = gsub.add_parser('roll-tracking', help='SPEC A6 experiment: the bound per parameter '
+                         'and the runs needed')
+    gr.add_argument('file', nargs='?', help='experiment YAML (default: the shipped '
+                    'roll_tracking.yaml)')
+    gr.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='override a key as for nms experiment, e.g. runs=16, subject=subject4')
+    gr.add_argument('--free', help='comma-separated free parameters '
+                    '(default K_p,dt_p,K_n,tau_nI,K_f)')
+    gr.add_argument('--target', type=float, default=0.15,
+                    help='relative precision asked for (default 0.15)')
+    gr.set_defaults(func=_design)
     d = sub.add_parser('identify', help='offline identification from recorded bags')
     dsub = d.add_subparsers(dest='analysis', required=True)
     rt = dsub.add_parser('roll-tracking', help='SPEC A6: describing functions and model fit')

@@ -120,3 +120,33 @@ def test_stick_responses_from_simulated_runs():
     assert_allclose(sr.y1, r1.xs_i1, rtol=0.01)
     assert_allclose(sr.y2, r2.xs_i2, rtol=0.015)  # the run-in leaves ~1 % at the top bin
     assert np.all(sr.var1 < 1e-4 * np.abs(sr.y1) ** 2)
+
+
+def _nms(*args):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, '-m', 'nms_nodes.cli', *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_nms_design_prints_the_bound_and_the_runs_needed():
+    """``nms design`` on the default experiment: the bound of each free parameter, and the
+    runs needed scale as 1/sd^2 (16 runs need the same total as 8); bad input: one line,
+    exit 2."""
+    res = _nms('design', 'roll-tracking')
+    assert res.returncode == 0, res.stderr
+    lines = {ln.split()[0]: ln.split() for ln in res.stdout.splitlines()[3:8]}
+    assert list(lines) == list(FREE_DEFAULT)
+    subj, stick = subject((3, 1)), P.StickParams.from_table(1)
+    b = bound(subj, stick, spec_i1(stick.lever), spec_i2(), 8)
+    assert_allclose([float(lines[n][2]) for n in FREE_DEFAULT], b.cr, rtol=1e-3)
+    res16 = _nms('design', 'roll-tracking', '--set', 'runs=16')
+    need8 = [int(ln.split()[-1]) for ln in res.stdout.splitlines()[3:8]]
+    need16 = [int(ln.split()[-1]) for ln in res16.stdout.splitlines()[3:8]]
+    assert np.all(np.abs(np.array(need8) - need16) <= 1)
+    for bad, why in ((('--set', 'remnant=false'), 'remnant is off'),
+                     (('--set', 'subject=subject2', '--set', 'stick=3'), 'unstable'),
+                     (('--free', 'K_p,I_a'), 'I_a')):
+        res = _nms('design', 'roll-tracking', *bad)
+        assert res.returncode == 2 and why in res.stderr, res.stderr
+        assert res.stderr.strip().count('\n') == 0

@@ -161,3 +161,31 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
     sd = np.sqrt(np.diag(cov_cr))
     return Bound(free, theta0, sd, np.sqrt(np.diag(cov_fit)), cov_cr / np.outer(sd, sd),
                  df_var)
+
+
+def runs_needed(b: Bound, n_runs: int, target: float, confidence: float = 0.95) -> np.ndarray:
+    """Runs for each parameter to land within ``target`` (relative) of the truth with
+    probability ``confidence`` at the bound (sd scales as 1/sqrt(runs))."""
+    from scipy.stats import norm
+    z = norm.ppf(0.5 + confidence / 2)
+    rel = b.cr / np.abs(b.values)
+    return np.ceil(n_runs * (rel * z / target) ** 2).astype(int)
+
+
+def design_text(b: Bound, n_runs: int, target: float = 0.15) -> str:
+    """The bound as an experiment-design table (``nms design``)."""
+    from scipy.stats import norm
+    need = runs_needed(b, n_runs, target)
+    lines = [f'Cramer-Rao bound for {n_runs} runs (the least sd any unbiased estimator can '
+             f'have; the ML criterion reaches it):',
+             f'  {"param":8s} {"value":>9s} {"CR sd":>9s} {"sd %":>7s} '
+             f'{f"P(within {100 * target:g} %)":>18s} {"runs for 95 %":>14s}']
+    for n, v, sd, k in zip(b.names, b.values, b.cr, need):
+        p = 2 * norm.cdf(target * abs(v) / sd) - 1
+        lines.append(f'  {n:8s} {v:9.4f} {sd:9.4f} {100 * sd / abs(v):6.1f}% {p:18.2f} '
+                     f'{k:14d}')
+    big = int(np.argmax(b.corr[np.triu_indices(len(b.names), 1)] ** 2))
+    i, j = np.triu_indices(len(b.names), 1)
+    lines.append(f'  strongest correlation: {b.names[i[big]]}-{b.names[j[big]]} '
+                 f'{b.corr[i[big], j[big]]:+.3f}')
+    return '\n'.join(lines)

@@ -113,7 +113,8 @@ def _weights(df: DescribingFunctions):
     return 1.0 / np.sqrt(var / 2.0)  # real and imaginary parts each carry var/2
 
 
-def _check_free(free) -> tuple:
+def check_free(free) -> tuple:
+    """The free parameters as a tuple; IdentificationError naming any that is not fittable."""
     free = tuple(free)
     bad = [n for n in free if n not in FITTABLE]
     if bad or not free:
@@ -163,7 +164,7 @@ def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
     ``subject`` supplies the fixed parameters (hardware and the non-free software values).
     Parameters are searched in log space (all are positive), bounded to a physical box.
     """
-    free = _check_free(free)
+    free = check_free(free)
     wts = _weights(df)
     data = np.concatenate([df.H_e1, df.H_x1, df.H_e2, df.H_x2])
 
@@ -194,7 +195,7 @@ def fit_responses(sr: StickResponses, subject: Subject, stick: StickParams, *,
     describing-function estimates as if independent and does not. Fit.model holds
     (y1~, y2~).
     """
-    free = _check_free(free)
+    free = check_free(free)
     var = np.concatenate([sr.var1, sr.var2])
     if not np.all(np.isfinite(var)) or np.any(var <= 0):
         raise IdentificationError('stick responses have no usable variance')
