@@ -17,9 +17,8 @@ import time
 from nms_msgs_py.convert import signals_from_records
 from nms_nodes.science import params as P
 import numpy as np
-from scipy.stats import norm
 
-from nms_nodes.science.cramer_rao import bound
+from nms_nodes.science.cramer_rao import bound, p_within, runs_needed
 from nms_nodes.science.describing import estimate, stick_responses
 from nms_nodes.science.identification import fit, fit_responses, FREE_DEFAULT
 from nms_nodes.science.multisine import spec_i1, spec_i2
@@ -56,9 +55,9 @@ def main():
         stick = P.StickParams.from_table(key[1])
         b = bound(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs)
         rel = b.cr / b.values
-        p15 = 2 * norm.cdf(0.15 / rel) - 1
+        p15 = p_within(b, 0.15)
         p_all *= np.prod(p15)
-        need = int(np.ceil(a.runs * (rel.max() * 1.96 / 0.15) ** 2))
+        need = runs_needed(b, a.runs, 0.15).max()
         print(f'S{key[0]} st{key[1]}  ' + ' '.join(f'{n} {100 * r:5.1f}% ({p:.2f})'
                                                   for n, r, p in zip(b.names, rel, p15))
               + f'   runs for 95 % within 15 %: {need}')

@@ -22,7 +22,7 @@ def _design(args) -> int:
     """Cramer-Rao bound of the roll-tracking identification for an experiment file."""
     from nms_nodes.config import config_dir, ConfigError, load_experiment, node_parameters
     from nms_nodes.node_params import i1_signal, i2_signal
-    from nms_nodes.science.cramer_rao import bound, design_text
+    from nms_nodes.science.cramer_rao import bound, bound_error, design_text
     from nms_nodes.science.identification import check_free, FREE_DEFAULT
     from nms_nodes.science.stability import closed_loop
     path = args.file or config_dir() / 'experiments' / 'roll_tracking.yaml'
@@ -31,12 +31,9 @@ def _design(args) -> int:
     i1, i2 = i1_signal(npar['stick_servo']), i2_signal(npar['pilot_display'])
     if i1 is None or i2 is None:
         raise ConfigError('design: both disturbances must be on (no excitation)')
-    pil = exp.subject.pilot
-    if not pil.remnant or pil.remnant_std <= 0:
-        raise ConfigError('design: remnant is off: noise-free data determine the parameters '
-                          'exactly')
-    if pil.motor_noise > 0:
-        raise ConfigError('design: the bound covers the remnant only (motor_noise_std > 0)')
+    why = bound_error(exp.subject)
+    if why:
+        raise ConfigError(f'design: {why}')
     if not closed_loop(exp.subject, exp.stick).stable:
         raise ConfigError(f'design: {exp.subject_path.stem} with stick {exp.values["stick"]} '
                           f'is closed-loop unstable: nothing to identify')
@@ -44,7 +41,7 @@ def _design(args) -> int:
     runs = exp.values['runs']
     b = bound(exp.subject, exp.stick, i1, i2, runs, free=free)
     print(f'{exp.subject_path.stem}, stick {exp.values["stick"]}, remnant_std '
-          f'{pil.remnant_std:g} rad')
+          f'{exp.subject.pilot.remnant_std:g} rad')
     print(design_text(b, runs, args.target))
     return 0
 

@@ -22,9 +22,10 @@ from nms_nodes.bag import BagError, manifest, signals
 from nms_nodes.node_params import i1_signal, i2_signal
 from nms_nodes.science import params as P
 from nms_nodes.science.closed_form import H_e_H_x
+from nms_nodes.science.cramer_rao import bound, bound_error
 from nms_nodes.science.describing import estimate, stick_responses
 from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_responses, fit_warnings,
-                                             IdentificationError)
+                                             IdentificationError, with_values)
 from nms_nodes.science.stability import closed_loop
 
 SIGNALS = ('e', 'x_s', 'm_s', 'i_1', 'i_2')
@@ -172,10 +173,7 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
     if truth is not None:
         true_subject = P.subject_from_values('true', truth)
         true_stab = closed_loop(true_subject, stick).as_dict()
-        if true_subject.pilot.remnant and true_subject.pilot.remnant_std > 0 \
-                and true_subject.pilot.motor_noise == 0 and true_stab['stable']:
-            from nms_nodes.science.cramer_rao import bound
-            from nms_nodes.science.identification import with_values
+        if bound_error(true_subject) is None and true_stab['stable']:
             cr = bound(true_subject, stick, i1, i2, len(runs), free=res.names).cr
             if res.stability.stable:  # the Fisher sd is taken there: compare like with like
                 at_fit = with_values(true_subject, dict(zip(res.names, res.values)))
@@ -258,7 +256,6 @@ def write_report(result: dict, out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    from nms_nodes.science.identification import with_values
     out.mkdir(parents=True, exist_ok=True)
     # rebuild the fitted model on a dense grid
     m = manifest(Path(result['bags'][0]))

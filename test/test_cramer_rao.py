@@ -97,7 +97,7 @@ def test_ml_fit_reaches_the_bound_on_data_with_the_bound_s_noise():
     for _ in range(40):
         n = [np.sqrt(vv / 2) * (rng.standard_normal(15) + 1j * rng.standard_normal(15))
              for vv in v]
-        sr = StickResponses(i1.w, i2.w, y1 + n[0], y2 + n[1], v[0], v[1], np.full(30, 1e9))
+        sr = StickResponses(i1.w, i2.w, y1 + n[0], y2 + n[1], v[0], v[1])
         res = fit_responses(sr, subj, stick)
         est.append(res.values)
         sd.append(res.sd)

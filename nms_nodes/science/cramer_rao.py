@@ -30,7 +30,8 @@ import numpy as np
 from nms_nodes.science.closed_form import (pilot_response, responses, roll_response,
                                            stick_impedance)
 from nms_nodes.science.describing import from_responses
-from nms_nodes.science.identification import FREE_DEFAULT, model_df, with_values
+from nms_nodes.science.identification import (FREE_DEFAULT, model_df, response_sets,
+                                              with_values)
 from nms_nodes.science.multisine import Multisine
 from nms_nodes.science.params import RollParams, StickParams, Subject
 
@@ -48,12 +49,11 @@ def remnant_to_signals(w, subject: Subject, stick: StickParams,
     """Closed-loop responses of x_t, e, x_s, m_s to the remnant r added to x_t (SPEC A4)."""
     w = np.asarray(w, dtype=float)
     s = 1j * w
-    r = responses(w, subject, stick, roll)
-    H_c = roll_response(s, roll)
+    r = responses(w, subject, stick, roll)   # r.xs_i1 = 1 / (Z_s + H_e H_c - H_x)
     Z_s = stick_impedance(s, stick)
-    den = Z_s + r.H_e * H_c - r.H_x
-    x_s = (r.H_e / pilot_response(s, subject.pilot)) / den
-    return {'x_t': (Z_s - r.H_x) / den, 'e': -H_c * x_s, 'x_s': x_s, 'm_s': Z_s * x_s}
+    x_s = r.H_e / pilot_response(s, subject.pilot) * r.xs_i1
+    return {'x_t': (Z_s - r.H_x) * r.xs_i1, 'e': -roll_response(s, roll) * x_s, 'x_s': x_s,
+            'm_s': Z_s * x_s}
 
 
 def remnant_variance_of_xt(subject: Subject, stick: StickParams, i_1: Multisine,
@@ -95,27 +95,40 @@ def _jac(f, theta, rel=1e-6):
     return np.array(cols).T
 
 
+def bound_error(subject: Subject) -> str | None:
+    """Why the bound does not apply to ``subject``'s noise, or None."""
+    p = subject.pilot
+    if not p.remnant or p.remnant_std <= 0:
+        return 'remnant is off (no remnant noise): noise-free data determine the parameters ' \
+            'exactly'
+    if p.motor_noise > 0:
+        return 'the bound covers the remnant only (motor_noise_std > 0)'
+    return None
+
+
 def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
           n_runs: int, *, free=FREE_DEFAULT, roll: RollParams = RollParams()) -> Bound:
     """Cramer-Rao bound and the fit's covariance at ``subject``'s parameters (closed form).
 
-    ``subject`` carries the remnant intensity; motor noise (a second source) is not covered.
+    ``subject`` carries the remnant intensity; motor noise (a second source) is not covered
+    (ValueError, see :func:`bound_error`).
     """
-    if subject.pilot.motor_noise > 0:
-        raise ValueError('the bound covers the remnant only: set motor_noise_std to 0')
-    if not subject.pilot.remnant or subject.pilot.remnant_std <= 0:
-        raise ValueError('no remnant: the noise-free data determine the parameters exactly')
+    why = bound_error(subject)
+    if why:
+        raise ValueError(why)
     free = tuple(free)
     theta0 = np.array([getattr(subject.pilot if hasattr(subject.pilot, n)
                                else subject.controller, n) for n in free], float)
     w1, w2 = i_1.w, i_2.w
     W = i_1.window
 
-    def noise_var(w, amp):
-        T = remnant_to_signals(w, subject, stick, roll)['x_s']
-        return 8 * np.pi * remnant_psd(w, subject) * np.abs(T) ** 2 / (n_runs * W * amp ** 2)
+    T1, T2 = (remnant_to_signals(w, subject, stick, roll) for w in (w1, w2))
 
-    var_y = np.concatenate([noise_var(w1, i_1.amp), noise_var(w2, i_2.amp)])
+    def noise_var(w, T, amp):
+        return 8 * np.pi * remnant_psd(w, subject) * np.abs(T['x_s']) ** 2 \
+            / (n_runs * W * amp ** 2)
+
+    var_y = np.concatenate([noise_var(w1, T1, i_1.amp), noise_var(w2, T2, i_2.amp)])
 
     def y(theta):
         sub = with_values(subject, dict(zip(free, theta)))
@@ -127,13 +140,9 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
     cov_cr = np.linalg.inv(F)
 
     # noise of every response is a fixed multiple of that of y (one noise source)
-    ratio = {}
-    for tag, w in (('1', w1), ('2', w2)):
-        T = remnant_to_signals(w, subject, stick, roll)
-        ratio[tag] = {n: T[n] / T['x_s'] for n in ('e', 'x_s', 'm_s')}
-    r1, r2 = responses(w1, subject, stick, roll), responses(w2, subject, stick, roll)
-    R1 = {'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1}
-    R2 = {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2}
+    ratio = {tag: {n: T[n] / T['x_s'] for n in ('e', 'x_s', 'm_s')}
+             for tag, T in (('1', T1), ('2', T2))}
+    R1, R2 = response_sets(subject, stick, w1, w2, roll)
     base = np.concatenate(from_responses(w1, w2, R1, R2))
     n1 = len(w1)
     Jy = np.zeros((base.size, var_y.size), complex)
@@ -172,20 +181,24 @@ def runs_needed(b: Bound, n_runs: int, target: float, confidence: float = 0.95) 
     return np.ceil(n_runs * (rel * z / target) ** 2).astype(int)
 
 
+def p_within(b: Bound, target: float) -> np.ndarray:
+    """Probability, at the bound, that each estimate lands within ``target`` (relative)."""
+    from scipy.stats import norm
+    return 2 * norm.cdf(target * np.abs(b.values) / b.cr) - 1
+
+
 def design_text(b: Bound, n_runs: int, target: float = 0.15) -> str:
     """The bound as an experiment-design table (``nms design``)."""
-    from scipy.stats import norm
     need = runs_needed(b, n_runs, target)
     lines = [f'Cramer-Rao bound for {n_runs} runs (the least sd any unbiased estimator can '
              f'have; the ML criterion reaches it):',
              f'  {"param":8s} {"value":>9s} {"CR sd":>9s} {"sd %":>7s} '
              f'{f"P(within {100 * target:g} %)":>18s} {"runs for 95 %":>14s}']
-    for n, v, sd, k in zip(b.names, b.values, b.cr, need):
-        p = 2 * norm.cdf(target * abs(v) / sd) - 1
+    for n, v, sd, p, k in zip(b.names, b.values, b.cr, p_within(b, target), need):
         lines.append(f'  {n:8s} {v:9.4f} {sd:9.4f} {100 * sd / abs(v):6.1f}% {p:18.2f} '
                      f'{k:14d}')
-    big = int(np.argmax(b.corr[np.triu_indices(len(b.names), 1)] ** 2))
     i, j = np.triu_indices(len(b.names), 1)
+    big = int(np.argmax(b.corr[i, j] ** 2))
     lines.append(f'  strongest correlation: {b.names[i[big]]}-{b.names[j[big]]} '
                  f'{b.corr[i[big], j[big]]:+.3f}')
     return '\n'.join(lines)

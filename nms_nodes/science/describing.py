@@ -98,6 +98,20 @@ def _estimate_one(sig: dict, k1, k2, window):
     return (w1, w2, *from_responses(w1, w2, R1, R2))
 
 
+def _noise_bins(k: int, halfwidth: int, excited: np.ndarray) -> list[int]:
+    """The non-excited bins within +-halfwidth of bin k (``excited``: (bins,) mask with the
+    excited bins and DC set), where the remnant alone shows."""
+    return [j for j in range(k - halfwidth, k + halfwidth + 1)
+            if 0 < j < len(excited) and not excited[j]]
+
+
+def _excited_mask(n_bins: int, k1, k2) -> np.ndarray:
+    excited = np.zeros(n_bins, bool)
+    excited[np.concatenate([k1, k2])] = True
+    excited[0] = True
+    return excited
+
+
 def _noise_variance(avg: dict, k1, k2, window, n_mc: int, seed: int, halfwidth: int = 5):
     """Variance of the estimates from the remnant seen at non-excited bins.
 
@@ -108,13 +122,10 @@ def _noise_variance(avg: dict, k1, k2, window, n_mc: int, seed: int, halfwidth: 
     """
     names = ('e', 'x_s', 'm_s')
     F = np.array([np.fft.rfft(avg[n]) for n in names])          # (3, nbins)
-    excited = np.zeros(F.shape[1], bool)
-    excited[np.concatenate([k1, k2])] = True
-    excited[0] = True
+    excited = _excited_mask(F.shape[1], k1, k2)
 
     def cov_at(k):
-        nb = [j for j in range(k - halfwidth, k + halfwidth + 1)
-              if 0 < j < F.shape[1] and not excited[j]]
+        nb = _noise_bins(k, halfwidth, excited)
         v = F[:, nb]
         return v @ v.conj().T / len(nb), len(nb)
 
@@ -208,7 +219,6 @@ class StickResponses:
     y2: np.ndarray
     var1: np.ndarray
     var2: np.ndarray
-    dof: np.ndarray  # (2n,) degrees of freedom of each variance (var1 then var2)
 
 
 def neighbour_halfwidth(k: int) -> int:
@@ -232,26 +242,20 @@ def stick_responses(runs: list[dict], k1, k2, window: float = WINDOW_S, *,
     xs = np.array([remove_drift(r['x_s'], kx, detrend) for r in runs])
     X = np.fft.rfft(xs, axis=-1)                                   # (R, bins)
     Xa = X.mean(axis=0)
-    excited = np.zeros(X.shape[1], bool)
-    excited[kx] = True
-    excited[0] = True
+    excited = _excited_mask(X.shape[1], k1, k2)
     R = len(runs)
     out = []
     for k, name in ((k1, 'i_1'), (k2, 'i_2')):
         I = np.fft.rfft(np.mean([r[name] for r in runs], axis=0))[k]
-        y = Xa[k] / I
-        var, dof = [], []
+        var = []
         for j, kk in enumerate(k):
-            h = neighbour_halfwidth(int(kk))
-            nb = [b for b in range(kk - h, kk + h + 1) if 0 < b < X.shape[1] and not excited[b]]
+            nb = _noise_bins(int(kk), neighbour_halfwidth(int(kk)), excited)
             v_nb, d_nb = np.mean(np.abs(Xa[nb]) ** 2), 2 * len(nb)
             v_run, d_run = 0.0, 0
             if R > 1:
                 v_run = np.sum(np.abs(X[:, kk] - Xa[kk]) ** 2) / (R - 1) / R
                 d_run = 2 * (R - 1)
             var.append((d_nb * v_nb + d_run * v_run) / (d_nb + d_run) / np.abs(I[j]) ** 2)
-            dof.append(d_nb + d_run)
-        out.append((y, np.array(var), np.array(dof)))
+        out.append((Xa[k] / I, np.array(var)))
     w1, w2 = 2 * np.pi * k1 / window, 2 * np.pi * k2 / window
-    return StickResponses(w1, w2, out[0][0], out[1][0], out[0][1], out[1][1],
-                          np.concatenate([out[0][2], out[1][2]]))
+    return StickResponses(w1, w2, out[0][0], out[1][0], out[0][1], out[1][1])

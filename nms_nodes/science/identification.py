@@ -49,10 +49,16 @@ def model_df(subject: Subject, stick: StickParams, w1, w2, *, bias_correction=Tr
         he1, hx1 = H_e_H_x(w1, subject.arm, subject.controller, subject.pilot, stick)
         he2, hx2 = H_e_H_x(w2, subject.arm, subject.controller, subject.pilot, stick)
         return he1, hx1, he2, hx2
+    return from_responses(w1, w2, *response_sets(subject, stick, w1, w2, roll))
+
+
+def response_sets(subject: Subject, stick: StickParams, w1, w2,
+                  roll: RollParams = RollParams()) -> tuple[dict, dict]:
+    """Closed-form responses of e, x_s, m_s to i_1 at w1 and to i_2 at w2, in the form
+    :func:`~nms_nodes.science.describing.from_responses` takes."""
     r1, r2 = responses(w1, subject, stick, roll), responses(w2, subject, stick, roll)
-    R1 = {'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1}
-    R2 = {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2}
-    return from_responses(w1, w2, R1, R2)
+    return ({'e': r1.e_i1, 'x_s': r1.xs_i1, 'm_s': r1.ms_i1},
+            {'e': r2.e_i2, 'x_s': r2.xs_i2, 'm_s': r2.ms_i2})
 
 
 @dataclass(frozen=True)
@@ -105,11 +111,10 @@ def fit_warnings(fit: 'Fit', corr_limit: float = 0.99, rel_sd_limit: float = 0.5
     return out
 
 
-def _weights(df: DescribingFunctions):
-    var = np.concatenate([df.var_e1, df.var_x1, df.var_e2, df.var_x2])
+def _weights(var: np.ndarray, what: str) -> np.ndarray:
     if not np.all(np.isfinite(var)) or np.any(var <= 0):
-        raise IdentificationError('describing functions have no usable variance (need '
-                                  'several runs or remnant noise)')
+        raise IdentificationError(f'{what} have no usable variance (need several runs or '
+                                  f'remnant noise)')
     return 1.0 / np.sqrt(var / 2.0)  # real and imaginary parts each carry var/2
 
 
@@ -123,9 +128,14 @@ def check_free(free) -> tuple:
     return free
 
 
-def _minimise(resid, free, start, max_nfev, subject, stick, roll, model) -> Fit:
-    """Multi-start trust-region Gauss-Newton on whitened residuals ``resid(log theta)``;
-    sd and correlations from the Fisher information at the optimum."""
+def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, roll) -> Fit:
+    """Multi-start trust-region Gauss-Newton of ``model(theta)`` against complex ``data``,
+    each weighted by ``wts`` (parameters in log space); sd and correlations from the Fisher
+    information at the optimum. Fit.model is the model at the optimum in ``parts`` pieces."""
+    def resid(x):
+        d = (data - model(np.exp(x))) * wts
+        return np.concatenate([d.real, d.imag])
+
     s0 = {**START, **(start or {})}
     x0 = np.log([s0[n] for n in free])
     lo, hi = (np.log(b) for b in zip(*(bounds(n) for n in free)))
@@ -152,7 +162,8 @@ def _minimise(resid, free, start, max_nfev, subject, stick, roll, model) -> Fit:
     subj = with_values(subject, dict(zip(free, theta)))
     J = float(np.sum(sol.fun ** 2) / 2.0)  # |.|^2 / var, both parts
     return Fit(free, theta, sd, corr, J, sol.fun.size, int(sol.nfev), bool(sol.success),
-               str(sol.message), subj, closed_loop(subj, stick, roll), model(theta))
+               str(sol.message), subj, closed_loop(subj, stick, roll),
+               tuple(np.split(model(theta), parts)))
 
 
 def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
@@ -165,7 +176,8 @@ def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
     Parameters are searched in log space (all are positive), bounded to a physical box.
     """
     free = check_free(free)
-    wts = _weights(df)
+    wts = _weights(np.concatenate([df.var_e1, df.var_x1, df.var_e2, df.var_x2]),
+                   'describing functions')
     data = np.concatenate([df.H_e1, df.H_x1, df.H_e2, df.H_x2])
 
     def model(theta):
@@ -173,12 +185,7 @@ def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
         return np.concatenate(model_df(subj, stick, df.w1, df.w2,
                                        bias_correction=bias_correction, roll=roll))
 
-    def resid(x):
-        d = (data - model(np.exp(x))) * wts
-        return np.concatenate([d.real, d.imag])
-
-    return _minimise(resid, free, start, max_nfev, subject, stick, roll,
-                     lambda th: tuple(np.split(model(th), 4)))
+    return _minimise(data, wts, model, 4, free, start, max_nfev, subject, stick, roll)
 
 
 def fit_responses(sr: StickResponses, subject: Subject, stick: StickParams, *,
@@ -196,10 +203,7 @@ def fit_responses(sr: StickResponses, subject: Subject, stick: StickParams, *,
     (y1~, y2~).
     """
     free = check_free(free)
-    var = np.concatenate([sr.var1, sr.var2])
-    if not np.all(np.isfinite(var)) or np.any(var <= 0):
-        raise IdentificationError('stick responses have no usable variance')
-    wts = 1.0 / np.sqrt(var / 2.0)
+    wts = _weights(np.concatenate([sr.var1, sr.var2]), 'stick responses')
     data = np.concatenate([sr.y1, sr.y2])
 
     def model(theta):
@@ -207,9 +211,4 @@ def fit_responses(sr: StickResponses, subject: Subject, stick: StickParams, *,
         return np.concatenate([responses(sr.w1, subj, stick, roll).xs_i1,
                                responses(sr.w2, subj, stick, roll).xs_i2])
 
-    def resid(x):
-        d = (data - model(np.exp(x))) * wts
-        return np.concatenate([d.real, d.imag])
-
-    return _minimise(resid, free, start, max_nfev, subject, stick, roll,
-                     lambda th: tuple(np.split(model(th), 2)))
+    return _minimise(data, wts, model, 2, free, start, max_nfev, subject, stick, roll)
