@@ -295,7 +295,8 @@ def write_report(result: dict, out: Path) -> list[Path]:
         for a in ax[:, col]:
             a.grid(True, which='both', alpha=0.3)
     ax[0, 0].legend(fontsize=8)
-    fig.suptitle(f'{label(result)}: {result["n_runs"]} runs, J = {result["J"]:.1f}')
+    fig.suptitle(f'{label(result)}: {result["n_runs"]} runs, criterion '
+                 f'{result["method"]["criterion"]}, J = {result["J"]:.1f}')
     fig.tight_layout()
     png = out / 'bode.png'
     fig.savefig(png, dpi=120)
