@@ -4,12 +4,16 @@ Runs the roll-tracking graph through the orchestrator exactly as a user would, r
 run manifests and prints the figures, each with its target and the ratio to it:
 
   realtime   the graph against the wall clock at 500 Hz and 1 kHz: period jitter (p50, p99,
-             max), missed cycles, sample-to-moment loop latency, CPU per process; and a bare
-             rclpy ping-pong between two processes (the middleware's floor)
+             max), missed cycles, sample-to-moment loop latency, CPU per process; and two
+             floors: a bare rclpy ping-pong between two processes (the middleware's) and a
+             bare periodic loop per core (the machine's, ``probe.py``). The probe also runs
+             beside the graph, above every loop node's priority, so that each missed cycle
+             of the graph is put down to the machine (the probe was late then too: no task
+             got that core) or to nms (it was not)
   lockstep   a full 97 s run as a multiple of real time and against the in-process reference
   recording  messages and bytes per second without loss, `nms bag info` time
 
-Usage: python bench/graph.py [--seconds 97] [--skip-realtime] [--out DIR]
+Usage: python bench/graph.py [--seconds 97] [--skip-realtime] [--no-probe] [--out DIR]
 """
 
 import argparse
@@ -22,6 +26,8 @@ import time
 
 from nms_nodes.bag import info
 from nms_nodes.node_params import reference_simulation
+
+from probe import loop_figures, Probe, stalled_at  # noqa: E402  (bench/ is the script dir)
 
 
 def experiment(out: Path, *sets) -> dict:
@@ -92,15 +98,39 @@ def ping_pong(n: int = 5000) -> tuple[float, float, float, float]:
     return float(p50), float(p99), float(mx), int(count) / wall
 
 
-def report_realtime(m: dict, rate: float):
+def report_floor(res: dict, rate: float, what: str):
+    for c, r in res.items():
+        f = loop_figures(r)
+        print(f'          probe on cpu{c} {what}: period jitter p99 {f["jitter_p99_ms"]:.3f} ms, '
+              f'max {f["jitter_max_ms"]:.2f} ms; missed {f["missed"]} of {f["n"]} at '
+              f'{rate:.0f} Hz; {f["stalls"]} wake-ups over 0.5 ms late; steal '
+              f'{f["steal_ms"]:.0f} ms')
+
+
+def attribute(m: dict, probe: dict) -> tuple[int, int]:
+    """Missed cycles of the graph during which the probe saw the machine stall, of all."""
+    at = m['loop_timing'].get('missed_at', [])
+    return sum(bool(stalled_at(probe, a, b)) for a, b in at), len(at)
+
+
+def report_realtime(m: dict, rate: float, probe: dict | None = None):
     lt, st = m['loop_timing'], m['nodes']['stick_servo']['stats']
     n = m['n_ticks']
     missed_frac = lt['missed_cycles'] / n
+    target = ('no missed cycle' if rate <= 500 else f'< 0.1 %: '
+              f'{100 * missed_frac / 0.1:.1f}x')
     print(f'  {rate:6.0f} Hz: period jitter p50 {lt["jitter_p50_ms"]:.3f} ms, '
           f'p99 {lt["jitter_p99_ms"]:.3f} ms (target 0.1: {lt["jitter_p99_ms"] / 0.1:.1f}x), '
           f'max {lt["jitter_max_ms"]:.2f} ms; missed {lt["missed_cycles"]} of {n} '
-          f'({100 * missed_frac:.3f} %), late {lt["late_ticks"]} (longest run '
-          f'{lt.get("longest_late_run")}); lost {m["lost_messages"]}; {st.get("scheduling")}')
+          f'({100 * missed_frac:.3f} %; target {target}), late {lt["late_ticks"]} (longest '
+          f'run {lt.get("longest_late_run")}); lost {m["lost_messages"]}; '
+          f'{st.get("scheduling")}')
+    if probe is not None:
+        machine, total = attribute(m, probe)
+        print(f'          missed cycles during a machine stall (the probe, above every loop '
+              f'node, late too): {machine} of {total}; the rest, {total - machine}, are '
+              f'nms\'s')
+        report_floor(probe, rate, 'beside the graph')
     timer = st.get('period', {}).get('timer_jitter_p99_ms', float('nan'))
     print(f'          pacing timer alone: jitter p99 {timer:.3f} ms; GC collections in the '
           f'run: ' + ', '.join(
@@ -117,6 +147,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument('--seconds', type=float, default=97.0, help='realtime run length')
     ap.add_argument('--skip-realtime', action='store_true')
+    ap.add_argument('--no-probe', action='store_true',
+                    help='run the graph without the probe beside it')
     ap.add_argument('--out', default=None)
     a = ap.parse_args()
     out = Path(a.out or tempfile.mkdtemp(prefix='nms-bench-'))
@@ -127,10 +159,14 @@ def main():
         print(f'  floor: bare rclpy ping-pong, 2 processes: round trip p50 {p50:.3f} ms, '
               f'p99 {p99:.3f} ms, max {mx:.2f} ms ({rate:.0f} round trips/s)')
         for rate in (500.0, 1000.0):
+            print(f'  floor: the bare periodic loop alone, {a.seconds:.0f} s at {rate:.0f} Hz')
+            report_floor(Probe(rate, a.seconds).start().result(), rate, 'alone')
+            # beside the graph: from before its start to after its end
+            probe = None if a.no_probe else Probe(rate, until_stopped=True).start()
             m = experiment(out / f'rt{int(rate)}', 'runs=1', 'clock=realtime',
                            f'rate_hz={rate}', 'run_in_s=0.0', f'measure_s={a.seconds}',
                            'remnant=true', 'nodes.stick_servo.watchdog_cycles=100')
-            report_realtime(m, rate)
+            report_realtime(m, rate, probe and probe.result())
     print('lock-step speed (target: >= 3x real time)')
     one = experiment(out / 'ls1', 'runs=1', 'block_ticks=1')
     print(f'  one record per message (block_ticks=1): {one["realtime_factor"]:.2f}x real time')

@@ -5,7 +5,8 @@ prints, per parameter, the mean of (estimate - true)/sd (bias in sd units; ~0 if
 the spread of the estimates divided by the mean reported sd (1 if the Fisher sd is right),
 the efficiency (spread / the closed-form Cramer-Rao sd, 1 at best) and the mean relative
 error, for SPEC A6's J (``spec``, with each --variance and --skip-low) and for the
-maximum-likelihood criterion on the stick responses (``ml``).
+maximum-likelihood criterion on the stick responses (``ml``). The spread / CR ratio comes
+with its 95 % interval (chi-square law of a sample variance over ``--reps`` repetitions).
 Usage: python bench/identification_mc.py S ST [--reps 10] [--variance runs|noise|pooled ...]
        [--skip-low N ...] [--criterion spec ml]
 """
@@ -16,6 +17,7 @@ from dataclasses import replace
 import time
 
 import numpy as np
+from scipy.stats import chi2
 
 from nms_nodes.science import params as P
 from nms_nodes.science.cramer_rao import bound
@@ -76,14 +78,18 @@ def main():
                 f"SPEC A6's J, variance from {variance}, lowest {skip} pairs left out")
         print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs ({time.time() - t0:.0f} s), '
               f'{what}')
+        # 95 % interval of spread / CR from the chi-square law of a sample variance
+        lo_hi = np.sqrt((a.reps - 1) / chi2.ppf([0.975, 0.025], a.reps - 1))
         print(f'{"param":8s} {"true":>8s} {"mean est":>9s} {"bias/sd":>8s} {"spread/sd":>10s} '
-              f'{"CR sd %":>8s} {"spread/CR":>10s} {"mean |rel err|":>15s}')
+              f'{"CR sd %":>8s} {"spread/CR":>10s} {"95 % interval":>14s} '
+              f'{"mean |rel err|":>15s}')
         for i, n in enumerate(res.names):
             z = (est[:, i] - true[i]) / sds[:, i]
             spread = est[:, i].std(ddof=1)
             print(f'{n:8s} {true[i]:8.4f} {est[:, i].mean():9.4f} {z.mean():+8.2f} '
                   f'{spread / sds[:, i].mean():10.2f} {100 * cr.cr[i] / true[i]:8.1f} '
                   f'{spread / cr.cr[i]:10.2f} '
+                  f'{spread / cr.cr[i] * lo_hi[0]:7.2f}-{spread / cr.cr[i] * lo_hi[1]:.2f} '
                   f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
         z = (est - true) / sds
         print(f'within 2 sd: {np.mean(np.abs(z) <= 2):.2f}, within 15 %: '

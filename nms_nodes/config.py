@@ -322,7 +322,7 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'servo_bandwidth_hz': st.servo_bandwidth / (2 * math.pi),
             'servo_zeta': st.servo_zeta,
             'watchdog_cycles': 8, 'rate_fault_fraction': 0.25,
-            'lockstep_watchdog_s': 2.0,
+            'lockstep_watchdog_s': 2.0, 'tick_spin_us': 200.0,
             'i1_enabled': v['disturbance_i1'], 'i1_window_s': WINDOW_S,
             'i1_k': [int(r[0]) for r in tab], 'i1_phase_rad': [r[1] for r in tab],
             'i1_amp_N': [r[2] for r in tab],

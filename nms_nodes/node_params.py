@@ -72,6 +72,10 @@ SPECS: dict[str, dict[str, Spec]] = {
                                     1.0),
         'lockstep_watchdog_s': Spec('double', 'lockstep: seconds without a pilot moment '
                                     'before the safe state', 0.1, 600.0),
+        'tick_spin_us': Spec('double', 'realtime: the pace-maker sleeps until this long '
+                             'before each tick and polls the clock for the rest (us; 0: '
+                             'sleeps to the tick), so that its wake-up latency does not '
+                             'become period jitter', 0.0, 500.0),
         **_multisine('i1', 'amp_N', 'N at the grip'),
     }),
     'arm_plant': dict([_RATE, *(_sub(k) for k in _ARM)], **{

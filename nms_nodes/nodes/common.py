@@ -357,8 +357,13 @@ def run(node_cls, args=None) -> int:
     executor.add_node(node)
     try:
         # EventsExecutor.spin() without timeout ignores SIGINT (ROS2_NOTES): spin_once loop.
+        # a node may pace itself off the executor's own wait (the stick servo in real
+        # time): ``wait_s()`` bounds the wait, ``after_wait()`` runs after each return
+        wait_s = getattr(node, 'wait_s', lambda: 0.1)
+        after_wait = getattr(node, 'after_wait', lambda: None)
         while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=wait_s())
+            after_wait()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -1,10 +1,11 @@
 """``stick_servo``: the control-loaded side stick (SPEC A1), the graph's pace-maker.
 
 Lock-step: a new stick state is published as soon as the pilot moment of the step has
-arrived. Real time: it is published on a wall-clock timer at ``rate_hz``; the period jitter
-and late ticks (moment not yet there when the timer fires) are reported. A state whose tick
-has passed goes out as soon as its moment arrives, not one period later: the arm then
-answers sooner, so one late moment does not make the next one late too.
+arrived. Real time: it is released on the wall-clock ticks of ``rate_hz`` (paced off the
+executor's own wait, see ``wait_s``); the period jitter and late ticks (moment not yet there
+at the tick) are reported. A state whose tick has passed goes out as soon as its moment
+arrives, not one period later: the arm then answers sooner, so one late moment does not make
+the next one late too.
 
 Safety: the stick enters its safe state (no disturbance, pilot moment ignored, braked to
 rest on a critically damped position hold) on an emergency stop (topic or Trigger service
@@ -16,6 +17,7 @@ every cycle.
 """
 
 from collections import deque
+import math
 import sys
 import time
 
@@ -32,7 +34,7 @@ class StickServoNode(CoreNode):
 
     def __init__(self):
         super().__init__()
-        self.pacer = None
+        self.pacer = None  # real time: the monotonic time of the next tick
         self.realtime = False
         self.pending = deque()
         self.last_input = time.monotonic()
@@ -48,6 +50,7 @@ class StickServoNode(CoreNode):
         self.realtime = cmd.get('clock') == 'realtime'
         self.pending = deque()
         self.pub_times = []
+        self.publish_s = []  # how long each real-time publish call took
         self.late = 0
         self.overdue = False  # a tick passed with no state to send: send on arrival
         self.wake_times = []
@@ -59,15 +62,37 @@ class StickServoNode(CoreNode):
         self.max_late_in_window = 0
         self.sent_at = np.zeros(int(cmd['n_ticks']) + 1)
         self.latency = []
-        if self.pacer is not None:
-            self.destroy_timer(self.pacer)
-            self.pacer = None
+        self.pacer = None
 
     def go(self, cmd):
         self.last_input = time.monotonic()
         if self.realtime:
-            self.pacer = self.create_timer(1.0 / self.values['rate_hz'], self._pace)
+            self.pacer = self.last_input + 1.0 / self.values['rate_hz']  # the next tick
         super().go(cmd)
+
+    # Real-time pacing off the executor's own wait, not an rclpy timer: a timer's expiry
+    # wakes the executor's timer thread, which then wakes the executor (two wake-ups, each
+    # with its latency, per tick). Here the executor waits for work until ``tick_spin_us``
+    # before the tick and the clock is polled for the rest, so the tick does not inherit a
+    # wake-up latency up to that long (the cost: that much CPU per tick).
+    def wait_s(self) -> float:
+        if self.pacer is None:
+            return 0.1
+        early = 1e-6 * self.values['tick_spin_us']
+        return min(max(self.pacer - early - time.monotonic(), 0.0), 0.1)
+
+    def after_wait(self):
+        if self.pacer is None:
+            return
+        now = time.monotonic()
+        if now < self.pacer - 1e-6 * self.values['tick_spin_us']:
+            return
+        while now < self.pacer:
+            now = time.monotonic()
+        h = 1.0 / self.values['rate_hz']
+        # like an rcl timer: one call however late, the next on the grid (phase kept)
+        self.pacer += h * (1 + math.floor((now - self.pacer) / h))
+        self._pace()
 
     def received(self, topic, rec):
         now = time.monotonic()
@@ -87,15 +112,21 @@ class StickServoNode(CoreNode):
     def emit(self, out):
         if not self.realtime:
             return super().emit(out)
-        self.pending.extend(out)
+        # encoded on arrival, so that the tick itself only hands the bytes over
+        self.pending.extend((topic, int(rec[0]), self._encode[topic](rec)) for topic, rec in out)
         if self.overdue and self.pending and self.core is not None:
             self.overdue = False
             self._send()
 
     def _send(self):
-        topic, rec = self.pending.popleft()
-        self.publish(topic, rec)
-        self.pub_times.append(time.monotonic())
+        topic, k, raw = self.pending.popleft()
+        t = time.monotonic()
+        self.pubs[topic].publish(raw)
+        self.publish_s.append(time.monotonic() - t)
+        self.counts[topic] += 1
+        if k < len(self.sent_at):
+            self.sent_at[k] = t
+        self.pub_times.append(t)  # the state's release: the loop's period is measured here
         self._check_done()
 
     def _pace(self):
@@ -160,9 +191,7 @@ class StickServoNode(CoreNode):
     def _safe_state(self, core):
         """Stop pacing, switch the servo to its safe state and brake to rest (0.5 s).
         Returns the time (monotonic) at which the safe state was in force."""
-        if self.pacer is not None:
-            self.destroy_timer(self.pacer)
-            self.pacer = None
+        self.pacer = None
         core.safe()
         t_safe = time.monotonic()
         for _ in range(int(0.5 * self.values['rate_hz'])):
@@ -191,6 +220,7 @@ class StickServoNode(CoreNode):
             period = np.diff(self.pub_times)
             h = 1.0 / self.values['rate_hz']
             dev = np.abs(period - h)
+            missed = np.flatnonzero(period > 1.5 * h)
             out['period'] = {
                 'nominal_ms': 1e3 * h, 'p50_ms': 1e3 * float(np.percentile(period, 50)),
                 'jitter_p50_ms': 1e3 * float(np.percentile(dev, 50)),
@@ -199,10 +229,19 @@ class StickServoNode(CoreNode):
                 'late_ticks': self.late,
                 'longest_late_run': self.max_late_run,  # what the watchdog compares
                 'most_late_per_s': self.max_late_in_window,  # what rate supervision compares
-                'missed_cycles': int(np.sum(period > 1.5 * h)),
+                'missed_cycles': len(missed),
+                # when (monotonic s, begin and end of the long period), so that a missed
+                # cycle can be set against what else the machine did then (bench/probe.py)
+                'missed_at': [[self.pub_times[i], self.pub_times[i + 1]]
+                              for i in missed[:1000]],
             }
-            wake = np.abs(np.diff(self.wake_times) - h)  # the pacing timer alone
+            wake = np.abs(np.diff(self.wake_times) - h)  # the pacing alone
             out['period']['timer_jitter_p99_ms'] = 1e3 * float(np.percentile(wake, 99))
+            pub = 1e3 * np.array(self.publish_s)
+            out['period']['publish_call_ms'] = {'p50': float(np.percentile(pub, 50)),
+                                                'p99': float(np.percentile(pub, 99)),
+                                                'max': float(pub.max())}
+            out['period']['tick_spin_us'] = self.values['tick_spin_us']
         return out
 
 
