@@ -107,10 +107,15 @@ def report_floor(res: dict, rate: float, what: str):
               f'{f["steal_ms"]:.0f} ms')
 
 
-def attribute(m: dict, probe: dict) -> tuple[int, int]:
-    """Missed cycles of the graph during which the probe saw the machine stall, of all."""
-    at = m['loop_timing'].get('missed_at', [])
-    return sum(bool(stalled_at(probe, a, b)) for a, b in at), len(at)
+def attribute(m: dict, probe: dict) -> dict:
+    """The graph's missed cycles by cause: the machine stalled (the probe was late then
+    too), else the moment came back late (arm, controller or the exchange), else the stick
+    itself ran late."""
+    out = {'machine': 0, 'moment late': 0, 'stick late': 0}
+    for a, b, moment_late in m['loop_timing'].get('missed_at', []):
+        out['machine' if stalled_at(probe, a, b) else
+            'moment late' if moment_late else 'stick late'] += 1
+    return out
 
 
 def report_realtime(m: dict, rate: float, probe: dict | None = None):
@@ -126,16 +131,20 @@ def report_realtime(m: dict, rate: float, probe: dict | None = None):
           f'run {lt.get("longest_late_run")}); lost {m["lost_messages"]}; '
           f'{st.get("scheduling")}')
     if probe is not None:
-        machine, total = attribute(m, probe)
-        print(f'          missed cycles during a machine stall (the probe, above every loop '
-              f'node, late too): {machine} of {total}; the rest, {total - machine}, are '
-              f'nms\'s')
+        c = attribute(m, probe)
+        print(f'          missed cycles by cause: a machine stall (the probe, above every loop '
+              f'node, late too) {c["machine"]}; otherwise nms\'s: the moment back late '
+              f'{c["moment late"]}, the stick itself late {c["stick late"]}')
         report_floor(probe, rate, 'beside the graph')
     timer = st.get('period', {}).get('timer_jitter_p99_ms', float('nan'))
-    print(f'          pacing timer alone: jitter p99 {timer:.3f} ms; GC collections in the '
-          f'run: ' + ', '.join(
-              f'{k} {sum(v["stats"]["gc"]["collections"])}' for k, v in m['nodes'].items()
-              if v.get('stats') and 'gc' in v['stats']))
+    pub = st.get('period', {}).get('publish_call_ms', {})
+    loop = {k: v['stats'] for k, v in m['nodes'].items() if v.get('stats') and 'gc' in v['stats']}
+    print(f'          pacing alone: jitter p99 {timer:.3f} ms; publish call p50 '
+          f'{pub.get("p50", float("nan")):.3f} ms, p99 {pub.get("p99", float("nan")):.3f} ms; '
+          f'GC collections: ' + ', '.join(f'{k} {sum(v["gc"]["collections"])}'
+                                          for k, v in loop.items())
+          + '; major page faults: ' + ', '.join(
+              f'{k} {v.get("page_faults", {}).get("major")}' for k, v in loop.items()))
     lat = st.get('loop_latency_ms', {})
     print(f'          loop latency stick->arm->stick p50 {lat.get("p50", float("nan")):.3f} '
           f'ms, p99 {lat.get("p99", float("nan")):.3f} ms; CPU per process: ' + ', '.join(

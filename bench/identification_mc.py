@@ -8,7 +8,12 @@ error, for SPEC A6's J (``spec``, with each --variance and --skip-low) and for t
 maximum-likelihood criterion on the stick responses (``ml``). The spread / CR ratio comes
 with its 95 % interval (chi-square law of a sample variance over ``--reps`` repetitions).
 Usage: python bench/identification_mc.py S ST [--reps 10] [--variance runs|noise|pooled ...]
-       [--skip-low N ...] [--criterion spec ml]
+       [--skip-low N ...] [--criterion spec ml] [--ideal [--dof N]]
+
+``--ideal`` replaces the simulated runs by the closed-form responses plus the bound's own
+noise (independent, Gaussian): what the ML estimator itself does at this run count (its
+finite-sample spread against the asymptotic bound), apart from anything the simulated data
+add.
 """
 
 import argparse
@@ -20,7 +25,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from nms_nodes.science import params as P
-from nms_nodes.science.cramer_rao import bound
+from nms_nodes.science.cramer_rao import bound, synthetic_responses
 from nms_nodes.science.describing import estimate, stick_responses
 from nms_nodes.science.identification import fit, fit_responses
 from nms_nodes.science.multisine import spec_i1, spec_i2
@@ -45,23 +50,38 @@ def main():
     ap.add_argument('--skip-low', type=int, nargs='+', default=[0],
                     help='leave the lowest N frequency pairs out of J (several: each)')
     ap.add_argument('--criterion', nargs='+', default=['spec', 'ml'], choices=('spec', 'ml'))
+    ap.add_argument('--ideal', action='store_true',
+                    help='no simulation: the ML fit on the closed-form responses plus the '
+                         "bound's own noise (what the estimator does at this run count)")
+    ap.add_argument('--dof', type=int, default=None,
+                    help='with --ideal: weights from variance estimates of this many degrees '
+                         'of freedom (default: the true variances)')
     a = ap.parse_args()
     key = (a.subject, a.stick)
     subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
     stick = P.StickParams.from_table(key[1])
     t0 = time.time()
-    seeds = [(key, 1000 + i) for i in range(a.reps * a.runs)]
-    with ProcessPoolExecutor(2) as ex:
-        runs = list(ex.map(_run, seeds))
     cr = bound(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs)
+    if a.ideal:
+        a.criterion, runs = ['ideal'], []
+    else:
+        seeds = [(key, 1000 + i) for i in range(a.reps * a.runs)]
+        with ProcessPoolExecutor(2) as ex:
+            runs = list(ex.map(_run, seeds))
     cases = [('spec', v, n) for v in a.variance for n in a.skip_low] * ('spec' in a.criterion)
     cases += [('ml', None, 0)] * ('ml' in a.criterion)
+    cases += [('ideal', None, 0)] * a.ideal
+    rng = np.random.default_rng(1)
     for criterion, variance, skip in cases:
         est, sds = [], []
         for r in range(a.reps):
             group = runs[r * a.runs:(r + 1) * a.runs]
             k1, k2 = spec_i1(stick.lever).k, spec_i2().k
-            if criterion == 'ml':
+            if criterion == 'ideal':
+                sr = synthetic_responses(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs,
+                                         rng, dof=a.dof)
+                res = fit_responses(sr, subj, stick)
+            elif criterion == 'ml':
                 res = fit_responses(stick_responses(group, k1, k2), subj, stick)
             else:
                 df = estimate(group, k1, k2, variance=variance)
@@ -74,8 +94,11 @@ def main():
             sds.append(res.sd)
         est, sds = np.array(est), np.array(sds)
         true = np.array([P.SOFTWARE[key][n] for n in res.names])
-        what = ('maximum likelihood on the stick responses' if criterion == 'ml' else
-                f"SPEC A6's J, variance from {variance}, lowest {skip} pairs left out")
+        what = {'ml': 'maximum likelihood on the stick responses',
+                'ideal': 'maximum likelihood on closed-form responses with the bound\'s noise'
+                         f' ({"true variances" if a.dof is None else f"{a.dof}-dof variances"})',
+                }.get(criterion,
+                      f"SPEC A6's J, variance from {variance}, lowest {skip} pairs left out")
         print(f'S{key[0]} st{key[1]}: {a.reps} x {a.runs} runs ({time.time() - t0:.0f} s), '
               f'{what}')
         # 95 % interval of spread / CR from the chi-square law of a sample variance

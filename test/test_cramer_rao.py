@@ -8,8 +8,8 @@ from nms_msgs_py.convert import signals_from_records
 from nms_nodes.science import params as P
 from nms_nodes.science.closed_form import responses
 from nms_nodes.science.cramer_rao import (bound, remnant_psd, remnant_to_signals,
-                                          remnant_variance_of_xt)
-from nms_nodes.science.describing import StickResponses, stick_responses
+                                          remnant_variance_of_xt, synthetic_responses)
+from nms_nodes.science.describing import stick_responses
 from nms_nodes.science.identification import FREE_DEFAULT, fit_responses
 from nms_nodes.science.multisine import spec_i1, spec_i2
 from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
@@ -85,20 +85,10 @@ def test_ml_fit_reaches_the_bound_on_data_with_the_bound_s_noise():
     subj, stick = subject(key), P.StickParams.from_table(1)
     i1, i2 = spec_i1(stick.lever), spec_i2()
     b = bound(subj, stick, i1, i2, runs)
-    y1 = responses(i1.w, subj, stick).xs_i1
-    y2 = responses(i2.w, subj, stick).xs_i2
-    v = []
-    for I in (i1, i2):
-        T = remnant_to_signals(I.w, subj, stick)['x_s']
-        v.append(8 * np.pi * remnant_psd(I.w, subj) * np.abs(T) ** 2 / (runs * I.window
-                                                                   * I.amp ** 2))
     rng = np.random.default_rng(5)
     est, sd = [], []
     for _ in range(40):
-        n = [np.sqrt(vv / 2) * (rng.standard_normal(15) + 1j * rng.standard_normal(15))
-             for vv in v]
-        sr = StickResponses(i1.w, i2.w, y1 + n[0], y2 + n[1], v[0], v[1])
-        res = fit_responses(sr, subj, stick)
+        res = fit_responses(synthetic_responses(subj, stick, i1, i2, runs, rng), subj, stick)
         est.append(res.values)
         sd.append(res.sd)
     spread = np.std(est, axis=0, ddof=1)

@@ -152,7 +152,8 @@ def test_realtime_holds_rate(tmp_path, domain_id):
     assert lt['p50_ms'] == pytest.approx(2.0, abs=0.05)
     # every missed cycle is given with its times, for bench/probe.py to attribute
     assert len(lt['missed_at']) == min(lt['missed_cycles'], 1000)
-    assert all(b - a > 1.5 * 0.002 for a, b in lt['missed_at'])
+    assert all(b - a > 1.5 * 0.002 and isinstance(moment_late, bool)
+               for a, b, moment_late in lt['missed_at'])
     # paced by the wall clock: 3.5 s of experiment take about 3.5 s
     assert 0.8 < m['realtime_factor'] < 1.05
 

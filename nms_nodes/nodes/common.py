@@ -13,6 +13,7 @@ import gc
 import json
 import math
 import os
+import resource
 import signal
 import sys
 import threading
@@ -81,6 +82,11 @@ def realtime_priority(priority: int) -> str:
     except (OSError, AttributeError) as exc:
         return f'not permitted ({exc.__class__.__name__}: {exc})'
     return f'SCHED_FIFO {priority}' if priority > 0 else 'SCHED_OTHER'
+
+
+def _faults() -> tuple[int, int]:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_majflt, r.ru_minflt
 
 
 def log_transition(node, body: dict):
@@ -238,6 +244,7 @@ class CoreNode(Node):
         elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
             self.t_go = time.monotonic()
             self.cpu_go = time.process_time()
+            self.faults_go = _faults()
             self.gc_pauses.reset()
             self.status('running')
             self.go(cmd)
@@ -306,7 +313,11 @@ class CoreNode(Node):
         cpu = time.process_time() - getattr(self, 'cpu_go', 0.0)
         return {**self.stats.as_dict(), 'wall_s': wall, 'cpu_s': cpu,
                 'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts),
-                'scheduling': self.sched, 'gc': self.gc_pauses.as_dict()}
+                'scheduling': self.sched,
+                # page faults in the run: a major one is a disk read inside a tick
+                'page_faults': dict(zip(('major', 'minor'), np.subtract(
+                    _faults(), getattr(self, 'faults_go', (0, 0))).tolist())),
+                'gc': self.gc_pauses.as_dict()}
 
     def _check_done(self):
         if self.core is not None and self.core.done and self.state == 'running' \

@@ -54,6 +54,7 @@ class StickServoNode(CoreNode):
         self.late = 0
         self.overdue = False  # a tick passed with no state to send: send on arrival
         self.wake_times = []
+        self.late_times = []  # ticks with no state to send (its moment not back yet)
         self.consecutive_late = 0
         self.max_late_run = 0
         # rate supervision: late cycles among the last second's
@@ -66,9 +67,7 @@ class StickServoNode(CoreNode):
 
     def go(self, cmd):
         self.last_input = time.monotonic()
-        if self.realtime:
-            self.pacer = self.last_input + 1.0 / self.values['rate_hz']  # the next tick
-        super().go(cmd)
+        super().go(cmd)  # real time: state 0 goes out now, the clock starts in emit()
 
     # Real-time pacing off the executor's own wait, not an rclpy timer: a timer's expiry
     # wakes the executor's timer thread, which then wakes the executor (two wake-ups, each
@@ -114,25 +113,37 @@ class StickServoNode(CoreNode):
             return super().emit(out)
         # encoded on arrival, so that the tick itself only hands the bytes over
         self.pending.extend((topic, int(rec[0]), self._encode[topic](rec)) for topic, rec in out)
-        if self.overdue and self.pending and self.core is not None:
+        if self.core is None or not self.pending:
+            return
+        if self.pacer is None:
+            # The loop's start: state 0 at go, state 1 as soon as moment 0 has closed the
+            # loop; the clock and its statistics start with state 1. (Clocked from go, the
+            # first period is the nodes' reaction to go, up to ~7 ms: not a cycle.)
+            first = self.pending[0][1] == 0
+            self._send(clocked=not first)
+            if not first:
+                self.pacer = time.monotonic() + 1.0 / self.values['rate_hz']
+        elif self.overdue:
             self.overdue = False
             self._send()
 
-    def _send(self):
+    def _send(self, clocked: bool = True):
         topic, k, raw = self.pending.popleft()
         t = time.monotonic()
         self.pubs[topic].publish(raw)
-        self.publish_s.append(time.monotonic() - t)
         self.counts[topic] += 1
         if k < len(self.sent_at):
             self.sent_at[k] = t
-        self.pub_times.append(t)  # the state's release: the loop's period is measured here
+        if clocked:
+            self.publish_s.append(time.monotonic() - t)
+            self.pub_times.append(t)  # the state's release: the period is measured here
         self._check_done()
 
     def _pace(self):
         if self.core is None:
             return
-        self.wake_times.append(time.monotonic())
+        now = time.monotonic()
+        self.wake_times.append(now)
         late = not self.pending and not self.core.done
         self.overdue = late
         if len(self.late_window) == self.late_window.maxlen:
@@ -142,6 +153,7 @@ class StickServoNode(CoreNode):
         self.max_late_in_window = max(self.max_late_in_window, self.late_in_window)
         if late:
             self.late += 1
+            self.late_times.append(now)
             self.consecutive_late += 1
             self.max_late_run = max(self.max_late_run, self.consecutive_late)
             if self.consecutive_late >= self.values['watchdog_cycles']:
@@ -155,7 +167,9 @@ class StickServoNode(CoreNode):
             self._send()
 
     def _lockstep_watchdog(self):
-        if self.core is None or self.realtime or self.state != 'running' or self.core.done:
+        # lock-step, and in real time until the loop has closed (the clock has started)
+        if self.core is None or self.state != 'running' or self.core.done or \
+                (self.realtime and self.pacer is not None):
             return
         idle = time.monotonic() - self.last_input
         if idle > self.values['lockstep_watchdog_s']:
@@ -221,6 +235,7 @@ class StickServoNode(CoreNode):
             h = 1.0 / self.values['rate_hz']
             dev = np.abs(period - h)
             missed = np.flatnonzero(period > 1.5 * h)
+            late_t = np.array(self.late_times)
             out['period'] = {
                 'nominal_ms': 1e3 * h, 'p50_ms': 1e3 * float(np.percentile(period, 50)),
                 'jitter_p50_ms': 1e3 * float(np.percentile(dev, 50)),
@@ -231,9 +246,12 @@ class StickServoNode(CoreNode):
                 'most_late_per_s': self.max_late_in_window,  # what rate supervision compares
                 'missed_cycles': len(missed),
                 # when (monotonic s, begin and end of the long period), so that a missed
-                # cycle can be set against what else the machine did then (bench/probe.py)
-                'missed_at': [[self.pub_times[i], self.pub_times[i + 1]]
-                              for i in missed[:1000]],
+                # cycle can be set against what else the machine did then (bench/probe.py),
+                # and whether a tick in it found no state to send (the moment was late:
+                # the arm's side of the loop), else the stick itself ran late
+                'missed_at': [[self.pub_times[i], self.pub_times[i + 1], bool(np.any(
+                    (late_t > self.pub_times[i]) & (late_t < self.pub_times[i + 1])))]
+                    for i in missed[:1000]],
             }
             wake = np.abs(np.diff(self.wake_times) - h)  # the pacing alone
             out['period']['timer_jitter_p99_ms'] = 1e3 * float(np.percentile(wake, 99))

@@ -56,6 +56,33 @@ def remnant_to_signals(w, subject: Subject, stick: StickParams,
             'm_s': Z_s * x_s}
 
 
+def response_noise_var(w, subject: Subject, stick: StickParams, sine: Multisine,
+                       n_runs: int, roll: RollParams = RollParams()) -> np.ndarray:
+    """Variance of the run-averaged x_s response to ``sine`` at its frequencies ``w``
+    (8 pi S_r |T_x|^2 / (R W a^2), see the module text)."""
+    T = remnant_to_signals(w, subject, stick, roll)['x_s']
+    return 8 * np.pi * remnant_psd(w, subject) * np.abs(T) ** 2 \
+        / (n_runs * sine.window * sine.amp ** 2)
+
+
+def synthetic_responses(subject: Subject, stick: StickParams, i_1: Multisine,
+                        i_2: Multisine, n_runs: int, rng: np.random.Generator, *,
+                        dof: int | None = None, roll: RollParams = RollParams()):
+    """Stick responses as the bound sees them: the closed form plus circular Gaussian
+    noise of the bound's variance, independent across frequencies. The variances handed
+    to the fit are the true ones, or (``dof``) estimates with that many degrees of freedom
+    (scaled chi-square), as the data give them. For telling what the estimator does at a
+    run count from what the simulated data add (bench/identification_mc.py --ideal)."""
+    from nms_nodes.science.describing import StickResponses
+    ys, vs = [], []
+    for w, sine, part in ((i_1.w, i_1, 'xs_i1'), (i_2.w, i_2, 'xs_i2')):
+        v = response_noise_var(w, subject, stick, sine, n_runs, roll)
+        n = np.sqrt(v / 2) * (rng.standard_normal(len(w)) + 1j * rng.standard_normal(len(w)))
+        ys.append(getattr(responses(w, subject, stick, roll), part) + n)
+        vs.append(v if dof is None else v * rng.chisquare(dof, len(w)) / dof)
+    return StickResponses(i_1.w, i_2.w, ys[0], ys[1], vs[0], vs[1])
+
+
 def remnant_variance_of_xt(subject: Subject, stick: StickParams, i_1: Multisine,
                            i_2: Multisine, roll: RollParams = RollParams()) -> tuple:
     """(linear, remnant) parts of var(x_t) in a run: SPEC A4's remnant calibration."""
@@ -120,15 +147,9 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
     theta0 = np.array([getattr(subject.pilot if hasattr(subject.pilot, n)
                                else subject.controller, n) for n in free], float)
     w1, w2 = i_1.w, i_2.w
-    W = i_1.window
-
     T1, T2 = (remnant_to_signals(w, subject, stick, roll) for w in (w1, w2))
-
-    def noise_var(w, T, amp):
-        return 8 * np.pi * remnant_psd(w, subject) * np.abs(T['x_s']) ** 2 \
-            / (n_runs * W * amp ** 2)
-
-    var_y = np.concatenate([noise_var(w1, T1, i_1.amp), noise_var(w2, T2, i_2.amp)])
+    var_y = np.concatenate([response_noise_var(w, subject, stick, sine, n_runs, roll)
+                            for w, sine in ((w1, i_1), (w2, i_2))])
 
     def y(theta):
         sub = with_values(subject, dict(zip(free, theta)))

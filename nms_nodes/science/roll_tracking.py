@@ -44,10 +44,13 @@ class StageSignal:
 
     Computed in blocks of ticks on demand: a table for the whole run would cost start-up
     time and memory in proportion to its length (0.8 s and ~150 MB for a 600 s run),
-    spent inside a callback while supervision waits. ``fn=None`` is a zero signal.
+    spent inside a callback while supervision waits. The block is short because it is
+    computed inside one tick: 128 ticks take ~0.1 ms (4096 took 6.5 ms, a missed cycle in
+    real time every 4096 ticks); per tick it costs the same ~1 us. ``fn=None`` is a zero
+    signal.
     """
 
-    BLOCK = 4096
+    BLOCK = 128
 
     def __init__(self, fn, h: float):
         self.fn, self.h = fn, h
