@@ -56,6 +56,7 @@ def main():
     ap.add_argument('--dof', type=int, default=None,
                     help='with --ideal: weights from variance estimates of this many degrees '
                          'of freedom (default: the true variances)')
+    ap.add_argument('--seed', type=int, default=1, help='with --ideal: the noise draws')
     a = ap.parse_args()
     key = (a.subject, a.stick)
     subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
@@ -71,7 +72,7 @@ def main():
     cases = [('spec', v, n) for v in a.variance for n in a.skip_low] * ('spec' in a.criterion)
     cases += [('ml', None, 0)] * ('ml' in a.criterion)
     cases += [('ideal', None, 0)] * a.ideal
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(a.seed)
     for criterion, variance, skip in cases:
         est, sds = [], []
         for r in range(a.reps):
