@@ -27,7 +27,7 @@ import time
 from nms_nodes.bag import info
 from nms_nodes.node_params import reference_simulation
 
-from probe import loop_figures, Probe, stalled_at  # noqa: E402  (bench/ is the script dir)
+from probe import Probe, report as report_probe, stalled_at  # noqa: E402  (bench/ is the script dir)
 
 
 def experiment(out: Path, *sets) -> dict:
@@ -98,15 +98,6 @@ def ping_pong(n: int = 5000) -> tuple[float, float, float, float]:
     return float(p50), float(p99), float(mx), int(count) / wall
 
 
-def report_floor(res: dict, rate: float, what: str):
-    for c, r in res.items():
-        f = loop_figures(r)
-        print(f'          probe on cpu{c} {what}: period jitter p99 {f["jitter_p99_ms"]:.3f} ms, '
-              f'max {f["jitter_max_ms"]:.2f} ms; missed {f["missed"]} of {f["n"]} at '
-              f'{rate:.0f} Hz; {f["stalls"]} wake-ups over 0.5 ms late; steal '
-              f'{f["steal_ms"]:.0f} ms')
-
-
 def attribute(m: dict, probe: dict) -> dict:
     """The graph's missed cycles by cause: the machine stalled (the probe was late then
     too), else the moment came back late (arm, controller or the exchange), else the stick
@@ -135,7 +126,7 @@ def report_realtime(m: dict, rate: float, probe: dict | None = None):
         print(f'          missed cycles by cause: a machine stall (the probe, above every loop '
               f'node, late too) {c["machine"]}; otherwise nms\'s: the moment back late '
               f'{c["moment late"]}, the stick itself late {c["stick late"]}')
-        report_floor(probe, rate, 'beside the graph')
+        report_probe(probe, 'beside the graph', ' ' * 10)
     timer = st.get('period', {}).get('timer_jitter_p99_ms', float('nan'))
     pub = st.get('period', {}).get('publish_call_ms', {})
     loop = {k: v['stats'] for k, v in m['nodes'].items() if v.get('stats') and 'gc' in v['stats']}
@@ -169,7 +160,7 @@ def main():
               f'p99 {p99:.3f} ms, max {mx:.2f} ms ({rate:.0f} round trips/s)')
         for rate in (500.0, 1000.0):
             print(f'  floor: the bare periodic loop alone, {a.seconds:.0f} s at {rate:.0f} Hz')
-            report_floor(Probe(rate, a.seconds).start().result(), rate, 'alone')
+            report_probe(Probe(rate, a.seconds).start().result(), 'alone', ' ' * 10)
             # beside the graph: from before its start to after its end
             probe = None if a.no_probe else Probe(rate, until_stopped=True).start()
             m = experiment(out / f'rt{int(rate)}', 'runs=1', 'clock=realtime',

@@ -62,7 +62,8 @@ def main():
     subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
     stick = P.StickParams.from_table(key[1])
     t0 = time.time()
-    cr = bound(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs)
+    i1, i2 = spec_i1(stick.lever), spec_i2()
+    cr = bound(subj, stick, i1, i2, a.runs)
     if a.ideal:
         a.criterion, runs = ['ideal'], []
     else:
@@ -77,15 +78,13 @@ def main():
         est, sds = [], []
         for r in range(a.reps):
             group = runs[r * a.runs:(r + 1) * a.runs]
-            k1, k2 = spec_i1(stick.lever).k, spec_i2().k
             if criterion == 'ideal':
-                sr = synthetic_responses(subj, stick, spec_i1(stick.lever), spec_i2(), a.runs,
-                                         rng, dof=a.dof)
+                sr = synthetic_responses(subj, stick, i1, i2, a.runs, rng, dof=a.dof)
                 res = fit_responses(sr, subj, stick)
             elif criterion == 'ml':
-                res = fit_responses(stick_responses(group, k1, k2), subj, stick)
+                res = fit_responses(stick_responses(group, i1.k, i2.k), subj, stick)
             else:
-                df = estimate(group, k1, k2, variance=variance)
+                df = estimate(group, i1.k, i2.k, variance=variance)
                 if skip:  # a huge variance takes a pair out of J
                     df = replace(df, **{n: np.where(np.arange(len(getattr(df, n))) < skip,
                                                     1e30, getattr(df, n))

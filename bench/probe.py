@@ -122,6 +122,17 @@ def loop_figures(r: dict) -> dict:
             'stalls': int(np.sum(late > STALL_MS)), 'steal_ms': r['steal_ms']}
 
 
+def report(res: dict, what: str, indent: str = '  '):
+    """Print each core's probe figures (``res`` from :meth:`Probe.result`)."""
+    for c, r in res.items():
+        f = loop_figures(r)
+        print(f'{indent}probe on cpu{c} {what}: period jitter p50 {f["jitter_p50_ms"]:.3f} ms, '
+              f'p99 {f["jitter_p99_ms"]:.3f} ms, max {f["jitter_max_ms"]:.2f} ms; missed '
+              f'{f["missed"]} of {f["n"]}; wake-up late p99 {f["late_p99_ms"]:.3f} ms, max '
+              f'{f["late_max_ms"]:.2f} ms, {f["stalls"]} over {STALL_MS} ms; steal '
+              f'{f["steal_ms"]:.0f} ms')
+
+
 def stalled_at(res: dict, t0: float, t1: float) -> list[int]:
     """The cores whose probe woke more than ``STALL_MS`` late within [t0, t1] (monotonic)."""
     cores = []
@@ -143,14 +154,8 @@ def main():
     if a.child is not None:
         _loop(a.child, a.rate, a.seconds, a.priority, a.npz)
         return
-    res = Probe(a.rate, a.seconds, a.priority).start().result()
-    for c, r in res.items():
-        f = loop_figures(r)
-        print(f'cpu{c} {a.rate:.0f} Hz {a.seconds:.0f} s: period jitter p50 '
-              f'{f["jitter_p50_ms"]:.3f} ms, p99 {f["jitter_p99_ms"]:.3f} ms, max '
-              f'{f["jitter_max_ms"]:.2f} ms; missed {f["missed"]} of {f["n"]}; wake-up late '
-              f'p99 {f["late_p99_ms"]:.3f} ms, max {f["late_max_ms"]:.2f} ms, '
-              f'{f["stalls"]} over {STALL_MS} ms; steal {f["steal_ms"]:.0f} ms')
+    print(f'{a.rate:.0f} Hz, {a.seconds:.0f} s')
+    report(Probe(a.rate, a.seconds, a.priority).start().result(), 'alone')
 
 
 if __name__ == '__main__':

@@ -176,6 +176,8 @@ class CoreNode(Node):
         self.sched = 'SCHED_OTHER'
         self.t_go = 0.0
         self.t_done = 0.0
+        self.cpu_go = 0.0
+        self.faults_go = (0, 0)
         self._last_status = 0.0
         self.heartbeat = self.create_timer(HEARTBEAT_S, self._heartbeat)
 
@@ -310,13 +312,13 @@ class CoreNode(Node):
 
     def done_stats(self) -> dict:
         wall = max(self.t_done - self.t_go, 1e-9)
-        cpu = time.process_time() - getattr(self, 'cpu_go', 0.0)
+        cpu = time.process_time() - self.cpu_go
         return {**self.stats.as_dict(), 'wall_s': wall, 'cpu_s': cpu,
                 'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts),
                 'scheduling': self.sched,
                 # page faults in the run: a major one is a disk read inside a tick
                 'page_faults': dict(zip(('major', 'minor'), np.subtract(
-                    _faults(), getattr(self, 'faults_go', (0, 0))).tolist())),
+                    _faults(), self.faults_go).tolist())),
                 'gc': self.gc_pauses.as_dict()}
 
     def _check_done(self):

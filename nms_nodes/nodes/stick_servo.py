@@ -64,6 +64,8 @@ class StickServoNode(CoreNode):
         self.sent_at = np.zeros(int(cmd['n_ticks']) + 1)
         self.latency = []
         self.pacer = None
+        self.period_s = 1.0 / self.values['rate_hz']
+        self.spin_s = 1e-6 * self.values['tick_spin_us']
 
     def go(self, cmd):
         self.last_input = time.monotonic()
@@ -77,20 +79,18 @@ class StickServoNode(CoreNode):
     def wait_s(self) -> float:
         if self.pacer is None:
             return 0.1
-        early = 1e-6 * self.values['tick_spin_us']
-        return min(max(self.pacer - early - time.monotonic(), 0.0), 0.1)
+        return min(max(self.pacer - self.spin_s - time.monotonic(), 0.0), 0.1)
 
     def after_wait(self):
         if self.pacer is None:
             return
         now = time.monotonic()
-        if now < self.pacer - 1e-6 * self.values['tick_spin_us']:
+        if now < self.pacer - self.spin_s:
             return
         while now < self.pacer:
             now = time.monotonic()
-        h = 1.0 / self.values['rate_hz']
         # like an rcl timer: one call however late, the next on the grid (phase kept)
-        self.pacer += h * (1 + math.floor((now - self.pacer) / h))
+        self.pacer += self.period_s * (1 + math.floor((now - self.pacer) / self.period_s))
         self._pace()
 
     def received(self, topic, rec):
@@ -122,7 +122,7 @@ class StickServoNode(CoreNode):
             first = self.pending[0][1] == 0
             self._send(clocked=not first)
             if not first:
-                self.pacer = time.monotonic() + 1.0 / self.values['rate_hz']
+                self.pacer = time.monotonic() + self.period_s
         elif self.overdue:
             self.overdue = False
             self._send()
@@ -232,7 +232,7 @@ class StickServoNode(CoreNode):
                                       'max': float(lat.max())}
         if self.realtime and len(self.pub_times) > 2:
             period = np.diff(self.pub_times)
-            h = 1.0 / self.values['rate_hz']
+            h = self.period_s
             dev = np.abs(period - h)
             missed = np.flatnonzero(period > 1.5 * h)
             late_t = np.array(self.late_times)

@@ -29,7 +29,7 @@ import numpy as np
 
 from nms_nodes.science.closed_form import (pilot_response, responses, roll_response,
                                            stick_impedance)
-from nms_nodes.science.describing import from_responses
+from nms_nodes.science.describing import from_responses, StickResponses
 from nms_nodes.science.identification import (FREE_DEFAULT, model_df, response_sets,
                                               with_values)
 from nms_nodes.science.multisine import Multisine
@@ -56,13 +56,17 @@ def remnant_to_signals(w, subject: Subject, stick: StickParams,
             'm_s': Z_s * x_s}
 
 
+def _noise_var(w, T_xs, subject: Subject, sine: Multisine, n_runs: int) -> np.ndarray:
+    return 8 * np.pi * remnant_psd(w, subject) * np.abs(T_xs) ** 2 \
+        / (n_runs * sine.window * sine.amp ** 2)
+
+
 def response_noise_var(w, subject: Subject, stick: StickParams, sine: Multisine,
                        n_runs: int, roll: RollParams = RollParams()) -> np.ndarray:
     """Variance of the run-averaged x_s response to ``sine`` at its frequencies ``w``
     (8 pi S_r |T_x|^2 / (R W a^2), see the module text)."""
-    T = remnant_to_signals(w, subject, stick, roll)['x_s']
-    return 8 * np.pi * remnant_psd(w, subject) * np.abs(T) ** 2 \
-        / (n_runs * sine.window * sine.amp ** 2)
+    return _noise_var(w, remnant_to_signals(w, subject, stick, roll)['x_s'], subject, sine,
+                      n_runs)
 
 
 def synthetic_responses(subject: Subject, stick: StickParams, i_1: Multisine,
@@ -73,7 +77,6 @@ def synthetic_responses(subject: Subject, stick: StickParams, i_1: Multisine,
     to the fit are the true ones, or (``dof``) estimates with that many degrees of freedom
     (scaled chi-square), as the data give them. For telling what the estimator does at a
     run count from what the simulated data add (bench/identification_mc.py --ideal)."""
-    from nms_nodes.science.describing import StickResponses
     ys, vs = [], []
     for w, sine, part in ((i_1.w, i_1, 'xs_i1'), (i_2.w, i_2, 'xs_i2')):
         v = response_noise_var(w, subject, stick, sine, n_runs, roll)
@@ -148,8 +151,8 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
                                else subject.controller, n) for n in free], float)
     w1, w2 = i_1.w, i_2.w
     T1, T2 = (remnant_to_signals(w, subject, stick, roll) for w in (w1, w2))
-    var_y = np.concatenate([response_noise_var(w, subject, stick, sine, n_runs, roll)
-                            for w, sine in ((w1, i_1), (w2, i_2))])
+    var_y = np.concatenate([_noise_var(w, T['x_s'], subject, sine, n_runs)
+                            for w, T, sine in ((w1, T1, i_1), (w2, T2, i_2))])
 
     def y(theta):
         sub = with_values(subject, dict(zip(free, theta)))
