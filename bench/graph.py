@@ -12,8 +12,11 @@ run manifests and prints the figures, each with its target and the ratio to it:
              got that core) or to nms (it was not)
   lockstep   a full 97 s run as a multiple of real time and against the in-process reference
   recording  messages and bytes per second without loss, `nms bag info` time
+  identify   wall time of `nms identify` (a fresh process, as a user runs it) on the 8 bags of
+             one configuration, for each fit criterion
 
-Usage: python bench/graph.py [--seconds 97] [--skip-realtime] [--no-probe] [--out DIR]
+Usage: python bench/graph.py [--seconds 97] [--skip-realtime] [--no-probe] [--skip-identify]
+                             [--out DIR]
 """
 
 import argparse
@@ -149,6 +152,7 @@ def main():
     ap.add_argument('--skip-realtime', action='store_true')
     ap.add_argument('--no-probe', action='store_true',
                     help='run the graph without the probe beside it')
+    ap.add_argument('--skip-identify', action='store_true')
     ap.add_argument('--out', default=None)
     a = ap.parse_args()
     out = Path(a.out or tempfile.mkdtemp(prefix='nms-bench-'))
@@ -188,6 +192,20 @@ def main():
     t0 = time.monotonic()
     info(out / 'ls' / 'run01')
     print(f'  nms bag info on that bag: {time.monotonic() - t0:.2f} s')
+    if a.skip_identify:
+        return
+    print('identification of 8 runs (target: < 10 s)')
+    experiment(out / 'id8', 'runs=8')
+    for criterion in ('spec', 'ml'):
+        t0 = time.monotonic()
+        res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'identify', 'roll-tracking',
+                              str(out / 'id8'), '--out', str(out / f'id8_{criterion}.json'),
+                              '--criterion', criterion], capture_output=True, text=True)
+        wall = time.monotonic() - t0
+        if res.returncode:
+            raise SystemExit(f'identify failed: {res.stderr.strip()}')
+        print(f'  nms identify --criterion {criterion}: {wall:.1f} s ({wall / 10:.2f} of the '
+              f'target)')
 
 
 if __name__ == '__main__':

@@ -22,8 +22,9 @@ def _align(pos: int, n: int) -> int:
     return pos + (-(pos - 4)) % n
 
 
-def multiarray_data(raw: bytes) -> tuple[str, np.ndarray]:
-    """(label of dim[0] or '', data as float64 array view) of a serialised message."""
+def multiarray_header(raw: bytes) -> tuple[str, int, int]:
+    """(label of dim[0] or '', number of doubles, byte offset of the first) of a serialised
+    message; the doubles are ``raw[offset:offset + 8 count]``."""
     if len(raw) < 12 or raw[1] != 0x01:
         raise CdrError('not little-endian CDR')
     try:
@@ -35,16 +36,22 @@ def multiarray_data(raw: bytes) -> tuple[str, np.ndarray]:
             (slen,) = struct.unpack_from('<I', raw, pos)
             pos += 4
             if i == 0:
-                label = raw[pos:pos + max(slen - 1, 0)].decode('utf-8')
+                label = bytes(raw[pos:pos + max(slen - 1, 0)]).decode('utf-8')
             pos = _align(pos + slen, 4) + 8  # size, stride
         pos += 4  # data_offset
         (count,) = struct.unpack_from('<I', raw, pos)
         pos = _align(pos + 4, 8)
         if pos + 8 * count > len(raw):
             raise CdrError('truncated data')
-        return label, np.frombuffer(raw, dtype='<f8', count=count, offset=pos)
+        return label, count, pos
     except (struct.error, UnicodeDecodeError) as exc:
         raise CdrError(str(exc))
+
+
+def multiarray_data(raw: bytes) -> tuple[str, np.ndarray]:
+    """(label of dim[0] or '', data as float64 array view) of a serialised message."""
+    label, count, pos = multiarray_header(raw)
+    return label, np.frombuffer(raw, dtype='<f8', count=count, offset=pos)
 
 
 class MultiArrayEncoder:

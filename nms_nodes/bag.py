@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+import struct
 
 import numpy as np
 
 from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS
 from nms_msgs_py.convert import RecordsError, signals_from_records
-from nms_msgs_py.cdr import CdrError, multiarray_data
+from nms_msgs_py.cdr import CdrError, multiarray_data, multiarray_header
 
 
 class BagError(ValueError):
@@ -33,35 +34,173 @@ def _reader(path: Path):
     return reader
 
 
+MULTIARRAY = 'std_msgs/msg/Float64MultiArray'
+_MAGIC = b'\x89MCAP0\r\n'
+_U16, _U32, _U64 = (struct.Struct(f).unpack_from for f in ('<H', '<I', '<Q'))
+
+
 def read_records(path: Path, topics=None) -> dict[str, np.ndarray]:
     """{topic: (n, layout size) records sorted by tick} for every nms data topic in the bag
-    (or only ``topics``)."""
+    (or only ``topics``).
+
+    Uncompressed MCAP files (what the recorder writes) are scanned here and their records
+    gathered with numpy, a few us per message; anything else (another storage, compressed
+    chunks) is read through rosbags, which parses each message in Python (~20 us): a 97 s
+    run at 500 Hz has ~100 000 messages.
+    """
     reader = _reader(path)
-    rows: dict[str, list] = {}
     try:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
-        for conn, _, raw in reader.messages(connections=conns):
-            if conn.msgtype != 'std_msgs/msg/Float64MultiArray':
-                continue
+        wanted = {c.topic for c in conns if c.msgtype == MULTIARRAY}
+        # the storage files (decompressed ones where the bag is compressed per file); with
+        # compressed messages, only rosbags knows how to get their bytes
+        files = [getattr(st, 'path', None) for st in getattr(reader.storage, 'storages', [])]
+        rows = None
+        if (files and reader.compression_mode != 'message'
+                and all(f is not None and Path(f).suffix == '.mcap' for f in files)):
             try:
-                label, data = multiarray_data(raw)
-            except CdrError as exc:
-                raise BagError(f'{path}: {conn.topic}: corrupt message: {exc}')
-            size = LAYOUTS[label].size if label in LAYOUTS else 0
-            if not size or not data.size or data.size % size:
-                raise BagError(f'{path}: {conn.topic}: not an nms record ({label!r})')
-            rows.setdefault(conn.topic, []).append(data.reshape(-1, size))  # one or a block
-    except BagError:
-        raise
-    except Exception as exc:  # storage-level corruption surfaces as various errors
-        raise BagError(f'{path}: cannot read messages: '
-                       + (str(exc).strip().splitlines() or ['?'])[0])
+                rows = _read_mcap(path, files, wanted)
+            except OSError as exc:
+                raise BagError(f'{path}: cannot read: {exc.strerror or exc}')
+        if rows is None:
+            rows = _read_generic(path, reader, conns)
     finally:
         reader.close()
     out = {}
     for topic, recs in rows.items():
         arr = np.concatenate(recs)
         out[topic] = arr[np.argsort(arr[:, 0], kind='stable')]
+    return out
+
+
+def _records(path, topic: str, label: str, data: np.ndarray) -> np.ndarray:
+    """(n, size) records from the doubles of messages with this label (one or a block)."""
+    size = LAYOUTS[label].size if label in LAYOUTS else 0
+    if not size or not data.size or data.size % size:
+        raise BagError(f'{path}: {topic}: not an nms record ({label!r})')
+    return data.reshape(-1, size)
+
+
+def _read_generic(path, reader, conns) -> dict[str, list]:
+    rows: dict[str, list] = {}
+    try:
+        for conn, _, raw in reader.messages(connections=conns):
+            if conn.msgtype != MULTIARRAY:
+                continue
+            try:
+                label, data = multiarray_data(raw)
+            except CdrError as exc:
+                raise BagError(f'{path}: {conn.topic}: corrupt message: {exc}')
+            rows.setdefault(conn.topic, []).append(_records(path, conn.topic, label, data))
+    except BagError:
+        raise
+    except Exception as exc:  # storage-level corruption surfaces as various errors
+        raise BagError(f'{path}: cannot read messages: '
+                       + (str(exc).strip().splitlines() or ['?'])[0])
+    return rows
+
+
+def _read_mcap(path, files, wanted: set[str]) -> dict[str, list] | None:
+    """Records of the ``wanted`` topics from uncompressed MCAP files, or None where a file
+    is not one (then rosbags reads the bag)."""
+    rows: dict[str, list] = {}
+    for file in files:
+        buf = Path(file).read_bytes()
+        scan = _scan_mcap(buf)
+        if scan is None:
+            return None
+        u8 = np.frombuffer(buf, np.uint8)
+        for topic, (offs, lens) in scan.items():
+            if topic in wanted:
+                rows.setdefault(topic, []).extend(_gather(path, topic, buf, u8, offs, lens))
+    return rows
+
+
+def _scan_mcap(buf: bytes) -> dict[str, tuple[np.ndarray, np.ndarray]] | None:
+    """{topic: (payload offsets, payload lengths)} of the CDR messages of an MCAP file
+    (https://mcap.dev/spec) on Float64MultiArray channels; None if the file has compressed
+    chunks or is not well formed to its data end."""
+    if buf[:8] != _MAGIC:
+        return None
+    schemas: dict[int, str] = {}
+    topic_of: dict[int, str] = {}
+    msgs: dict[int, tuple[list, list]] = {}
+
+    def string(pos):
+        (n,) = _U32(buf, pos)
+        return buf[pos + 4:pos + 4 + n].decode('utf-8', 'replace'), pos + 4 + n
+
+    def scan(pos, end, top):
+        while pos < end:
+            if pos + 9 > end:
+                return False
+            op = buf[pos]
+            (n,) = _U64(buf, pos + 1)
+            c, pos = pos + 9, pos + 9 + n
+            if pos > end:
+                return False
+            if op == 0x05:  # message: channel u16, sequence u32, log and publish time u64
+                lst = msgs.get(_U16(buf, c)[0])
+                if lst is None:
+                    lst = msgs.setdefault(_U16(buf, c)[0], ([], []))
+                lst[0].append(c + 22)
+                lst[1].append(n - 22)
+            elif op == 0x06 and top:  # chunk: times, size, crc, compression, records
+                comp, r = string(c + 28)
+                if comp:
+                    return False
+                (rn,) = _U64(buf, r)
+                if not scan(r + 8, r + 8 + rn, False):
+                    return False
+            elif op == 0x04:  # channel: id, schema id, topic, encoding, metadata
+                (cid, sid) = struct.unpack_from('<HH', buf, c)
+                topic, r = string(c + 4)
+                enc, _ = string(r)
+                if enc == 'cdr' and schemas.get(sid) == MULTIARRAY:
+                    topic_of[cid] = topic
+            elif op == 0x03:  # schema: id, name, ...
+                schemas[_U16(buf, c)[0]] = string(c + 2)[0]
+            elif op == 0x0F and top:  # data end: the summary section follows
+                return True
+        return not top
+
+    try:
+        if not scan(8, len(buf), True):
+            return None
+    except (struct.error, IndexError):
+        return None
+    return {topic_of[cid]: (np.array(o, np.int64), np.array(n, np.int64))
+            for cid, (o, n) in msgs.items() if cid in topic_of}
+
+
+def _gather(path, topic, buf, u8, offs, lens) -> list[np.ndarray]:
+    """Records of one topic: messages of one length whose CDR headers are the same bytes
+    (the recorder's messages of one layout) have their doubles at one offset and are
+    gathered at once; any other message is parsed on its own."""
+    out = []
+    for n in np.unique(lens):
+        sel = offs[lens == n]
+        if np.any(sel + n > len(buf)) or n < 12:
+            raise BagError(f'{path}: {topic}: corrupt message')
+        try:
+            label, count, head = multiarray_header(memoryview(buf)[sel[0]:sel[0] + n])
+        except CdrError as exc:
+            raise BagError(f'{path}: {topic}: corrupt message: {exc}')
+        heads = u8[sel[:, None] + np.arange(head)]
+        if head + 8 * count == n and np.all(heads == heads[0]):
+            start = sel + head
+            for r in np.unique(start % 8):  # gathered as doubles: 8x fewer elements
+                f8 = np.frombuffer(buf, '<f8', offset=int(r), count=(len(buf) - r) // 8)
+                at = start[start % 8 == r]
+                data = f8[((at - r) // 8)[:, None] + np.arange(count)]
+                out.append(_records(path, topic, label, data.reshape(-1)))
+            continue
+        for o in sel:
+            try:
+                label, data = multiarray_data(buf[o:o + n])
+            except CdrError as exc:
+                raise BagError(f'{path}: {topic}: corrupt message: {exc}')
+            out.append(_records(path, topic, label, data))
     return out
 
 

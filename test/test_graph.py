@@ -103,6 +103,25 @@ def test_graph_reproduces_reference(short_runs):
             np.testing.assert_array_less(np.abs(got[topic] - r) / scale, 1e-9 + 0 * r)
 
 
+def test_recorder_bags_take_the_fast_reader(short_runs, monkeypatch):
+    """The recorder's bags are read by the MCAP scan, to the same records as rosbags."""
+    bag = short_runs[0] / 'run01'
+    reader = B._reader(bag)
+    try:
+        slow = B._read_generic(bag, reader, reader.connections)
+    finally:
+        reader.close()
+
+    def fail(*args):
+        raise AssertionError('rosbags path taken')
+    monkeypatch.setattr(B, '_read_generic', fail)
+    got = B.read_records(bag)
+    assert set(got) == set(slow)
+    for topic, recs in slow.items():
+        arr = np.concatenate(recs)
+        np.testing.assert_array_equal(got[topic], arr[np.argsort(arr[:, 0], kind='stable')])
+
+
 def test_seed_changes_remnant_only(short_runs):
     s1 = B.signals(short_runs[0] / 'run01')
     s2 = B.signals(short_runs[0] / 'run02')

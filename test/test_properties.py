@@ -112,3 +112,88 @@ def test_bag_reader_on_corrupt_bags(mcap_bytes, metadata):
             with pytest.raises(B.BagError) as info:
                 fn(bag)
             _one_line(info.value)
+
+
+def _write_bag(bag: Path, messages, storage: str, compression: str):
+    """A bag of raw Float64MultiArray messages [(topic, raw)] written by rosbags."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.typesys import get_typestore, Stores
+    w = Writer(bag, version=9, storage_plugin=getattr(StoragePlugin, storage))
+    if compression != 'none':
+        w.set_compression(getattr(CompressionMode, compression), CompressionFormat.ZSTD)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with w:
+        conns = {}
+        for i, (topic, raw) in enumerate(messages):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, B.MULTIARRAY, typestore=ts)
+            w.write(conns[topic], 1000 + i, raw)
+
+
+def _chunk_compressed(bag: Path):
+    """Rewrite the bag's MCAP file with zstd-compressed chunks (as other recorders do)."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+    file = next(bag.glob('*.mcap'))
+    with open(file, 'rb') as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        msgs = [(c.id, m.log_time, m.data) for _, c, m in r.iter_messages(log_time_order=False)]
+    with open(file, 'wb') as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile='ros2')
+        for s in summary.schemas.values():
+            w.register_schema(s.name, s.encoding, s.data)
+        ids = {c.id: w.register_channel(c.topic, c.message_encoding, c.schema_id, c.metadata)
+               for c in summary.channels.values()}
+        for cid, t, data in msgs:
+            w.add_message(ids[cid], t, data, t)
+        w.finish()
+
+
+TOPICS = ['/nms/a', '/nms/b']
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data(), st.sampled_from(['MCAP', 'SQLITE3']),
+       st.sampled_from(['none', 'FILE', 'MESSAGE', 'chunks']))
+def test_bag_reader_gets_every_record(data, storage, compression):
+    """Whatever the storage, compression, block sizes and header bytes, read_records returns
+    exactly the records written (the recorder's bags take the fast MCAP scan, the others
+    rosbags; messages of one length with other header bytes are parsed one by one)."""
+    from nms_msgs_py.cdr import MultiArrayEncoder
+    if compression == 'chunks' and storage != 'MCAP':
+        compression = 'none'
+    draw = data.draw
+    labels = {t: draw(st.sampled_from(sorted(LAYOUTS))) for t in TOPICS}
+    expected, messages = {}, []
+    for topic, label in labels.items():
+        size = LAYOUTS[label].size
+        n = draw(st.integers(1, 40))
+        recs = np.array(draw(st.lists(st.floats(allow_nan=False, width=64), min_size=n * size,
+                                      max_size=n * size))).reshape(n, size)
+        recs[:, 0] = np.arange(n)  # ticks, unique per topic as in a run
+        expected[topic] = recs
+        enc = MultiArrayEncoder(label, size)
+        k = 0
+        while k < n:
+            m = draw(st.integers(1, 3))
+            raw = bytearray(enc(recs[k] if m == 1 else recs[k:k + m]))
+            if draw(st.booleans()):  # other header bytes, same meaning (dim 0's stride)
+                at = 12 + 4 * ((len(label) + 4) // 4) + 4
+                raw[at] ^= 0x5A
+            messages.append((topic, bytes(raw)))
+            k += m
+    order = draw(st.permutations(range(len(messages))))
+    with tempfile.TemporaryDirectory() as d:
+        bag = Path(d) / 'bag'
+        _write_bag(bag, [messages[i] for i in order], storage,
+                   'none' if compression == 'chunks' else compression)
+        if compression == 'chunks':
+            _chunk_compressed(bag)
+        got = B.read_records(bag)
+        assert sorted(got) == sorted(expected)
+        for topic, recs in expected.items():
+            np.testing.assert_array_equal(got[topic], recs)
+        one = B.read_records(bag, {TOPICS[1]})
+        assert list(one) == [TOPICS[1]]

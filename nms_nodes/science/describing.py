@@ -45,8 +45,9 @@ def _interp(w_from, values, w_to):
 
 
 def remove_drift(x: np.ndarray, k_excited: np.ndarray, order: int) -> np.ndarray:
-    """Remove a polynomial drift of ``order`` from x (N,), fitted jointly with sines and
-    cosines at the excited bins so that the excited components stay exactly as they are.
+    """Remove a polynomial drift of ``order`` from x (N,) or from each row of x (M, N),
+    fitted jointly with sines and cosines at the excited bins so that the excited
+    components stay exactly as they are.
 
     A slow drift inside the window (a transient, or the remnant's random low-frequency
     wander, e.g. with the spring-less stick) leaks into every bin coherently; left in, it is
@@ -59,8 +60,9 @@ def remove_drift(x: np.ndarray, k_excited: np.ndarray, order: int) -> np.ndarray
     ph = 2 * np.pi * np.outer(np.arange(n) / n, k_excited)
     poly = np.polynomial.legendre.legvander(tt, order)
     basis = np.hstack([poly, np.sin(ph), np.cos(ph)])
-    coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
-    return x - poly @ coef[:order + 1]
+    # one factorisation for all rows: the basis is the same
+    coef, *_ = np.linalg.lstsq(basis, np.atleast_2d(x).T, rcond=None)
+    return x - (poly @ coef[:order + 1]).T.reshape(x.shape)
 
 
 def spectra(x: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -176,8 +178,9 @@ def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S, *, variance: st
     k1, k2 = np.asarray(k1), np.asarray(k2)
     if detrend >= 0:
         kx = np.concatenate([k1, k2])
-        runs = [{n: (remove_drift(r[n], kx, detrend) if n in ('e', 'x_s', 'm_s') else r[n])
-                 for n in r} for r in runs]
+        names = ('e', 'x_s', 'm_s')
+        flat = remove_drift(np.array([r[n] for r in runs for n in names]), kx, detrend)
+        runs = [{**r, **dict(zip(names, flat[3 * i:3 * i + 3]))} for i, r in enumerate(runs)]
     avg = {n: np.mean([r[n] for r in runs], axis=0) for n in ('e', 'x_s', 'm_s', 'i_1', 'i_2')}
     w1, w2, He1, Hx1, He2, Hx2 = _estimate_one(avg, k1, k2, window)
     R = len(runs)
@@ -239,7 +242,7 @@ def stick_responses(runs: list[dict], k1, k2, window: float = WINDOW_S, *,
     """
     k1, k2 = np.asarray(k1), np.asarray(k2)
     kx = np.concatenate([k1, k2])
-    xs = np.array([remove_drift(r['x_s'], kx, detrend) for r in runs])
+    xs = remove_drift(np.array([r['x_s'] for r in runs]), kx, detrend)
     X = np.fft.rfft(xs, axis=-1)                                   # (R, bins)
     Xa = X.mean(axis=0)
     excited = _excited_mask(X.shape[1], k1, k2)
