@@ -169,6 +169,10 @@ EXPERIMENT_KEYS = {
     'rt_priority': (int, 40, (0, 97), 'realtime clock: SCHED_FIFO priority of the four loop '
                     'nodes where the system allows it (0: normal scheduling); the stick runs '
                     '2 and the arm 1 above it'),
+    'cpu_layout': (str, 'auto', ('auto', 'loop_core', 'free'), 'loop_core: the stick and '
+                   'the arm share one CPU, every other process the others (lock-step 1.5x '
+                   'faster on 2 cores); free: the OS places them; auto: loop_core in '
+                   'lock-step, free in real time'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),

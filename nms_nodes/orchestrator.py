@@ -100,6 +100,8 @@ class Orchestrator:
         self.node = None
         self.executor = None
         self.statuses: dict[str, dict] = {}
+        self.cpus: dict = {}
+        self._own_cpus: dict = {}
 
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
@@ -120,6 +122,7 @@ class Orchestrator:
             self._start_ros()
             self._spawn(env)
             self._wait_ready()
+            self.cpus = self._place()
             for r in range(self.exp.values['runs']):
                 bags.append(self._run_one(r))
             self._shutdown()
@@ -128,6 +131,11 @@ class Orchestrator:
             raise
         finally:
             self._stop_ros()
+            for tid, cpus in self._own_cpus.items():
+                try:
+                    os.sched_setaffinity(tid, cpus)
+                except OSError:  # a thread that has ended
+                    pass
             for sig, handler in old.items():
                 signal.signal(sig, handler)
         self._finalise_manifests(bags)
@@ -242,6 +250,43 @@ class Orchestrator:
         self.echo(f'graph connected in {time.monotonic() - t0:.1f} s '
                   f'(ROS_DOMAIN_ID={self.exp.values["domain_id"]})')
 
+    def _place(self) -> dict:
+        """CPU layout of the processes (``cpu_layout``); returns what each got, read back.
+
+        In lock-step the stick and the arm hand each tick to each other: one runs while the
+        other waits. On one CPU the hand-off is a local wake-up; on two, each tick crosses
+        CPUs twice, and in a VM a cross-CPU wake-up is an interrupt through the hypervisor.
+        The other nodes, the recorder and this process take the remaining CPUs, so they
+        never preempt the loop. Measured on the 2-core VM: 3.9-4.3x real time against
+        2.5-3.2x placed by the OS, and 2.1-2.4x with the two on different CPUs.
+        """
+        mode = self.exp.values['cpu_layout']
+        if mode == 'auto':
+            mode = 'loop_core' if self.exp.values['clock'] == 'lockstep' else 'free'
+        try:
+            allowed = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            return {'layout': 'free', 'note': 'CPU affinity not available'}
+        if mode == 'free' or len(allowed) < 2:
+            return {'layout': 'free', 'note': None if mode == 'free' else 'one CPU only'}
+        loop, rest = {allowed[-1]}, set(allowed[:-1])
+        placed = {'layout': 'loop_core'}
+        pids = {n: p.popen.pid for n, p in self.procs.items()}
+        pids['orchestrator'] = os.getpid()
+        # this process is given back its CPUs at the end (it may be a test or a notebook)
+        self._own_cpus = {int(t): os.sched_getaffinity(int(t))
+                          for t in os.listdir(f'/proc/{os.getpid()}/task')}
+        for name, pid in pids.items():
+            cpus = loop if name in ('stick_servo', 'arm_plant') else rest
+            try:  # every thread: affinity is per thread (DDS threads exist already)
+                tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
+                for tid in tids:
+                    os.sched_setaffinity(tid, cpus)
+                placed[name] = sorted(set().union(*(os.sched_getaffinity(t) for t in tids)))
+            except OSError as exc:
+                placed[name] = f'not placed ({exc.strerror or exc})'
+        return placed
+
     def _send(self, **cmd):
         self.control.publish(self._String(data=json.dumps(cmd)))
 
@@ -319,6 +364,7 @@ class Orchestrator:
             'topics': topics,
             'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
             'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
+            'cpus': self.cpus,
             'aborted': aborted,
             'aborted_at': aborted_at,  # Unix time of the abort decision
             'faults': {n: p.fault for n, p in self.procs.items() if p.fault},

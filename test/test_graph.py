@@ -1,6 +1,7 @@
 """End-to-end tests of the roll-tracking node graph: separate processes, real DDS, bags."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -62,6 +63,12 @@ def test_runs_are_bags_with_manifest(short_runs):
         assert m['config']['experiment']['subject'] == 'subject3'
         assert m['config']['subject']['K_p'] == 0.52
         assert m['software']['nms']
+        cpus = m['cpus']  # lock-step: the stick and the arm share one CPU, the rest others
+        if len(os.sched_getaffinity(0)) > 1:
+            assert cpus['layout'] == 'loop_core'
+            assert cpus['stick_servo'] == cpus['arm_plant'] and len(cpus['arm_plant']) == 1
+            for n in ('nms_controller', 'pilot_display', 'recorder', 'orchestrator'):
+                assert not set(cpus[n]) & set(cpus['arm_plant']), cpus
         end = m['nodes']['stick_servo']['stats']['end_state']  # each run ends safe, at rest
         assert end['safe'] and abs(end['xd_s']) < 1e-3
     # every state transition of every node is in its log, in order
@@ -175,6 +182,9 @@ def test_realtime_holds_rate(tmp_path, domain_id):
                for a, b, moment_late in lt['missed_at'])
     # paced by the wall clock: 3.5 s of experiment take about 3.5 s
     assert 0.8 < m['realtime_factor'] < 1.05
+    # auto layout in real time: the OS places the processes (loop_core trips the rate guard
+    # at 1 kHz: the arm cannot run while the stick polls for its tick)
+    assert m['cpus']['layout'] == 'free'
 
 
 def test_bad_experiment_is_one_line_exit_2(tmp_path):

@@ -21,6 +21,7 @@ stall_timeout_s: 20.0       # abort a run that makes no progress
 hang_timeout_s: 0.8         # a node silent this long aborts the run (nodes report at 10 Hz)
 rt_priority: 40             # realtime: SCHED_FIFO priority of the loop nodes, if allowed; 0 off
 block_ticks: 8              # records per message off the stick-arm loop (1: one per tick)
+cpu_layout: auto            # loop_core: stick + arm on one CPU (auto: in lock-step only)
 nodes:                     # per-node ROS parameter overrides (node: ros__parameters:)
   stick_servo:
     ros__parameters:
