@@ -10,7 +10,9 @@ run manifests and prints the figures, each with its target and the ratio to it:
              beside the graph, above every loop node's priority, so that each missed cycle
              of the graph is put down to the machine (the probe was late then too: no task
              got that core) or to nms (it was not)
-  lockstep   a full 97 s run as a multiple of real time and against the in-process reference
+  lockstep   a full 97 s run as a multiple of real time, against the in-process reference,
+             against the processes placed by the OS (cpu_layout=free) and against the
+             ping-pong floor measured just before
   recording  messages and bytes per second without loss, `nms bag info` time
   identify   wall time of `nms identify` (a fresh process, as a user runs it) on the 8 bags of
              one configuration, for each fit criterion
@@ -21,6 +23,7 @@ Usage: python bench/graph.py [--seconds 97] [--skip-realtime] [--no-probe] [--sk
 
 import argparse
 import json
+import os
 from pathlib import Path
 import subprocess
 import sys
@@ -29,6 +32,7 @@ import time
 
 from nms_nodes.bag import info
 from nms_nodes.node_params import reference_simulation
+from nms_nodes.orchestrator import ros_env
 
 from probe import Probe, report as report_probe, stalled_at  # noqa: E402  (bench/ is the script dir)
 
@@ -92,9 +96,11 @@ def ping_pong(n: int = 5000) -> tuple[float, float, float, float]:
     """Round-trip time (ms) p50, p99, max and round trips/s of a bare two-process ping."""
     with tempfile.NamedTemporaryFile('w', suffix='.py', delete=False) as f:
         f.write(PING)
-    b = subprocess.Popen([sys.executable, f.name, 'b', str(n)])
+    env = ros_env(200 + os.getpid() % 30)  # what the nodes run with: localhost discovery
+    b = subprocess.Popen([sys.executable, f.name, 'b', str(n)], env=env)
     t0 = time.monotonic()
-    a = subprocess.run([sys.executable, f.name, 'a', str(n)], capture_output=True, text=True)
+    a = subprocess.run([sys.executable, f.name, 'a', str(n)], capture_output=True, text=True,
+                       env=env)
     wall = time.monotonic() - t0
     b.wait(timeout=60)
     p50, p99, mx, count = a.stdout.split()
@@ -172,6 +178,12 @@ def main():
                            'remnant=true', 'nodes.stick_servo.watchdog_cycles=100')
             report_realtime(m, rate, probe and probe.result())
     print('lock-step speed (target: >= 3x real time)')
+    p50, _, _, rate = ping_pong()
+    print(f'  floor now: bare rclpy ping-pong {rate:.0f} round trips/s (p50 {p50:.3f} ms) = '
+          f'{rate / 500:.2f}x real time at one round trip per 500 Hz tick')
+    free = experiment(out / 'lsfree', 'runs=1', 'cpu_layout=free')
+    print(f'  processes placed by the OS (cpu_layout=free): {free["realtime_factor"]:.2f}x '
+          f'real time')
     one = experiment(out / 'ls1', 'runs=1', 'block_ticks=1')
     print(f'  one record per message (block_ticks=1): {one["realtime_factor"]:.2f}x real time')
     m = experiment(out / 'ls', 'runs=1')
@@ -182,7 +194,10 @@ def main():
     print(f'  graph, blocks of up to 8: {sim:.2f} s in {m["wall_s"]:.1f} s = '
           f'{m["realtime_factor"]:.2f}x real time ({m["realtime_factor"] / 3:.2f} of the '
           f'target); in-process reference {ref:.1f} s = {sim / ref:.1f}x real time; '
-          f'graph / reference = {m["wall_s"] / ref:.2f}')
+          f'graph / reference = {m["wall_s"] / ref:.2f}; stick and arm on one CPU '
+          f'(cpu_layout=loop_core, the default) / placed by the OS = '
+          f'{m["realtime_factor"] / free["realtime_factor"]:.2f}; / floor = '
+          f'{500 * m["realtime_factor"] / rate:.2f}')
     print('recording')
     tot = sum(t['count'] for t in m['topics'].values())
     byt = sum(t['bytes'] for t in m['topics'].values())
