@@ -37,14 +37,17 @@ from nms_nodes.orchestrator import ros_env
 from probe import Probe, report as report_probe, stalled_at  # noqa: E402  (bench/ is the script dir)
 
 
-def experiment(out: Path, *sets) -> dict:
+def experiment(out: Path, *sets, may_abort: bool = False) -> dict:
+    """Run an experiment through the CLI; the first run's manifest. ``may_abort``: a run
+    that a guard stopped (a real-time run in a noisy hour) is reported, not fatal."""
     args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(out)]
     for s in sets:
         args += ['--set', s]
     res = subprocess.run(args, capture_output=True, text=True)
-    if res.returncode:
+    manifest = out / 'run01' / 'manifest.json'
+    if res.returncode and not (may_abort and manifest.is_file()):
         raise SystemExit(f'experiment failed: {res.stderr.strip()}')
-    return json.loads((out / 'run01' / 'manifest.json').read_text())
+    return json.loads(manifest.read_text())
 
 
 PING = r'''
@@ -119,6 +122,12 @@ def attribute(m: dict, probe: dict) -> dict:
 
 
 def report_realtime(m: dict, rate: float, probe: dict | None = None):
+    if m.get('aborted'):
+        print(f'  {rate:6.0f} Hz: the run was stopped after {m["wall_s"]:.1f} s: '
+              f'{m["aborted"]}')
+        if probe is not None:
+            report_probe(probe, 'beside the graph', ' ' * 10)
+        return
     lt, st = m['loop_timing'], m['nodes']['stick_servo']['stats']
     n = m['n_ticks']
     missed_frac = lt['missed_cycles'] / n
@@ -175,7 +184,8 @@ def main():
             probe = None if a.no_probe else Probe(rate, until_stopped=True).start()
             m = experiment(out / f'rt{int(rate)}', 'runs=1', 'clock=realtime',
                            f'rate_hz={rate}', 'run_in_s=0.0', f'measure_s={a.seconds}',
-                           'remnant=true', 'nodes.stick_servo.watchdog_cycles=100')
+                           'remnant=true', 'nodes.stick_servo.watchdog_cycles=100',
+                           may_abort=True)
             report_realtime(m, rate, probe and probe.result())
     print('lock-step speed (target: >= 3x real time)')
     p50, _, _, rate = ping_pong()
