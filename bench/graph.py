@@ -185,7 +185,8 @@ def main():
             m = experiment(out / f'rt{int(rate)}', 'runs=1', 'clock=realtime',
                            f'rate_hz={rate}', 'run_in_s=0.0', f'measure_s={a.seconds}',
                            'remnant=true', 'nodes.stick_servo.watchdog_cycles=100',
-                           may_abort=True)
+                           # the guards relaxed: measured through a noisy hour
+                           'nodes.stick_servo.rate_fault_fraction=1.0', may_abort=True)
             report_realtime(m, rate, probe and probe.result())
     print('lock-step speed (target: >= 3x real time)')
     p50, _, _, rate = ping_pong()

@@ -140,9 +140,8 @@ def _scan_mcap(buf: bytes) -> dict[str, tuple[np.ndarray, np.ndarray]] | None:
             if pos > end:
                 return False
             if op == 0x05:  # message: channel u16, sequence u32, log and publish time u64
-                lst = msgs.get(_U16(buf, c)[0])
-                if lst is None:
-                    lst = msgs.setdefault(_U16(buf, c)[0], ([], []))
+                (cid,) = _U16(buf, c)
+                lst = msgs.get(cid) or msgs.setdefault(cid, ([], []))
                 lst[0].append(c + 22)
                 lst[1].append(n - 22)
             elif op == 0x06 and top:  # chunk: times, size, crc, compression, records

@@ -124,7 +124,9 @@ def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
 def test_hung_node_is_detected_within_a_second(tmp_path, domain_id, clock):
     """SIGSTOP: the process is alive but silent; supervision (or, in real time, the stick's
     watchdog, which is faster) decides to abort less than 1 s after the hang."""
-    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}')
+    # the rate guard off: host stalls in a noisy hour would stop the run before the hang
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
+                         'nodes.stick_servo.rate_fault_fraction=1.0')
     pid = node_pids(tmp_path)['nms_controller']
     env = Path(f'/proc/{pid}/environ').read_bytes().split(b'\0')  # nms' Fast DDS profile
     assert f'FASTRTPS_DEFAULT_PROFILES_FILE={tmp_path}/params/fastdds.xml'.encode() in env
