@@ -257,8 +257,9 @@ class Orchestrator:
         other waits. On one CPU the hand-off is a local wake-up; on two, each tick crosses
         CPUs twice, and in a VM a cross-CPU wake-up is an interrupt through the hypervisor.
         The other nodes, the recorder and this process take the remaining CPUs, so they
-        never preempt the loop. Measured on the 2-core VM: 3.9-4.3x real time against
-        2.5-3.2x placed by the OS, and 2.1-2.4x with the two on different CPUs.
+        never preempt the loop. Measured on the 2-core VM in interleaved 97 s runs: 3.06-3.92x
+        real time against 2.35-2.56x placed by the OS (30 s runs with the two on different
+        CPUs on purpose: 2.1-2.4x).
         """
         mode = self.exp.values['cpu_layout']
         if mode == 'auto':

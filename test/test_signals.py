@@ -335,3 +335,22 @@ def test_cdr_encoder_matches_rclpy(shape):
         cdr.records(raw, 'nms/arm_state/1', 13)
     with pytest.raises(ValueError):
         cdr.MultiArrayEncoder('nms/arm_state/1', 14)(np.zeros(13))
+
+
+def test_remove_drift_takes_the_polynomial_and_keeps_the_excited_bins():
+    """A cubic drift on top of sines at the excited bins is removed exactly, the sines stay;
+    rows of a 2-D input come out as each row on its own (one factorisation for all)."""
+    n, k = 4096, np.array([3, 7, 11, 30, 61])
+    rng = np.random.default_rng(4)
+    tt = np.linspace(-1.0, 1.0, n)
+    ph = 2 * np.pi * np.outer(np.arange(n) / n, k)
+    rows = []
+    for _ in range(3):
+        sines = np.sin(ph) @ rng.normal(size=len(k)) + np.cos(ph) @ rng.normal(size=len(k))
+        drift = np.polynomial.legendre.legval(tt, rng.normal(size=4))
+        got = D.remove_drift(sines + drift, k, 3)
+        assert_allclose(got, sines, atol=1e-10)
+        rows.append(sines + drift + 0.1 * rng.normal(size=n))  # noise elsewhere too
+    X = np.array(rows)
+    assert_allclose(D.remove_drift(X, k, 3), [D.remove_drift(r, k, 3) for r in X], atol=1e-12)
+    assert_array_equal(D.remove_drift(X, k, -1), X)
