@@ -4,6 +4,7 @@ experiments at once. Each test injects the fault and checks the promised outcome
 import json
 import os
 from pathlib import Path
+import shutil
 import signal
 import subprocess
 import sys
@@ -59,15 +60,29 @@ def running(out: Path, proc) -> bool:
     return (out / 'run01').is_dir() and len(node_pids(out)) == 5
 
 
-def start_running(out, domain_id, *sets, recorded=300_000):
+def start_running(out, domain_id, *sets, recorded=300_000, attempts=3):
     """Start an experiment and wait until its run is under way and the recorder has written
-    ``recorded`` bytes (chunks are flushed every 0.25 s): a fault then hits a moving graph."""
-    proc = start(out, domain_id, *sets)
-    wait_for(lambda: running(out, proc), 60, 'the run to start')
-    wait_for(lambda: running(out, proc) and sum(
-        f.stat().st_size for f in (out / 'run01').glob('*.mcap')) >= recorded,
-        60, f'{recorded} bytes of recording')
-    return proc
+    ``recorded`` bytes (chunks are flushed every 0.25 s): a fault then hits a moving graph.
+
+    In real time, a stall of the shared VM's host can trip the stick's watchdog or rate
+    guard before the test injects its fault (seen in CI in a noisy hour: 8 cycles = 16 ms).
+    Such a run is started again, at most ``attempts`` times; any other end fails the test.
+    """
+    for attempt in range(attempts):
+        proc = start(out, domain_id, *sets)
+        try:
+            wait_for(lambda: running(out, proc), 60, 'the run to start')
+            wait_for(lambda: running(out, proc) and sum(
+                f.stat().st_size for f in (out / 'run01').glob('*.mcap')) >= recorded,
+                60, f'{recorded} bytes of recording')
+            return proc
+        except AssertionError as exc:
+            guard = 'stick_servo: watchdog:' in str(exc) or 'stick_servo: rate:' in str(exc)
+            if proc.poll() is None or not guard or attempt == attempts - 1:
+                raise
+            assert_no_orphans(out)
+            for f in out.iterdir():
+                shutil.rmtree(f) if f.is_dir() else f.unlink()
 
 
 def finish(proc, timeout=30):
