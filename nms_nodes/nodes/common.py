@@ -218,6 +218,8 @@ class CoreNode(Node):
 
     def _heartbeat(self):
         if self.state == 'connecting' and self._matched():
+            if getattr(self, '_logged_state', None) is None:
+                self.status()  # connected within the first beat: 'connecting' still shows
             self.state = 'ready'
         self.status()
 
