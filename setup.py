@@ -40,7 +40,7 @@ setup(
             'pilot_display = nms_nodes.nodes.pilot_display:main',
             'recorder = nms_nodes.nodes.recorder:main',
             'identification = nms_nodes.nodes.identification:main',
-            'nms = nms_nodes.cli:main',
+            'nms = nms_nodes.cli:entry',
         ],
     },
 )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 import sys
 
@@ -174,5 +175,21 @@ def main(argv=None) -> int:
         return 130
 
 
+def entry():
+    """Process entry (the ``nms`` script and ``python -m nms_nodes.cli``).
+
+    Where the command used rclpy (an experiment, an e-stop), the process ends with
+    ``os._exit`` once its output is flushed, like the nodes: rclpy's objects destroyed at
+    interpreter exit crashed the orchestrator now and then (SIGSEGV after an aborted run
+    whose bag and manifest were already written; exit code -11 instead of 1).
+    """
+    code = main()
+    if 'rclpy' in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == '__main__':
-    sys.exit(main())
+    entry()
