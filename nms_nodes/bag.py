@@ -66,6 +66,11 @@ def read_records(path: Path, topics=None) -> dict[str, np.ndarray]:
             rows = _read_generic(path, reader, conns)
     finally:
         reader.close()
+    return by_tick(rows)
+
+
+def by_tick(rows: dict[str, list]) -> dict[str, np.ndarray]:
+    """{topic: blocks of records} -> {topic: (n, size) records sorted by tick}."""
     out = {}
     for topic, recs in rows.items():
         arr = np.concatenate(recs)
@@ -81,17 +86,22 @@ def _records(path, topic: str, label: str, data: np.ndarray) -> np.ndarray:
     return data.reshape(-1, size)
 
 
+def _message_records(path, topic: str, raw) -> np.ndarray:
+    """The records of one serialised message, parsed on its own."""
+    try:
+        label, data = multiarray_data(raw)
+    except CdrError as exc:
+        raise BagError(f'{path}: {topic}: corrupt message: {exc}')
+    return _records(path, topic, label, data)
+
+
 def _read_generic(path, reader, conns) -> dict[str, list]:
     rows: dict[str, list] = {}
     try:
         for conn, _, raw in reader.messages(connections=conns):
             if conn.msgtype != MULTIARRAY:
                 continue
-            try:
-                label, data = multiarray_data(raw)
-            except CdrError as exc:
-                raise BagError(f'{path}: {conn.topic}: corrupt message: {exc}')
-            rows.setdefault(conn.topic, []).append(_records(path, conn.topic, label, data))
+            rows.setdefault(conn.topic, []).append(_message_records(path, conn.topic, raw))
     except BagError:
         raise
     except Exception as exc:  # storage-level corruption surfaces as various errors
@@ -194,12 +204,7 @@ def _gather(path, topic, buf, u8, offs, lens) -> list[np.ndarray]:
                 data = f8[((at - r) // 8)[:, None] + np.arange(count)]
                 out.append(_records(path, topic, label, data.reshape(-1)))
             continue
-        for o in sel:
-            try:
-                label, data = multiarray_data(buf[o:o + n])
-            except CdrError as exc:
-                raise BagError(f'{path}: {topic}: corrupt message: {exc}')
-            out.append(_records(path, topic, label, data))
+        out += [_message_records(path, topic, buf[o:o + n]) for o in sel]
     return out
 
 

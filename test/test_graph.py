@@ -122,11 +122,10 @@ def test_recorder_bags_take_the_fast_reader(short_runs, monkeypatch):
     def fail(*args):
         raise AssertionError('rosbags path taken')
     monkeypatch.setattr(B, '_read_generic', fail)
-    got = B.read_records(bag)
+    got, slow = B.read_records(bag), B.by_tick(slow)
     assert set(got) == set(slow)
     for topic, recs in slow.items():
-        arr = np.concatenate(recs)
-        np.testing.assert_array_equal(got[topic], arr[np.argsort(arr[:, 0], kind='stable')])
+        np.testing.assert_array_equal(got[topic], recs)
 
 
 def test_seed_changes_remnant_only(short_runs):

@@ -180,6 +180,7 @@ class CoreNode(Node):
         self.faults_go = (0, 0)
         self._last_status = 0.0
         self.heartbeat = self.create_timer(HEARTBEAT_S, self._heartbeat)
+        self.status()  # 'connecting' is reported (and logged) even if the first beat connects
 
     # ------------------------------------------------------------------ parameters
     def _declare(self) -> dict:
@@ -218,8 +219,6 @@ class CoreNode(Node):
 
     def _heartbeat(self):
         if self.state == 'connecting' and self._matched():
-            if getattr(self, '_logged_state', None) is None:
-                self.status()  # connected within the first beat: 'connecting' still shows
             self.state = 'ready'
         self.status()
 

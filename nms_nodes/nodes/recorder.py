@@ -88,6 +88,7 @@ class RecorderNode(Node):
         # killed with SIGKILL then loses at most the last 0.25 s (nms bag repair).
         self.create_timer(FLUSH_S, self._flush)
         self._last_flush = 0.0
+        self.status()  # 'connecting' is reported (and logged) even if the first beat connects
 
     def status(self, state=None, **extra):
         if state:
