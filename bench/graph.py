@@ -31,7 +31,7 @@ import tempfile
 import time
 
 from nms_nodes.bag import info
-from nms_nodes.node_params import reference_simulation
+from nms_nodes.graph import reference_simulation
 from nms_nodes.orchestrator import ros_env
 
 from probe import Probe, report as report_probe, stalled_at  # noqa: E402  (bench/ is the script dir)

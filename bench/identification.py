@@ -22,7 +22,7 @@ from nms_nodes.science.cramer_rao import bound, p_within, runs_needed
 from nms_nodes.science.describing import estimate, stick_responses
 from nms_nodes.science.identification import fit, fit_responses, FREE_DEFAULT
 from nms_nodes.science.multisine import spec_i1, spec_i2
-from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
+from nms_nodes.graph.roll_tracking import make_cores, RunSpec, simulate
 from nms_nodes.science.stability import closed_loop
 
 N0, N = 7500, 40960

@@ -10,7 +10,7 @@ A message holds one record (``dim = [(label, size, size)]``) or a block of ``n``
 records (``dim = [(label, n, n * size), ('field', size, size)]``, row-major);
 :func:`nms_msgs_py.cdr.records` returns either as an ``(n, size)`` array and
 :class:`nms_msgs_py.cdr.MultiArrayEncoder` writes them. Which topics go in blocks, and how
-long, is decided per run (``nms_nodes.science.roll_tracking.block_sizes``).
+long, is decided per run (``nms_nodes.graph.roll_tracking.block_sizes``).
 
 This module imports no ROS code: offline tools and tests use it with rclpy absent.
 """
@@ -19,6 +19,7 @@ from nms_msgs_py.contract import (
     ARM_STATE,
     CONTROL_TOPIC,
     CONTROLLER_STATE,
+    CORE_NODES,
     DATA_TOPICS,
     DISPLAY_STATE,
     ESTOP_TOPIC,
@@ -26,6 +27,8 @@ from nms_msgs_py.contract import (
     Field,
     Layout,
     LAYOUTS,
+    LOOP_NODES,
+    NODE_NAMES,
     PILOT_COMMAND,
     QosSpec,
     STATUS_TOPIC,
@@ -40,6 +43,7 @@ __all__ = [
     'ARM_STATE',
     'CONTROL_TOPIC',
     'CONTROLLER_STATE',
+    'CORE_NODES',
     'DATA_TOPICS',
     'DISPLAY_STATE',
     'ESTOP_TOPIC',
@@ -47,6 +51,8 @@ __all__ = [
     'Field',
     'Layout',
     'LAYOUTS',
+    'LOOP_NODES',
+    'NODE_NAMES',
     'PILOT_COMMAND',
     'QosSpec',
     'STATUS_TOPIC',

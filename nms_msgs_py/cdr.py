@@ -12,9 +12,9 @@ import struct
 
 import numpy as np
 
+from nms_nodes.errors import CdrError
 
-class CdrError(ValueError):
-    """Bytes that are not a little-endian CDR Float64MultiArray."""
+__all__ = ['CdrError', 'multiarray_data', 'multiarray_header', 'MultiArrayEncoder', 'records']
 
 
 def _align(pos: int, n: int) -> int:

@@ -5,6 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 FLOAT64_MULTI_ARRAY = 'std_msgs/msg/Float64MultiArray'
+
+#: The node processes of the roll-tracking graph (SPEC A6), in start order. CORE_NODES run
+#: a science core each; the recorder writes every topic. The one list every layer uses.
+CORE_NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display')
+NODE_NAMES = CORE_NODES + ('recorder',)
+#: The two ends of the sample-accurate stick-arm exchange (no delay between them).
+LOOP_NODES = ('stick_servo', 'arm_plant')
 STRING = 'std_msgs/msg/String'
 
 

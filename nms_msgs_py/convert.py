@@ -7,6 +7,7 @@ import array
 import numpy as np
 
 from nms_msgs_py.contract import Layout
+from nms_nodes.errors import RecordsError
 
 
 def to_data(record: np.ndarray) -> array.array:
@@ -29,10 +30,6 @@ def records_to_arrays(layout: Layout, rows: np.ndarray) -> dict[str, np.ndarray]
     """Stack of records (n, layout.size) -> {field name: (n,) array}."""
     rows = np.asarray(rows, dtype=np.float64).reshape(-1, layout.size)
     return {name: rows[:, i] for i, name in enumerate(layout.names)}
-
-
-class RecordsError(ValueError):
-    """Records that do not form complete, contiguous signals."""
 
 
 def signals_from_records(recs: dict, columns=None) -> dict[str, np.ndarray]:

@@ -9,12 +9,9 @@ import struct
 import numpy as np
 
 from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS
-from nms_msgs_py.convert import RecordsError, signals_from_records
-from nms_msgs_py.cdr import CdrError, multiarray_data, multiarray_header
-
-
-class BagError(ValueError):
-    """A bag that is missing, unreadable, not an nms bag or incomplete (one-line message)."""
+from nms_msgs_py.cdr import multiarray_data, multiarray_header
+from nms_msgs_py.convert import signals_from_records
+from nms_nodes.errors import BagError, CdrError, RecordsError
 
 
 def _reader(path: Path):
@@ -325,3 +322,19 @@ def repair(path: Path, out: Path | None = None) -> tuple[Path, int, str]:
         m['repaired'] = {'from': str(path), 'note': note}
         (out / 'manifest.json').write_text(json.dumps(m, indent=1))
     return out, len(msgs), note
+
+
+def find_bags(paths) -> list[Path]:
+    """Bag directories from arguments that are bags or directories holding bags."""
+    bags = []
+    for p in map(Path, paths):
+        if (p / 'metadata.yaml').is_file():
+            bags.append(p)
+        elif p.is_dir():
+            found = sorted(q.parent for q in p.glob('*/metadata.yaml'))
+            if not found:
+                raise BagError(f'{p}: no bags in this directory')
+            bags += found
+        else:
+            raise BagError(f'{p}: no such bag or directory')
+    return bags

@@ -20,30 +20,8 @@ def _experiment(args) -> int:
 
 
 def _design(args) -> int:
-    """Cramer-Rao bound of the roll-tracking identification for an experiment file."""
-    from nms_nodes.config import config_dir, ConfigError, load_experiment, node_parameters
-    from nms_nodes.node_params import i1_signal, i2_signal
-    from nms_nodes.science.cramer_rao import bound, bound_error, design_text
-    from nms_nodes.science.identification import check_free, FREE_DEFAULT
-    from nms_nodes.science.stability import closed_loop
-    path = args.file or config_dir() / 'experiments' / 'roll_tracking.yaml'
-    exp = load_experiment(path, args.set)
-    npar = node_parameters(exp)
-    i1, i2 = i1_signal(npar['stick_servo']), i2_signal(npar['pilot_display'])
-    if i1 is None or i2 is None:
-        raise ConfigError('design: both disturbances must be on (no excitation)')
-    why = bound_error(exp.subject)
-    if why:
-        raise ConfigError(f'design: {why}')
-    if not closed_loop(exp.subject, exp.stick).stable:
-        raise ConfigError(f'design: {exp.subject_path.stem} with stick {exp.values["stick"]} '
-                          f'is closed-loop unstable: nothing to identify')
-    free = check_free(args.free.split(',')) if args.free else FREE_DEFAULT
-    runs = exp.values['runs']
-    b = bound(exp.subject, exp.stick, i1, i2, runs, free=free)
-    print(f'{exp.subject_path.stem}, stick {exp.values["stick"]}, remnant_std '
-          f'{exp.subject.pilot.remnant_std:g} rad')
-    print(design_text(b, runs, args.target))
+    from nms_nodes.design import design_roll_tracking
+    print(design_roll_tracking(args.file, args.set, free=args.free, target=args.target))
     return 0
 
 
@@ -157,19 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from nms_nodes.bag import BagError
-    from nms_nodes.config import ConfigError
-    from nms_nodes.orchestrator import ExperimentError
-    from nms_nodes.science.identification import IdentificationError
+    from nms_nodes.errors import NmsError
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, BagError, IdentificationError) as exc:
-        print(f'nms: error: {exc}', file=sys.stderr)
-        return 2
-    except ExperimentError as exc:  # a run failed: the bag is closed, the reason recorded
-        print(f'nms: error: {exc}', file=sys.stderr)
-        return 1
+    except NmsError as exc:  # exit 2: bad input, nothing run; 1: a run failed (bag closed)
+        print(f'nms: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}',
+              file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         print('nms: interrupted', file=sys.stderr)
         return 130

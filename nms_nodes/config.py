@@ -15,12 +15,10 @@ import random
 
 import yaml
 
+from nms_msgs_py import NODE_NAMES
+from nms_nodes.errors import ConfigError
 from nms_nodes.science import params as P
 from nms_nodes.science.multisine import SPEC_A6, WINDOW_S
-
-
-class ConfigError(ValueError):
-    """Invalid configuration; the message is one line meant for the user."""
 
 
 def config_dir() -> Path:
@@ -177,7 +175,6 @@ EXPERIMENT_KEYS = {
                     'loop (1: one message per tick)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
 }
-NODE_NAMES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from nms_nodes import __version__
-from nms_nodes.bag import BagError, manifest, signals
+from nms_nodes.bag import find_bags, manifest, signals
+from nms_nodes.errors import BagError
 from nms_nodes.node_params import i1_signal, i2_signal
 from nms_nodes.science import params as P
 from nms_nodes.science.closed_form import H_e_H_x
@@ -34,22 +35,6 @@ CRITERIA = {
     'ml': 'maximum likelihood: the x_s responses to i_1 and i_2, each weighted by its '
           'variance (run scatter pooled with the neighbouring non-excited bins)',
 }
-
-
-def find_bags(paths) -> list[Path]:
-    """Bag directories from arguments that are bags or directories holding bags."""
-    bags = []
-    for p in map(Path, paths):
-        if (p / 'metadata.yaml').is_file():
-            bags.append(p)
-        elif p.is_dir():
-            found = sorted(q.parent for q in p.glob('*/metadata.yaml'))
-            if not found:
-                raise BagError(f'{p}: no bags in this directory')
-            bags += found
-        else:
-            raise BagError(f'{p}: no such bag or directory')
-    return bags
 
 
 def _config_key(m: dict) -> str:

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from nms_nodes.errors import ParamError
 from nms_nodes.science import params as P
 from nms_nodes.science.models import ADMITTANCE, POSITION
 from nms_nodes.science.multisine import Multisine
@@ -97,10 +98,6 @@ SPECS: dict[str, dict[str, Spec]] = {
     }),
     'recorder': {'storage': Spec('string', 'bag storage plugin', choices=('mcap',))},
 }
-
-
-class ParamError(ValueError):
-    """A node parameter is invalid; the message names the node, key and value."""
 
 
 def validate(node: str, values: dict) -> dict:
@@ -226,42 +223,3 @@ def i2_signal(v: dict) -> Multisine | None:
         return None
     return Multisine(np.array(v['i2_k']), np.radians(v['i2_amp_deg']),
                      np.array(v['i2_phase_rad']), v['i2_window_s'])
-
-
-def make_core(node: str, v: dict, n_ticks: int, seed: int):
-    """The core a node runs for one run, from its validated parameters."""
-    from nms_nodes.science import roll_tracking as rt
-    h = 1.0 / v['rate_hz']
-    if node == 'stick_servo':
-        return rt.StickCore(stick_params(v), rt.RunSpec(n_ticks, h, seed, i_1=i1_signal(v)),
-                            servo_mode(v))
-    if node == 'arm_plant':
-        return rt.ArmCore(arm_params(v), rt.RunSpec(n_ticks, h, seed))
-    if node == 'nms_controller':
-        return rt.ControllerCore(controller_params(v), arm_params(v, 'im_'),
-                                 stick_params(v, 'im_'), rt.RunSpec(n_ticks, h, seed),
-                                 v['motor_noise_std'])
-    if node == 'pilot_display':
-        return rt.PilotCore(pilot_params(v), roll_params(v),
-                            rt.RunSpec(n_ticks, h, seed, i_2=i2_signal(v)))
-    raise KeyError(node)
-
-
-CORE_NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display')
-
-
-def message_blocks(node_params: dict, max_block: int) -> dict[str, int]:
-    """Records per message by topic for a run (see ``roll_tracking.block_sizes``)."""
-    from nms_nodes.science import roll_tracking as rt
-    return rt.block_sizes(node_params['nms_controller']['dt_n'],
-                          node_params['pilot_display']['dt_p'],
-                          1.0 / node_params['stick_servo']['rate_hz'], max_block)
-
-
-def reference_simulation(node_params: dict, n_ticks: int, seed: int,
-                         max_block: int = 1) -> dict:
-    """In-process reference of a roll-tracking run from the nodes' own parameters, with
-    the records delivered in the graph's blocks."""
-    from nms_nodes.science import roll_tracking as rt
-    cores = rt.Cores(*(make_core(n, node_params[n], n_ticks, seed) for n in CORE_NODES))
-    return rt.simulate(cores, message_blocks(node_params, max_block))

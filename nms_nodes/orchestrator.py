@@ -17,16 +17,12 @@ import subprocess
 import sys
 import time
 
-from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC
+from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, LOOP_NODES, NODE_NAMES, STATUS_TOPIC
 from nms_nodes import __version__
 from nms_nodes import config as C
+from nms_nodes import graph as G
 from nms_nodes import node_params as NP
-
-NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder')
-
-
-class ExperimentError(RuntimeError):
-    """A run could not be completed; the message is the one-line reason."""
+from nms_nodes.errors import ExperimentError
 
 
 def _die_with_parent():
@@ -165,7 +161,7 @@ class Orchestrator:
             self.node = None
 
     def _spawn(self, env):
-        for name in NODES:
+        for name in NODE_NAMES:
             pfile = self.out / 'params' / f'{name}.yaml'
             C.write_params_file(pfile, name, self.params.get(name, {}))
             log = self.out / 'logs' / f'{name}.log'
@@ -278,7 +274,7 @@ class Orchestrator:
         self._own_cpus = {int(t): os.sched_getaffinity(int(t))
                           for t in os.listdir(f'/proc/{os.getpid()}/task')}
         for name, pid in pids.items():
-            cpus = loop if name in ('stick_servo', 'arm_plant') else rest
+            cpus = loop if name in LOOP_NODES else rest
             try:  # every thread: affinity is per thread (DDS threads exist already)
                 tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
                 for tid in tids:
@@ -315,7 +311,7 @@ class Orchestrator:
 
         try:
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
-                       bag=str(bag), blocks=NP.message_blocks(self.params, v['block_ticks']),
+                       bag=str(bag), blocks=G.message_blocks(self.params, v['block_ticks']),
                        rt_priority=v['rt_priority'])
             self._wait(f'run {r + 1} to arm', lambda: all(
                 p.status.get('state') == 'armed' and p.status.get('run') == r

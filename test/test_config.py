@@ -11,10 +11,11 @@ import yaml
 from nms_msgs_py import PILOT_COMMAND
 from nms_nodes import cli
 from nms_nodes import config as C
+from nms_nodes import graph as G
 from nms_nodes import node_params as NP
 from nms_nodes import orchestrator
 from nms_nodes.science import params as P
-from nms_nodes.science import roll_tracking as rt
+from nms_nodes.graph import roll_tracking as rt
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
@@ -306,7 +307,7 @@ def test_validate_rejects(node, key, value, words):
 
 
 def _x_t(params, seed, n=200):
-    out = NP.reference_simulation(params, n_ticks=n, seed=seed)
+    out = G.reference_simulation(params, n_ticks=n, seed=seed)
     return out, out[rt.CMD_T][:, PILOT_COMMAND.index['x_t']]
 
 
@@ -336,7 +337,7 @@ def test_node_parameters_reproduce_in_process_cores(overrides):
     """The nodes' cores built from node parameters compute exactly what make_cores() does
     from the experiment (one model, two entry points)."""
     exp = C.load_experiment(EXPERIMENT, overrides)
-    ref = NP.reference_simulation(C.node_parameters(exp), n_ticks=150, seed=5)
+    ref = G.reference_simulation(C.node_parameters(exp), n_ticks=150, seed=5)
     direct = _in_process(exp, 150, 5)
     for topic in ref:
         assert_array_equal(ref[topic], direct[topic], err_msg=topic)
@@ -346,7 +347,7 @@ def test_motor_noise_switch_agrees(tmp_path):
     """Subject file with remnant: false and motor noise: node graph and make_cores agree."""
     path = _write(tmp_path, 'quiet.yaml', _flat_values(remnant=False, motor_noise_std=0.1))
     exp = C.load_experiment(EXPERIMENT, [f'subject={path}'])
-    ref = NP.reference_simulation(C.node_parameters(exp), n_ticks=150, seed=5)
+    ref = G.reference_simulation(C.node_parameters(exp), n_ticks=150, seed=5)
     direct = _in_process(exp, 150, 5)
     for topic in ref:
         assert_array_equal(ref[topic], direct[topic], err_msg=topic)

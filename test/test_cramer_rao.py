@@ -12,7 +12,7 @@ from nms_nodes.science.cramer_rao import (bound, remnant_psd, remnant_to_signals
 from nms_nodes.science.describing import stick_responses
 from nms_nodes.science.identification import FREE_DEFAULT, fit_responses
 from nms_nodes.science.multisine import spec_i1, spec_i2
-from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
+from nms_nodes.graph.roll_tracking import make_cores, RunSpec, simulate
 
 N0, N = 7500, 40960  # 15 s run-in, the 81.92 s window at 500 Hz
 

@@ -10,7 +10,7 @@ import pytest
 
 from nms_msgs_py import EXPORT_COLUMNS
 from nms_nodes import bag as B
-from nms_nodes.node_params import reference_simulation
+from nms_nodes.graph import reference_simulation
 from nms_nodes.science.closed_form import H_e_H_x
 from nms_nodes.science.describing import estimate
 from nms_nodes.science.multisine import spec_i1, spec_i2

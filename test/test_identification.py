@@ -9,7 +9,7 @@ from nms_nodes.science.describing import DescribingFunctions, estimate
 from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_warnings,
                                               IdentificationError, model_df)
 from nms_nodes.science.multisine import spec_i1, spec_i2
-from nms_nodes.science.roll_tracking import make_cores, RunSpec, simulate
+from nms_nodes.graph.roll_tracking import make_cores, RunSpec, simulate
 from nms_nodes.science.stability import closed_loop, pade
 from nms_msgs_py.convert import signals_from_records
 

@@ -8,7 +8,7 @@ import pytest
 
 from nms_msgs_py import ARM_STATE, STICK_STATE
 from nms_nodes.science import params as P
-from nms_nodes.science import roll_tracking as rt
+from nms_nodes.graph import roll_tracking as rt
 
 
 def drive(stick, moments):

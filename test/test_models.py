@@ -14,7 +14,7 @@ from scipy.linalg import expm
 
 from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, DISPLAY_STATE, PILOT_COMMAND, STICK_STATE
 from nms_nodes.science import closed_form as cf
-from nms_nodes.science import roll_tracking as rt
+from nms_nodes.graph import roll_tracking as rt
 from nms_nodes.science.history import HermiteHistory
 from nms_nodes.science.linear import lead_lag, rk4_stages, Rk4Map, STAGE_C, StateSpace
 from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,

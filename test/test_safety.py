@@ -209,7 +209,7 @@ def test_two_experiments_at_once_do_not_interfere(tmp_path, domain_id):
 def test_lockstep_results_do_not_depend_on_cpu_load(tmp_path, domain_id):
     """Two busy loops hog both cores: the lock-step run is slower but its data are exactly
     the reference's (results must not depend on machine load), with nothing lost."""
-    from nms_nodes.node_params import reference_simulation
+    from nms_nodes.graph import reference_simulation
     hogs = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(2)]
     try:
         proc = start(tmp_path, domain_id, 'runs=1', 'run_in_s=0.5', 'measure_s=2.0')

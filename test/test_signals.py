@@ -13,7 +13,7 @@ from nms_msgs_py import cdr
 from nms_nodes.science import closed_form as cf
 from nms_nodes.science import describing as D
 from nms_nodes.science import params as P
-from nms_nodes.science import roll_tracking as rt
+from nms_nodes.graph import roll_tracking as rt
 from nms_nodes.science.multisine import Multisine, SPEC_A6, spec_i1, spec_i2, WINDOW_S
 
 RATE = 500.0

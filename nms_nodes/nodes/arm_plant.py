@@ -1,4 +1,4 @@
-"""``arm_plant``: see :mod:`nms_nodes.science.roll_tracking` for the model it runs."""
+"""``arm_plant``: see :mod:`nms_nodes.graph.roll_tracking` for the model it runs."""
 
 import sys
 

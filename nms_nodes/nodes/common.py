@@ -31,8 +31,9 @@ from std_msgs.msg import Float64MultiArray, String
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_msgs_py.contract import QosSpec
+from nms_nodes import graph as G
 from nms_nodes import node_params as NP
-from nms_nodes.science.roll_tracking import Blocker
+from nms_nodes.graph.roll_tracking import Blocker
 
 #: SCHED_FIFO rank above ``rt_priority``: the pace-maker first, then the other end of the
 #: sample-accurate stick-arm exchange; controller and pilot have ticks of lead to spare. At
@@ -232,7 +233,7 @@ class CoreNode(Node):
         op = cmd.get('cmd')
         if op == 'prepare':
             self.run = cmd
-            self.core = NP.make_core(self.NODE, self.values, int(cmd['n_ticks']),
+            self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                      int(cmd['seed']))
             self.stats = _Stats()
             prio = int(cmd.get('rt_priority', 0)) if cmd.get('clock') == 'realtime' else 0

@@ -1,4 +1,4 @@
-"""``nms_controller``: see :mod:`nms_nodes.science.roll_tracking` for the model it runs."""
+"""``nms_controller``: see :mod:`nms_nodes.graph.roll_tracking` for the model it runs."""
 
 import sys
 

@@ -1,4 +1,4 @@
-"""``pilot_display``: see :mod:`nms_nodes.science.roll_tracking` for the model it runs."""
+"""``pilot_display``: see :mod:`nms_nodes.graph.roll_tracking` for the model it runs."""
 
 import sys
 

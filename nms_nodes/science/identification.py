@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import least_squares
 
+from nms_nodes.errors import IdentificationError
 from nms_nodes.science.closed_form import H_e_H_x, responses
 from nms_nodes.science.describing import (DescribingFunctions, from_responses,
                                           StickResponses)
@@ -28,10 +29,6 @@ FITTABLE = ('K_p', 'tau_pL', 'tau_pI', 'dt_p', 'K_n', 'tau_nL', 'tau_nI', 'dt_n'
 #: Generic start (a typical subject, not the true values): the fit must find its own way.
 START = {'K_p': 0.5, 'dt_p': 0.25, 'K_n': 2.0, 'tau_nI': 0.25, 'K_f': 3.0, 'tau_pL': 0.1,
          'tau_pI': 0.1, 'tau_nL': 0.1, 'dt_n': 0.02, 'tau_fL': 0.1, 'tau_fI': 0.4}
-
-
-class IdentificationError(ValueError):
-    """The data cannot be identified (one-line reason)."""
 
 
 def with_values(subject: Subject, values: dict) -> Subject:

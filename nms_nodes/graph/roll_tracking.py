@@ -20,7 +20,8 @@ import math
 
 import numpy as np
 
-from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, STICK_STATE
+from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, CORE_NODES, PILOT_COMMAND, STICK_STATE
+from nms_nodes.errors import SequenceError
 from nms_nodes.science.history import HermiteHistory
 from nms_nodes.science.linear import Rk4Map, STAGE_C
 from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,
@@ -33,10 +34,6 @@ STICK_T, ARM_T, CTRL_T = '/nms/stick/state', '/nms/arm/state', '/nms/controller/
 CMD_T, DISP_T = '/nms/pilot/command', '/nms/display/state'
 
 POSITION_LIMIT, VELOCITY_LIMIT, MOMENT_LIMIT, ACCEL_LIMIT, MOMENT_RATE_LIMIT = 1, 2, 4, 8, 16
-
-
-class SequenceError(RuntimeError):
-    """A record arrived out of order or was lost (tick gap)."""
 
 
 class StageSignal:
@@ -433,7 +430,7 @@ class Cores:
     consumers: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        for name in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display'):
+        for name in CORE_NODES:
             for tp in getattr(self, name).inputs:
                 self.consumers.setdefault(tp, []).append(getattr(self, name))
 
@@ -472,7 +469,6 @@ def simulate(cores: Cores, blocks: dict[str, int] | None = None) -> dict[str, np
         recs.setdefault(topic, []).append(rec)
         for core in cores.consumers.get(topic, ()):
             emit(core.offer(topic, rec))
-    if not all(getattr(cores, n).done for n in
-               ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display')):
+    if not all(getattr(cores, n).done for n in CORE_NODES):
         raise RuntimeError('reference simulation stalled')  # a wiring error, never data
     return {tp: np.array(v) for tp, v in recs.items()}

@@ -1,0 +1,49 @@
+"""The one error hierarchy of nms: every error a user can cause is an :class:`NmsError`.
+
+The CLI catches this one class and prints its message (one line) with ``exit_code``.
+"""
+
+from __future__ import annotations
+
+__all__ = ['BagError', 'CdrError', 'ConfigError', 'ExperimentError', 'IdentificationError',
+           'NmsError', 'ParamError', 'RecordsError', 'SequenceError']
+
+
+class NmsError(Exception):
+    """Base of every nms error; the message is one line meant for the user."""
+
+    exit_code = 2  # invalid input: nothing was started or written
+
+
+class ConfigError(NmsError, ValueError):
+    """Invalid configuration (experiment, subject or node parameters, paths)."""
+
+
+class ParamError(ConfigError):
+    """A node parameter is invalid; the message names the node, key and value."""
+
+
+class BagError(NmsError, ValueError):
+    """A bag cannot be read, repaired or exported."""
+
+
+class CdrError(NmsError, ValueError):
+    """Bytes that are not a serialised std_msgs/Float64MultiArray of the expected layout."""
+
+
+class RecordsError(NmsError, ValueError):
+    """Records that do not fit the topic contract (wrong size, non-monotonic ticks)."""
+
+
+class IdentificationError(NmsError, ValueError):
+    """The data cannot be identified."""
+
+
+class ExperimentError(NmsError, RuntimeError):
+    """A run could not be completed (its bag is closed and its reason recorded)."""
+
+    exit_code = 1
+
+
+class SequenceError(NmsError, RuntimeError):
+    """A record arrived out of order or was lost (tick gap) inside the node graph."""
