@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from nms_msgs_py import EXPORT_COLUMNS
+from nms_msgs_py import EXPORT_COLUMNS, PILOT_COMMAND, topic_by_name, TOPICS
 from nms_nodes import bag as B
 from nms_nodes.graph import reference_simulation
 from nms_nodes.science.closed_form import H_e_H_x
@@ -16,6 +16,7 @@ from nms_nodes.science.describing import estimate
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
 pytestmark = pytest.mark.ros
+CMD = '/nms/pilot/command'
 
 
 def nms(*args, timeout=600):
@@ -98,16 +99,20 @@ def test_bag_readable_by_anyreader_and_mcap(short_runs):
 
 
 def test_graph_reproduces_reference(short_runs):
-    """Lock-step graph == in-process reference (same parameters and seed) to 1e-9."""
+    """Lock-step graph == in-process reference (the same cores from the manifest's node
+    parameters and seed, records in the run's blocks) bit for bit, every record of every
+    topic."""
     for name in ('run01', 'run02'):
         bag = short_runs[0] / name
         m = B.manifest(bag)
-        ref = reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'])
+        ref = reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'],
+                                   m['config']['experiment']['block_ticks'])
         got = B.read_records(bag)
-        assert set(ref) == set(got)
+        assert set(ref) == set(got) == {tp.name for tp in TOPICS}
         for topic, r in ref.items():
-            scale = np.maximum(np.abs(r), 1e-12)
-            np.testing.assert_array_less(np.abs(got[topic] - r) / scale, 1e-9 + 0 * r)
+            assert r.shape == (topic_by_name(topic).records_per_run(m['n_ticks']),
+                               topic_by_name(topic).layout.size), topic
+            np.testing.assert_array_equal(got[topic], r, err_msg=f'{name} {topic}')
 
 
 def test_recorder_bags_take_the_fast_reader(short_runs, monkeypatch):
@@ -129,9 +134,17 @@ def test_recorder_bags_take_the_fast_reader(short_runs, monkeypatch):
 
 
 def test_seed_changes_remnant_only(short_runs):
-    s1 = B.signals(short_runs[0] / 'run01')
-    s2 = B.signals(short_runs[0] / 'run02')
+    """Runs 1 and 2 differ in their seed: both disturbances are the same to the bit, the
+    remnant r differs (motor noise is off), and through it the pilot's x_t."""
+    runs = [short_runs[0] / name for name in ('run01', 'run02')]
+    assert [B.manifest(r)['seed'] for r in runs] == [1, 2]
+    assert B.manifest(runs[0])['config']['node_parameters']['nms_controller'][
+        'motor_noise_std'] == 0.0
+    s1, s2 = (B.signals(r) for r in runs)
     np.testing.assert_array_equal(s1['i_1'], s2['i_1'])
+    np.testing.assert_array_equal(s1['i_2'], s2['i_2'])
+    r1, r2 = (B.read_records(r, {CMD})[CMD][:, PILOT_COMMAND.index['r']] for r in runs)
+    assert np.std(r1) > 1e-3 and np.max(np.abs(r1 - r2)) > 1e-3
     assert np.max(np.abs(s1['x_t'] - s2['x_t'])) > 1e-4
 
 
@@ -140,11 +153,14 @@ def test_lockstep_is_deterministic(short_runs, tmp_path, domain_id):
     experiment(tmp_path / 'again', domain_id, 'runs=1', 'run_in_s=1.0', 'measure_s=2.0')
     a = B.read_records(short_runs[0] / 'run01')
     b = B.read_records(tmp_path / 'again' / 'run01')
+    assert set(a) == set(b) == {tp.name for tp in TOPICS}
     for topic in a:
         np.testing.assert_array_equal(a[topic], b[topic])
 
 
 def test_export_npz_and_csv(short_runs, tmp_path):
+    """nms bag export writes every export column, one row per tick, as .npz and as .csv;
+    both hold exactly the bag's signals."""
     bag = short_runs[0] / 'run01'
     res = nms('bag', 'export', str(bag), '--out', str(tmp_path / 's.npz'))
     assert res.returncode == 0, res.stderr
@@ -157,7 +173,10 @@ def test_export_npz_and_csv(short_runs, tmp_path):
     assert res.returncode == 0, res.stderr
     csv = np.genfromtxt(tmp_path / 's.csv', delimiter=',', names=True)
     assert list(csv.dtype.names) == names and len(csv) == 1500
-    np.testing.assert_array_equal(csv['m_s'], z['m_s'])
+    sig = B.signals(bag)
+    for n in names:  # %.17g: the csv's text gives back the doubles
+        np.testing.assert_array_equal(z[n], sig[n], err_msg=n)
+        np.testing.assert_array_equal(csv[n], sig[n], err_msg=n)
 
 
 def test_bag_info(short_runs):
@@ -223,26 +242,32 @@ def test_noise_free_describing_functions_match_closed_form(tmp_path, domain_id):
 def test_identify_rejects_what_it_cannot_identify(short_runs, tmp_path):
     """Too short, not a bag, no bags: one-line message, exit 2, nothing written."""
     out = tmp_path / 'r.json'
-    res = nms('identify', 'roll-tracking', str(short_runs[0]), '--out', str(out))
-    assert res.returncode == 2 and 'too short' in res.stderr
-    assert res.stderr.strip().count('\n') == 0 and not out.exists()
-    res = nms('identify', 'roll-tracking', str(tmp_path), '--out', str(out))
-    assert res.returncode == 2 and 'no bags' in res.stderr
-    (tmp_path / 'fake').mkdir()
-    (tmp_path / 'fake' / 'metadata.yaml').write_text('not: a bag\n')
-    res = nms('identify', 'roll-tracking', str(tmp_path / 'fake'), '--out', str(out))
-    assert res.returncode == 2 and res.stderr.strip().count('\n') == 0
+    empty = tmp_path / 'empty'
+    empty.mkdir()
+    fake = tmp_path / 'fake'
+    fake.mkdir()
+    (fake / 'metadata.yaml').write_text('not: a bag\n')
+    for path, words in ((short_runs[0], 'too short'), (empty, 'no bags'), (fake, str(fake))):
+        res = nms('identify', 'roll-tracking', str(path), '--out', str(out))
+        assert res.returncode == 2, (path, res.stderr)
+        assert res.stdout == '' and res.stderr.startswith('nms: error: '), res.stderr
+        assert res.stderr.strip().count('\n') == 0 and words in res.stderr, res.stderr
+        assert not out.exists()
 
 
 def test_identification_node_reports_errors(short_runs, tmp_path, domain_id):
-    """The rclpy identification node runs the same analysis; on bad input it exits 2."""
-    env = dict(__import__('os').environ, ROS_DOMAIN_ID=str(domain_id))
+    """The rclpy identification node runs the same analysis; on bad input (runs too short)
+    it logs the one-line reason as an error, writes nothing and exits 2."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     res = subprocess.run(
         [sys.executable, '-m', 'nms_nodes.nodes.identification', '--ros-args', '-p',
          f"bags:=['{short_runs[0]}']", '-p', f'out:={tmp_path / "r.json"}'],
         capture_output=True, text=True, timeout=120, env=env)
-    assert res.returncode == 2
-    assert 'too short' in res.stderr + res.stdout
+    assert res.returncode == 2, res.stderr
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith('[ERROR]')]
+    assert len(errors) == 1 and 'identification failed' in errors[0], res.stderr
+    assert 'too short' in errors[0]
+    assert not (tmp_path / 'r.json').exists()
 
 
 @pytest.mark.slow
