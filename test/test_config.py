@@ -1,6 +1,7 @@
 """Unit tests of the configuration: shipped subject and experiment files, validation errors,
 overrides, node parameters, the in-process reference simulation and the CLI error path."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -8,15 +9,15 @@ from numpy.testing import assert_array_equal
 import pytest
 import yaml
 
-from nms_msgs_py import PILOT_COMMAND
+from nms_msgs_py import CONTROLLER_STATE, PILOT_COMMAND
 from nms_nodes import cli
 from nms_nodes import config as C
 from nms_nodes import graph as G
 from nms_nodes import node_params as NP
 from nms_nodes import orchestrator
-from nms_nodes.science import params as P
 from nms_nodes.graph import roll_tracking as rt
-from nms_nodes.science.multisine import spec_i1, spec_i2
+from nms_nodes.science import params as P
+from nms_nodes.science.multisine import SPEC_A6, spec_i1, spec_i2
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 EXPERIMENT = CONFIG / 'experiments' / 'roll_tracking.yaml'
@@ -67,9 +68,14 @@ def test_shipped_subject_loads_with_spec_values(path, stick):
     assert got_path == path
     assert set(P.SUBJECT_KEYS) <= set(values)
     assert {k: values[k] for k in P.SUBJECT_KEYS} == _expected(path, stick)
+    want = _expected(path, stick)
     assert subj.arm == P.ArmParams(**P.HARDWARE[int(path.stem[7])])
-    assert subj.controller.K_f == values['K_f'] and subj.pilot.dt_p == values['dt_p']
-    assert subj.pilot.remnant is True
+    assert subj.controller == P.ControllerParams(
+        **{f.name: want[f.name] for f in dataclasses.fields(P.ControllerParams)})
+    pilot = subj.pilot
+    assert (pilot.K_p, pilot.dt_p, pilot.tau_pL, pilot.tau_pI) == tuple(
+        want[k] for k in ('K_p', 'dt_p', 'tau_pL', 'tau_pI'))
+    assert pilot.remnant is True
 
 
 def test_subject1_uses_subject3_software():
@@ -251,10 +257,23 @@ def test_bad_node_parameter_override_is_rejected():
     assert C.node_parameters(exp)['stick_servo']['position_limit_deg'] == 20.0
 
 
-def test_load_experiment_validates_node_parameters():
-    """load_experiment itself rejects an out-of-range node parameter override."""
-    with pytest.raises(C.ConfigError, match='position_limit_deg'):
-        C.load_experiment(EXPERIMENT, ['nodes.stick_servo.position_limit_deg=30'])
+@pytest.mark.parametrize('override, words', [
+    ('nodes.arm_plant.m_max=0.5', ('arm_plant: m_max=0.5 is out of range [1.0, 1000.0]',)),
+    ('nodes.nms_controller.motor_noise_std=2',
+     ('nms_controller: motor_noise_std=2 is out of range [0.0, 1.0]',)),
+    ('nodes.pilot_display.K_a=0.001', ('pilot_display: K_a=0.001 is out of range',)),
+    ('nodes.pilot_display.i2_k=[1, 2]', ('pilot_display: i2_k', 'same length')),
+    ('nodes.recorder.storage=sqlite3', ("recorder: storage='sqlite3' must be one of mcap",)),
+])
+def test_load_experiment_validates_every_nodes_parameters(override, words):
+    """load_experiment rejects a bad override of any node's parameter (range, choice, cross
+    check) with a one-line ConfigError naming the node, the key and the value."""
+    with pytest.raises(C.ConfigError) as exc:
+        C.load_experiment(EXPERIMENT, [override])
+    msg = str(exc.value)
+    assert '\n' not in msg
+    for word in words:
+        assert word in msg
 
 
 @pytest.mark.parametrize('text, expected', [
@@ -277,10 +296,26 @@ def test_node_parameters_validate_for_every_node():
     for node, values in params.items():
         assert set(values) == set(NP.SPECS[node]), node
         assert NP.validate(node, dict(values)) == values, node
-    assert params['stick_servo']['mass_kg'] == 4.0
-    assert params['arm_plant']['K_c'] == 3000.0
-    assert params['nms_controller']['im_K_c'] == 3000.0
-    assert params['pilot_display']['K_p'] == P.SOFTWARE[(2, 3)]['K_p']
+    stick, hw, sw = P.StickParams.from_table(3), P.HARDWARE[2], P.SOFTWARE[(2, 3)]
+    assert params['stick_servo']['mass_kg'] == stick.mass == 4.0
+    for prefix, node in (('', 'stick_servo'), ('im_', 'nms_controller')):
+        assert [params[node][prefix + k] for k in ('mass_kg', 'spring_N_m', 'damping_Ns_m')] \
+            == [stick.mass, stick.spring, stick.damping], node
+    for key, value in hw.items():
+        assert params['arm_plant'][key] == params['nms_controller'][f'im_{key}'] == value, key
+    for key, value in sw.items():
+        node = 'pilot_display' if key in ('K_p', 'dt_p', 'tau_pL', 'tau_pI') \
+            else 'nms_controller'
+        assert params[node][key] == value, key
+    # the SPEC A6 table (k, phase, amplitude of i_1 in N, of i_2 in deg), row for row
+    tab = np.array(SPEC_A6)
+    for node, name, amp, cols in (('stick_servo', 'i1', 'amp_N', (0, 1, 2)),
+                                  ('pilot_display', 'i2', 'amp_deg', (3, 4, 5))):
+        v = params[node]
+        assert v[f'{name}_enabled'] is True and v[f'{name}_window_s'] == 81.92
+        assert v[f'{name}_k'] == [int(k) for k in tab[:, cols[0]]]
+        assert_array_equal(v[f'{name}_phase_rad'], tab[:, cols[1]])
+        assert_array_equal(v[f'{name}_{amp}'], tab[:, cols[2]])
     assert params['stick_servo']['i1_k'][0] == 6 and params['pilot_display']['i2_k'][-1] == 546
 
 
@@ -343,14 +378,24 @@ def test_node_parameters_reproduce_in_process_cores(overrides):
         assert_array_equal(ref[topic], direct[topic], err_msg=topic)
 
 
-def test_motor_noise_switch_agrees(tmp_path):
-    """Subject file with remnant: false and motor noise: node graph and make_cores agree."""
-    path = _write(tmp_path, 'quiet.yaml', _flat_values(remnant=False, motor_noise_std=0.1))
+@pytest.mark.parametrize('remnant', [False, True])
+def test_motor_noise_switch_agrees(tmp_path, remnant):
+    """A subject file with motor noise 0.1: the remnant switch turns the motor noise off
+    (remnant: false) or leaves it on, for the nodes (motor_noise_std) and for make_cores
+    alike, and both compute the same records; with it on, another seed changes q_m."""
+    path = _write(tmp_path, 'quiet.yaml', _flat_values(remnant=remnant, motor_noise_std=0.1))
     exp = C.load_experiment(EXPERIMENT, [f'subject={path}'])
-    ref = G.reference_simulation(C.node_parameters(exp), n_ticks=150, seed=5)
+    params = C.node_parameters(exp)
+    assert params['nms_controller']['motor_noise_std'] == (0.1 if remnant else 0.0)
+    assert exp.subject.pilot.motor_noise == (0.1 if remnant else 0.0)
+    ref = G.reference_simulation(params, n_ticks=150, seed=5)
     direct = _in_process(exp, 150, 5)
+    assert set(ref) == set(direct)
     for topic in ref:
         assert_array_equal(ref[topic], direct[topic], err_msg=topic)
+    q = CONTROLLER_STATE.index['q_m']
+    other = G.reference_simulation(params, n_ticks=150, seed=6)[rt.CTRL_T][:, q]
+    assert np.array_equal(other, ref[rt.CTRL_T][:, q]) is not remnant
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -406,4 +451,4 @@ def test_cli_bag_info_corrupt_metadata(tmp_path, capsys):
     """nms bag info on a directory whose metadata.yaml is not YAML: exit 2, one line."""
     (tmp_path / 'metadata.yaml').write_text('rosbag2_bagfile_information: [\n')
     assert cli.main(['bag', 'info', str(tmp_path)]) == 2
-    _one_error_line(capsys)
+    assert str(tmp_path) in _one_error_line(capsys)

@@ -4,11 +4,14 @@ import math
 
 from hypothesis import given, settings, strategies as st
 import numpy as np
+from numpy.testing import assert_array_equal
 import pytest
 
 from nms_msgs_py import ARM_STATE, STICK_STATE
-from nms_nodes.science import params as P
 from nms_nodes.graph import roll_tracking as rt
+from nms_nodes.science import params as P
+
+H = 1.0 / 500
 
 
 def drive(stick, moments):
@@ -23,32 +26,55 @@ def drive(stick, moments):
     return core, np.array(recs)
 
 
-@pytest.mark.parametrize('limit, flag, field', [
-    ('acceleration_limit', rt.ACCEL_LIMIT, 'xd_s'),
-    ('moment_rate_limit', rt.MOMENT_RATE_LIMIT, None),
-])
-def test_rate_limits(limit, flag, field):
-    stick = P.StickParams.from_table(1, **{limit: 50.0})
+def test_acceleration_limit():
+    """A 40 Nm step on a stick limited to 50 rad/s^2: the acceleration flag is set and
+    |dv/dt| <= 50 rad/s^2 every step (braking onto an end stop included); position and
+    velocity stay inside their limits."""
+    stick = P.StickParams.from_table(1, acceleration_limit=50.0)
     core, recs = drive(stick, [0.0] * 5 + [40.0] * 200)   # a 40 Nm step: violent
     status = recs[:, STICK_STATE.index['status']].astype(int)
-    assert np.any(status & flag) and core.limit_events > 0
-    h = 1.0 / 500
-    if field:
-        acc = np.abs(np.diff(recs[:, STICK_STATE.index[field]])) / h
-        assert acc.max() <= 50.0 * (1 + 1e-9)   # braking onto an end stop included
-    # every limit still holds
-    assert np.abs(recs[:, STICK_STATE.index['x_s']]).max() <= stick.position_limit + 1e-12
+    assert np.any(status & rt.ACCEL_LIMIT)
+    assert core.limit_events == np.count_nonzero(status)
+    v = recs[:, STICK_STATE.index['xd_s']]
+    acc = np.abs(np.diff(np.concatenate(([0.0], v)))) / H
+    assert acc.max() <= 50.0 * (1 + 1e-9)
+    assert acc.max() > 49.0   # the limit, not the model, set the pace
+    assert np.abs(recs[:, STICK_STATE.index['x_s']]).max() <= stick.position_limit
+    assert np.abs(v).max() <= stick.velocity_limit
+
+
+def test_moment_rate_limit():
+    """A 40 Nm step on a stick limited to 50 Nm/s: the moment the stick accepts ramps at
+    exactly 50 Nm/s (0.1 Nm per step at 500 Hz), flag 16 on every step of the ramp; the
+    stick moves exactly as one without the rate limit pushed with that ramp."""
+    stick = P.StickParams.from_table(1, moment_rate_limit=50.0)
+    n_ramp = 200   # 20 Nm at the end, below the step and the moment limit
+    core, recs = drive(stick, [0.0] * 5 + [40.0] * n_ramp)
+    status = recs[:, STICK_STATE.index['status']].astype(int)
+    assert_array_equal(status[:5], 0)
+    assert_array_equal(status[5:], rt.MOMENT_RATE_LIMIT)
+    assert core.limit_events == n_ramp
+    ramp, m = [], 0.0
+    for _ in range(n_ramp):   # the core's own sums: m_last + rate h
+        m = m + 50.0 * H
+        ramp.append(m)
+    assert ramp[-1] == pytest.approx(20.0) and ramp[-1] < stick.moment_limit
+    free_core, free = drive(P.StickParams.from_table(1), [0.0] * 5 + ramp)
+    assert free_core.limit_events == 0
+    S = STICK_STATE.index
+    assert_array_equal(recs[:, [S['x_s'], S['xd_s']]], free[:, [S['x_s'], S['xd_s']]])
 
 
 def test_all_limits_hold_under_random_abuse():
+    """Random moments up to +-200 Nm on the springless stick 2 for 6 s: the end stops are
+    reached, and position, velocity and acceleration stay inside their limits."""
     stick = P.StickParams.from_table(2)   # no spring: the easiest to throw around
     rng = np.random.default_rng(0)
     core, recs = drive(stick, rng.uniform(-200.0, 200.0, 3000))
     x, v = recs[:, STICK_STATE.index['x_s']], recs[:, STICK_STATE.index['xd_s']]
-    h = 1.0 / 500
     assert np.abs(x).max() <= math.radians(22.0) + 1e-12
     assert np.abs(v).max() <= stick.velocity_limit + 1e-12
-    acc = np.abs(np.diff(v)) / h
+    acc = np.abs(np.diff(v)) / H
     # the acceleration limit holds everywhere, braking onto the end stops included
     status = recs[1:, STICK_STATE.index['status']].astype(int)
     assert np.any(status & rt.POSITION_LIMIT)   # the stops were reached
@@ -56,6 +82,8 @@ def test_all_limits_hold_under_random_abuse():
 
 
 def test_safe_state_brakes_to_rest():
+    """The safe state brakes a moving stick to rest within 0.5 s, inside the acceleration
+    limit."""
     stick = P.StickParams.from_table(2)
     core, recs = drive(stick, [5.0] * 100)
     assert abs(core.x[1]) > 0.1   # moving

@@ -5,6 +5,7 @@ models against the closed-form responses, static and energy facts, the stick lim
 Hermite delay history and the accuracy of the full closed-loop reference simulation.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,15 +13,17 @@ from numpy.testing import assert_allclose, assert_array_equal
 import pytest
 from scipy.linalg import expm
 
-from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, DISPLAY_STATE, PILOT_COMMAND, STICK_STATE
-from nms_nodes.science import closed_form as cf
+from nms_msgs_py import (ARM_STATE, CONTROLLER_STATE, CORE_NODES, DISPLAY_STATE,
+                         PILOT_COMMAND, STICK_STATE)
+from nms_nodes.errors import NmsError
 from nms_nodes.graph import roll_tracking as rt
+from nms_nodes.science import closed_form as cf
+from nms_nodes.science import params as P
 from nms_nodes.science.history import HermiteHistory
 from nms_nodes.science.linear import lead_lag, rk4_stages, Rk4Map, STAGE_C, StateSpace
 from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,
                                       POSITION, roll_ss, ServoModel, stick_ss)
 from nms_nodes.science.multisine import spec_i1, spec_i2, WINDOW_S
-from nms_nodes.science import params as P
 
 H = 1.0 / 500.0
 
@@ -373,13 +376,18 @@ def test_damped_stick_loses_energy_monotonically(stick_no):
 # ----------------------------------------------------------------------------- limits
 def test_position_limit():
     """A huge pilot moment drives the stick to its end stop: |x_s| never exceeds 22 deg,
-    the position flag is set, and the stick comes to rest at the stop (within the braking
-    curve's margin a h^2 / 8 = 0.5 mrad)."""
+    the position flag is set (no velocity or moment flag), and the stick comes to rest at
+    the stop (within the braking curve's margin a h^2 / 8 = 0.5 mrad). Before the first
+    flag the stick is free: its states are those of the same stick with the stops at
+    +-180 deg, bit for bit."""
     stick = P.StickParams.from_table(1)
+    far = dataclasses.replace(stick, position_limit=math.pi)
     lim = math.radians(22.0)
     assert stick.position_limit == pytest.approx(lim, rel=1e-15)
     for sign in (1.0, -1.0):
         recs, core = _drive_stick(stick, np.full((500, 4), sign * 50.0))
+        free, free_core = _drive_stick(far, np.full((500, 4), sign * 50.0))
+        assert free_core.limit_events == 0
         x = recs[:, STICK_STATE.index['x_s']]
         status = recs[:, STICK_STATE.index['status']].astype(int)
         assert np.max(np.abs(x)) <= lim
@@ -389,9 +397,10 @@ def test_position_limit():
         assert np.any(status & rt.POSITION_LIMIT)
         assert not np.any(status & (rt.VELOCITY_LIMIT | rt.MOMENT_LIMIT))
         assert core.limit_events == np.count_nonzero(status)
-        # before the stop the stick is free: no flag while |x_s| < limit after the step
         first = np.argmax(status != 0)
-        assert np.all(np.abs(x[:first]) < lim)
+        assert first > 10  # it takes the stick a while to get there
+        assert_array_equal(recs[:first], free[:first])
+        assert not np.array_equal(recs[first], free[first])
 
 
 def test_velocity_limit():
@@ -403,28 +412,54 @@ def test_velocity_limit():
     status = recs[:, STICK_STATE.index['status']].astype(int)
     assert np.max(np.abs(v)) <= vl
     assert np.max(v) == vl
-    assert np.any(status & rt.VELOCITY_LIMIT)
-    assert not np.any(status & rt.POSITION_LIMIT)
+    assert np.any(status == rt.VELOCITY_LIMIT)
+    assert set(np.unique(status)) == {0, rt.VELOCITY_LIMIT}
 
 
 def test_moment_limit_clips_the_pilot_moment():
-    """A pilot moment beyond moment_limit is clipped (flag 4): the stick moves as if pushed
-    with exactly the limit."""
+    """A pilot moment beyond moment_limit is clipped (flag 4, alone, every step): the stick
+    moves as if pushed with exactly the limit."""
     stick = P.StickParams(moment_limit=5.0)
     over, _ = _drive_stick(stick, np.full((50, 4), 9.0))
     at, _ = _drive_stick(stick, np.full((50, 4), 5.0))
-    assert_array_equal(over[:, 2:4], at[:, 2:4])
-    status = over[1:, STICK_STATE.index['status']].astype(int)
-    assert np.all(status & rt.MOMENT_LIMIT)
-    assert np.all(at[:, STICK_STATE.index['status']] == 0)
+    S = STICK_STATE.index
+    assert_array_equal(over[:, [S['x_s'], S['xd_s']]], at[:, [S['x_s'], S['xd_s']]])
+    assert np.max(np.abs(at[:, S['x_s']])) > 1e-3  # it moved
+    assert rt.MOMENT_LIMIT == 4
+    assert_array_equal(over[1:, S['status']], rt.MOMENT_LIMIT)
+    assert_array_equal(at[:, S['status']], 0)
 
 
-def test_cores_reject_out_of_order_records():
-    """A record with a tick gap raises SequenceError (lost or reordered message)."""
-    core = rt.StickCore(P.StickParams(), rt.RunSpec(10))
-    core.start()
-    with pytest.raises(rt.SequenceError, match='expected 0'):
-        core.offer(rt.ARM_T, _arm_rec(1, np.zeros(4)))
+def _cores(n=10):
+    subj, stick = _subject(3, 1), P.StickParams.from_table(1)
+    return rt.make_cores(subj, stick, rt.RunSpec(n))
+
+
+_SIZES = {rt.STICK_T: STICK_STATE.size, rt.ARM_T: ARM_STATE.size,
+          rt.CTRL_T: CONTROLLER_STATE.size, rt.CMD_T: PILOT_COMMAND.size}
+
+
+def _tick(topic, k):
+    rec = np.zeros(_SIZES[topic])
+    rec[0], rec[1] = k, k * H
+    return rec
+
+
+@pytest.mark.parametrize('node, topic', [(n, tp) for n in CORE_NODES
+                                         for tp in getattr(_cores(), n).inputs])
+@pytest.mark.parametrize('fault', ['gap', 'repeat'])
+def test_cores_reject_out_of_order_records(node, topic, fault):
+    """Every core, on every input: a record with a tick gap (a lost message) or a repeated
+    tick (a duplicated or reordered one) raises SequenceError naming the topic and the
+    ticks."""
+    core = getattr(_cores(), node)
+    if hasattr(core, 'start'):
+        core.start()
+    core.offer(topic, _tick(topic, 0))
+    bad = 2 if fault == 'gap' else 0
+    with pytest.raises(rt.SequenceError, match=f'^{topic}: got tick {bad}, expected 1$'):
+        core.offer(topic, _tick(topic, bad))
+    assert issubclass(rt.SequenceError, NmsError)
 
 
 # ------------------------------------------------------------------ Hermite history
@@ -513,15 +548,36 @@ def _remnant_std(h, seconds=60.0, seed=0):
     return np.std(cmd[int(1.0 / h):, PILOT_COMMAND.index['r']])
 
 
-@pytest.mark.parametrize('rate_hz', [
-    500.0,
-    1000.0,
-])
+@pytest.mark.parametrize('rate_hz', [100.0, 500.0, 1000.0, 2000.0])
+def test_remnant_variance_of_the_discrete_filter(rate_hz):
+    """The remnant as the PilotCore integrates it, r_{k+1} = a r_k + b n_k (n unit white
+    noise held over a step), has the stationary variance b^2 / (1 - a^2) = remnant_std^2 at
+    every configurable rate (100-2000 Hz): a = R(-w_c h), and the std is remnant_std to
+    0.1 % (the gain's continuous-time formula is off by O((w_c h)^2): 4e-4 at 100 Hz)."""
+    h = 1.0 / rate_hz
+    core = rt.PilotCore(P.PilotParams(K_p=0.52, dt_p=0.27), P.RollParams(), rt.RunSpec(10, h=h))
+    zero = np.zeros((4, 3))
+    a = core.pilot_map(np.array([0.0, 1.0]), zero)[0]
+    assert a[0] == 0.0  # the remnant state does not feed the lead-lag state
+    noise = zero.copy()
+    noise[:, 2] = 1.0
+    b = core.pilot_map(np.zeros(2), noise)[0][1]
+    assert_array_equal(core.pilot_map(np.array([1.0, 0.0]), zero)[0][1], 0.0)
+    assert a[1] == pytest.approx(_r4(-P.PilotParams.remnant_corner * h), rel=1e-14)
+    var = b * b / (1.0 - a[1] * a[1])
+    assert math.sqrt(var) == pytest.approx(P.PilotParams.remnant_std, rel=1e-3)
+
+
+@pytest.mark.parametrize('rate_hz', [500.0, 1000.0])
 def test_remnant_std_at_the_run_rate(rate_hz):
-    """The remnant added to x_t has std remnant_std (0.025 rad) at the configured rate
-    (rate_hz is configurable 100-2000 Hz); tolerance 15 % for a 60 s sample."""
+    """The remnant a PilotCore adds to x_t has sample std remnant_std (0.025 rad) at the
+    configured rate, within 4 sd of a 59 s sample's std: a first-order process of corner
+    w_c gives sd(std) / std = 1 / sqrt(2 w_c T) = 2.9 %."""
+    corner, seconds = P.PilotParams.remnant_corner, 60.0 - 1.0
+    rel = 4.0 / math.sqrt(2.0 * corner * seconds)
+    assert rel < 0.12
     std = _remnant_std(1.0 / rate_hz)
-    assert std == pytest.approx(P.PilotParams.remnant_std, rel=0.15)
+    assert std == pytest.approx(P.PilotParams.remnant_std, rel=rel)
 
 
 # ------------------------------------------------------------- full closed loop

@@ -167,10 +167,10 @@ def test_describing_function_variance_from_runs(noise_free):
     k1, k2 = _k()
     one = D.estimate([noise_free], k1, k2)
     same = D.estimate([noise_free] * 2, k1, k2)
-    assert_allclose(same.H_e1, one.H_e1, rtol=1e-12)
-    assert_allclose(same.H_x2, one.H_x2, rtol=1e-12)
+    for name in ('H_e1', 'H_x1', 'H_e2', 'H_x2'):
+        assert_array_equal(getattr(same, name), getattr(one, name), err_msg=name)
     for var in (same.var_e1, same.var_x1, same.var_e2, same.var_x2):
-        assert_allclose(var, 0.0, atol=1e-20)
+        assert_array_equal(var, 0.0)
     small = D.estimate(_noisy_copies(noise_free, 1.0, 2), k1, k2)
     large = D.estimate(_noisy_copies(noise_free, 2.0, 2), k1, k2)
     for name in ('var_e1', 'var_x1', 'var_e2', 'var_x2'):
@@ -231,7 +231,7 @@ def test_layout_slice():
     for bad in ('x_s', 'nope', 'm'):
         with pytest.raises(KeyError):
             M.STICK_STATE.slice(bad)
-    assert M.ARM_STATE.slice('ms') == slice(6, 10)  # again (cached)
+    assert M.ARM_STATE.slice('ms') is M.ARM_STATE.slice('ms')  # cached
 
 
 def test_to_data_from_data_round_trip():
