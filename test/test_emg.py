@@ -90,3 +90,100 @@ def test_envelope_rejects_bad_shapes_and_corners():
         f.step(np.zeros((4, 3)))
     with pytest.raises(ValueError, match='cutoff_hz'):
         emg.EnvelopeFilter(cutoff_hz=300.0, rate_hz=500.0)
+
+
+def test_cardiac_removal_removes_heartbeat_and_keeps_emg_power():
+    """Cross-feed of 100 uV R peaks (of a waveform that differs per channel: one channel
+    sees it inverted and delayed by 10 ms) into EMG of 20 uV sd: what removal leaves or adds
+    (cleaned - clean) has < 4 % of the cross-feed's power, mostly the template's own EMG noise
+    (its window's share of the EMG's power, 1 %), and the EMG's power is kept within 2 %."""
+    rng = np.random.default_rng(7)
+    n = int(60 * FS)
+    card = emg.cardiac_signal(n, FS, rng, amplitude_v=1e-3)
+    clean = emg.synthesize_emg(np.full((n, 2), 0.05), FS, rng, gain_v=300e-6,
+                               baseline_v=5e-6)
+    feed = np.column_stack([0.1 * card, -0.08 * np.roll(card, 5)])
+    cleaned = emg.remove_cardiac(clean + feed, card, FS)
+    resid = cleaned - clean
+    assert np.all(np.sum(resid ** 2, axis=0) < 0.04 * np.sum(feed ** 2, axis=0))
+    assert np.all(np.sum(resid ** 2, axis=0) < 0.015 * np.sum(clean ** 2, axis=0))
+    assert_allclose(np.var(cleaned, axis=0), np.var(clean, axis=0), rtol=0.02)
+    # the heartbeat shows in the envelope before, not after: beat-locked SRE ripple
+    peaks = emg.r_peaks(card, FS)
+    sre_before = emg.smoothed_rectified(clean + feed, FS)
+    sre_after = emg.smoothed_rectified(cleaned, FS)
+    sre_clean = emg.smoothed_rectified(clean, FS)
+    at = peaks[(peaks > 50) & (peaks < n - 50)] + 10       # just after each R peak
+    assert np.all(sre_before[at].mean(axis=0) > 1.3 * sre_clean[at].mean(axis=0))
+    assert_allclose(sre_after[at].mean(axis=0), sre_clean[at].mean(axis=0), rtol=0.05)
+
+
+def test_r_peaks_find_every_beat():
+    rng = np.random.default_rng(8)
+    n = int(30 * FS)
+    card = emg.cardiac_signal(n, FS, rng, bpm=90.0)
+    peaks = emg.r_peaks(card, FS)
+    assert_allclose(len(peaks), 30 * 90 / 60, atol=2)
+    assert np.all(np.diff(peaks) > 0.5 * FS * 60 / 90)
+
+
+def test_calibration_recovers_signed_weights_from_isometric_contractions():
+    """Noise-free SRE levels from known weights (medial > 0, lateral < 0) and an offset: the
+    fit returns them exactly, and q_e of a new contraction is its moment / m_max."""
+    rng = np.random.default_rng(9)
+    signs = emg.signs_of()
+    c = len(signs)
+    w_true = signs * rng.uniform(200.0, 800.0, c)           # 1/V
+    offset = -0.01
+    k = 12
+    S = rng.uniform(5e-6, 150e-6, (k, c))
+    moments = 40.0 * (S @ w_true + offset)
+    cal = emg.calibrate(S, moments, 40.0)
+    assert_allclose(cal.weights, w_true, rtol=1e-8)
+    assert_allclose(cal.offset, offset, atol=1e-10)
+    s_new = rng.uniform(5e-6, 150e-6, (1, c))
+    assert_allclose(cal.apply(s_new), (s_new @ w_true + offset), rtol=1e-8)
+    with pytest.raises(ValueError, match='cannot determine'):
+        emg.calibrate(S[:4], moments[:4], 40.0)
+
+
+def test_calibration_keeps_signs_when_least_squares_would_flip_them():
+    """Two medial channels that are the same signal (collinear): the unconstrained fit is
+    free to give one a negative weight; the constrained fit keeps both >= 0 and fits."""
+    S = np.array([[1.0, 1.0, 0.2], [2.0, 2.0, 0.2], [0.5, 0.5, 1.0], [0.5, 0.5, 2.0],
+                  [1.5, 1.5, 1.5]]) * 1e-5
+    m = 40.0 * (S @ np.array([3e3, 1e3, -2e3]))
+    cal = emg.calibrate(S, m, 40.0, signs=np.array([1, 1, -1]))
+    assert cal.weights[0] >= 0 and cal.weights[1] >= 0 and cal.weights[2] <= 0
+    assert_allclose(cal.apply(S), m / 40.0, rtol=1e-8, atol=1e-12)
+
+
+def test_error_score_step_response_is_first_order_over_slices():
+    """A step of the summed SRE by 53 uV (spread over the channels) gives, after k slices,
+    1 - exp(-k 0.1 / 1.0) of full deflection, held between slice ends; blocks of any size
+    give the same."""
+    base = np.array([10e-6, 20e-6, 5e-6, 8e-6, 12e-6])
+    step = np.array([20e-6, 10e-6, 10e-6, 8e-6, 5e-6])      # sums to 53 uV
+    n = 1000                                                # 2 s: 20 slices of 50 samples
+    sre = np.tile(base + step, (n, 1))
+    score = emg.ErrorScore(base, FS)
+    y = score.step(sre)
+    k = np.arange(1, 21)
+    assert_allclose(y[k * 50 - 1], 1.0 - np.exp(-0.1 * k), rtol=1e-12)
+    assert_allclose(y[:49], 0.0)
+    assert_allclose(y[50:99], y[49])
+    score.reset()
+    blocks = np.concatenate([score.step(sre[a:b]) for a, b in ((0, 7), (7, 333), (333, n))])
+    assert_allclose(blocks, y, rtol=1e-14)
+
+
+def test_error_score_uses_slice_means_and_base_level():
+    """Within a slice only the mean counts (an alternating SRE equals its mean), and the
+    base level is the mean of the run-in's last second."""
+    runin = np.vstack([np.full((500, 5), 1e-3), np.full((500, 5), 10e-6)])
+    base = emg.base_level(runin, FS)
+    assert_allclose(base, 10e-6)
+    alt = np.tile(np.array([[0.0], [20e-6]]) * np.ones((1, 5)), (25, 1))   # mean 10 uV
+    assert_allclose(emg.ErrorScore(base, FS).step(alt), 0.0, atol=1e-12)
+    up = emg.ErrorScore(base, FS).step(alt + 1e-6)[-1]
+    assert_allclose(up, (1.0 - np.exp(-0.1)) * 5e-6 / 53e-6, rtol=1e-10)
