@@ -56,7 +56,7 @@ import numpy as np
 import rclpy
 from rclpy.experimental import EventsExecutor
 from std_msgs.msg import Float64MultiArray
-from nms_nodes.nodes.common import qos_profile
+from nms_nodes.nodes.qos import qos_profile
 from nms_msgs_py.contract import DATA_QOS
 role, n = sys.argv[1], int(sys.argv[2])
 rclpy.init()
@@ -115,9 +115,9 @@ def attribute(m: dict, probe: dict) -> dict:
     too), else the moment came back late (arm, controller or the exchange), else the stick
     itself ran late."""
     out = {'machine': 0, 'moment late': 0, 'stick late': 0}
-    for a, b, moment_late in m['loop_timing'].get('missed_at', []):
-        out['machine' if stalled_at(probe, a, b) else
-            'moment late' if moment_late else 'stick late'] += 1
+    for miss in m['loop_timing'].get('missed_at', []):
+        out['machine' if stalled_at(probe, miss['start_s'], miss['end_s']) else
+            'moment late' if miss['moment_late'] else 'stick late'] += 1
     return out
 
 

@@ -87,7 +87,8 @@ STICK_STATE = Layout('nms/stick_state/1', _head() + (
 ) + _stages('u', 'Nm | rad', 'exogenous servo input (i_1 or x_cmd)', 'step k')
   + _stages('xs', 'rad', 'stick position', 'step k-1 (for the controlled system)') + (
     Field('status', '1', 'bit flags: 1 position, 2 velocity, 4 moment, 8 acceleration, '
-                             '16 moment-rate limit'),
+                             '16 moment-rate limit; 32 safe state (servo holds, pilot '
+                             'moment ignored)'),
 ), doc='Published by stick_servo once per tick k, before step k.')
 
 ARM_STATE = Layout('nms/arm_state/1', _head() + (
@@ -126,7 +127,7 @@ LAYOUTS = {lay.label: lay for lay in
 
 @dataclass(frozen=True)
 class QosSpec:
-    """QoS as plain data; ``nms_nodes.nodes.common.qos_profile`` makes the rclpy profile."""
+    """QoS as plain data; ``nms_nodes.nodes.qos.qos_profile`` makes the rclpy profile."""
 
     reliability: str = 'reliable'
     durability: str = 'volatile'
@@ -179,12 +180,28 @@ STATUS_TOPIC = Topic(
 
 ESTOP_TOPIC = Topic(
     '/nms/estop', STRING, None, QosSpec('reliable', 'volatile', 10), '*', ('stick_servo',),
-    'on demand', 'emergency stop from any node or the experimenter: data = the reason; also '
-    'a std_srvs/srv/Trigger service of the same name on stick_servo')
+    'on demand', 'emergency stop from any node or the experimenter: data = JSON {"reason", '
+    '"stamp_ns" (Unix time of the request), "source"}, or plain text (the reason); also a '
+    'std_srvs/srv/Trigger service of the same name on stick_servo')
+RECORDER_PROGRESS_TOPIC = Topic(
+    '/nms/recorder/progress', 'std_msgs/msg/Int64', None, QosSpec('reliable', 'volatile', 10),
+    'recorder', ('stick_servo',), 'every 64 ticks', 'ticks recorded on every data topic: in '
+    'lock-step the stick servo runs at most LOCKSTEP_WINDOW ticks ahead of it, so that no '
+    "publisher outruns the recorder's queue")
+#: Lock-step: most ticks the pace-maker may run ahead of the recorder (depth 4000 messages
+#: per topic; the pilot leads the stick by up to dt_p / h more).
+LOCKSTEP_WINDOW = 1000
+
+
+def estop_socket(domain_id: int) -> bytes:
+    """Abstract Unix datagram address of the stick servo's local e-stop port on this host:
+    reached with no DDS discovery (which takes 0.25 or 2.3 s for a new process), it carries
+    the same JSON as ``/nms/estop`` and answers with an acknowledgement."""
+    return f'\0nms/estop/{int(domain_id)}'.encode()
 
 
 def topic_by_name(name: str) -> Topic:
-    for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC):
+    for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC, RECORDER_PROGRESS_TOPIC):
         if tp.name == name:
             return tp
     raise KeyError(name)

@@ -1,4 +1,7 @@
-"""``nms``: the user CLI (experiments, bags). Errors: one line on stderr, exit code 2."""
+"""``nms``: the user CLI (experiments, bags, identification, e-stop).
+
+Errors: one line on stderr; exit code 2 for invalid input (nothing was run), 1 for a run that
+failed (its bag is closed and its reason recorded)."""
 
 from __future__ import annotations
 
@@ -14,7 +17,9 @@ def _experiment(args) -> int:
     if path is None:
         from nms_nodes.config import config_dir
         path = config_dir() / 'experiments' / 'roll_tracking.yaml'
-    bags = run_experiment(path, Path(args.out), args.set)
+    progress = 'none' if args.quiet else args.progress
+    echo = (lambda *a, **k: None) if args.quiet else print
+    bags = run_experiment(path, Path(args.out), args.set, echo=echo, progress=progress)
     print(f'{len(bags)} run(s) recorded in {args.out}: ' + ', '.join(b.name for b in bags))
     return 0
 
@@ -51,11 +56,33 @@ def _identify(args) -> int:
 
 
 def _estop(args) -> int:
-    from nms_nodes.orchestrator import send_estop
-    n = send_estop(args.domain_id, args.reason)
-    print(f'emergency stop sent on ROS domain {args.domain_id} ({n} stick servo(s) '
-          f'acknowledged)')
-    return 0 if n else 1
+    if args.watch:
+        return _estop_watch(args)
+    from nms_nodes.orchestrator.estop import send_estop
+    res = send_estop(args.domain_id, args.reason, timeout=args.timeout)
+    print(res.text(), file=sys.stdout if res.acks else sys.stderr)
+    return 0 if res.acks else 1
+
+
+def _estop_watch(args) -> int:
+    """Hold the e-stop paths open; every Enter stops the stick (q or end of input leaves)."""
+    from nms_nodes.orchestrator.estop import EstopClient
+    client = EstopClient(args.domain_id)
+    try:
+        connected = client.wait_connected(args.timeout)
+        print(f'watching ROS domain {args.domain_id} ('
+              f'{"stick servo connected" if connected else "no stick servo seen yet"}): '
+              f'press Enter to stop, q to quit', flush=True)
+        for line in sys.stdin:
+            if line.strip().lower() in ('q', 'quit'):
+                break
+            res = client.stop(line.strip() or args.reason)
+            print(res.text(), flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        client.close()
+    return 0
 
 
 def _bag_repair(args) -> int:
@@ -63,6 +90,17 @@ def _bag_repair(args) -> int:
     out, n, note = repair(Path(args.bag), Path(args.out) if args.out else None)
     print(f'repaired {args.bag} -> {out}: {n} messages recovered; {note}')
     return 0
+
+
+def _keys() -> str:
+    from nms_nodes.config import EXPERIMENT_KEYS
+    return ', '.join(k for k in EXPERIMENT_KEYS if k != 'nodes') + \
+        ', nodes.<node>.<parameter>'
+
+
+def _export_columns() -> str:
+    from nms_msgs_py import EXPORT_COLUMNS
+    return ', '.join(c[0] for c in EXPORT_COLUMNS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,8 +111,12 @@ def build_parser() -> argparse.ArgumentParser:
                    'roll_tracking.yaml)')
     e.add_argument('--out', required=True, help='output directory (one bag per run)')
     e.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
-                   help='override a key, e.g. runs=2, stick=3, clock=realtime, '
-                   'nodes.stick_servo.position_limit_deg=20')
+                   help='override a key (repeatable), e.g. runs=2, stick=3, clock=realtime, '
+                   'nodes.stick_servo.position_limit_deg=20. Keys: ' + _keys())
+    e.add_argument('--progress', choices=('auto', 'bar', 'lines', 'none'), default='auto',
+                   help='progress while a run goes: a bar on a terminal, lines otherwise '
+                   '(auto)')
+    e.add_argument('--quiet', action='store_true', help='print only the final line and errors')
     e.set_defaults(func=_experiment)
     g = sub.add_parser('design', help='how precise an identification can be, before running '
                        'it (Cramer-Rao bound)')
@@ -84,11 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument('file', nargs='?', help='experiment YAML (default: the shipped '
                     'roll_tracking.yaml)')
     gr.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
-                    help='override a key as for nms experiment, e.g. runs=16, subject=subject4')
+                    help='override a key as for nms experiment, e.g. runs=16, '
+                    'subject=subject4, measure_s=163.84. Keys: ' + _keys())
     gr.add_argument('--free', help='comma-separated free parameters '
                     '(default K_p,dt_p,K_n,tau_nI,K_f)')
-    gr.add_argument('--target', type=float, default=0.15,
-                    help='relative precision asked for (default 0.15)')
+    gr.add_argument('--target', default='15%',
+                    help='relative precision asked for: a percentage (15%%) or a fraction '
+                    '(0.15); default 15%%')
     gr.set_defaults(func=_design)
     d = sub.add_parser('identify', help='offline identification from recorded bags')
     dsub = d.add_subparsers(dest='analysis', required=True)
@@ -113,20 +157,28 @@ def build_parser() -> argparse.ArgumentParser:
     rt.set_defaults(func=_identify)
     b = sub.add_parser('bag', help='inspect and export recorded bags')
     bsub = b.add_subparsers(dest='bag_command', required=True)
-    x = bsub.add_parser('export', help='signals as .npz or .csv (SI, one row per tick)')
-    x.add_argument('bag')
-    x.add_argument('--out', required=True)
+    x = bsub.add_parser('export', help='signals as .npz or .csv (SI units, one row per tick)',
+                        description='Export a run\'s signals, one row per tick, SI units: '
+                        + _export_columns() + '. The format follows --out: .npz (arrays by '
+                        'name, units in the file) or .csv (a units comment line, a header).')
+    x.add_argument('bag', help='a run directory (runNN)')
+    x.add_argument('--out', required=True, help='FILE.npz or FILE.csv')
     x.set_defaults(func=_bag_export)
     r = bsub.add_parser('repair', help='rewrite a bag whose recorder died (no metadata.yaml '
                         'or MCAP footer) from its complete chunks')
     r.add_argument('bag')
-    r.add_argument('--out', help='new bag directory (default: BAG-repaired)')
+    r.add_argument('--out', help='new bag directory (see nms bag repair --help)')
     r.set_defaults(func=_bag_repair)
     s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
                        'into its safe state')
     s.add_argument('--domain-id', type=int, required=True, help='the experiment\'s '
                    'ROS_DOMAIN_ID (printed when the graph connects)')
-    s.add_argument('--reason', default='experimenter')
+    s.add_argument('--reason', default='experimenter',
+                   help='why (recorded unchanged in the run manifest)')
+    s.add_argument('--watch', action='store_true', help='stay connected; every Enter stops '
+                   'the stick (about a millisecond: no start-up, no discovery); q quits')
+    s.add_argument('--timeout', type=float, default=3.0, help='longest wait for a stick servo '
+                   'over DDS when none answers on this host (s, default 3)')
     s.set_defaults(func=_estop)
     i = bsub.add_parser('info', help='topics, counts and the run manifest')
     i.add_argument('bag')

@@ -12,6 +12,7 @@ import math
 import os
 from pathlib import Path
 import random
+import re
 
 import yaml
 
@@ -116,6 +117,12 @@ def load_subject(subject: str, stick: int) -> tuple[P.Subject, dict, Path]:
     Returns (subject, flat values, path).
     """
     path = resolve_subject_path(subject, stick)
+    made_for = re.search(r'_stick(\d+)$', path.stem)
+    if made_for and int(made_for.group(1)) != stick:
+        raise ConfigError(f'{path}: this subject file is for stick {made_for.group(1)}, the '
+                          f'experiment uses stick={stick} (give the subject by name, e.g. '
+                          f'subject={path.stem[:made_for.start()]}, or the file for stick '
+                          f'{stick})')
     data = load_yaml(path)
     where = str(path)
     if 'hardware' in data or 'software' in data:
@@ -187,6 +194,7 @@ class Experiment:
     subject_path: Path
     stick: P.StickParams
     source: Path | None
+    overridden: frozenset = frozenset()  # keys given with --set (named in errors)
 
     @property
     def n_ticks(self) -> int:
@@ -234,13 +242,16 @@ def _apply_override(values: dict, key: str, value) -> None:
     node['ros__parameters'][parts[2]] = value
 
 
-def _validate_values(where: str, data: dict) -> dict:
+def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
+    """Validate the top-level keys; an error names ``--set`` for a key set there, else the
+    file (``source``)."""
     out = {}
     for key in data:
         if key not in EXPERIMENT_KEYS:
-            raise ConfigError(f'{where}: unknown key {key!r} (allowed: '
+            raise ConfigError(f'{source}: unknown key {key!r} (allowed: '
                               f'{", ".join(EXPERIMENT_KEYS)})')
     for key, (typ, default, rng, _) in EXPERIMENT_KEYS.items():
+        where = '--set' if key in overridden else source
         value = data.get(key, copy.deepcopy(default))
         if typ is bool:
             value = _bool(where, key, value)
@@ -256,6 +267,7 @@ def _validate_values(where: str, data: dict) -> dict:
             if not isinstance(value, dict):
                 raise ConfigError(f'{where}: {key} must be a mapping, got {value!r}')
         out[key] = value
+    where = source
     for node, sec in out['nodes'].items():
         if node not in NODE_NAMES:
             raise ConfigError(f'{where}: nodes: unknown node {node!r} (nodes: '
@@ -268,6 +280,7 @@ def _validate_values(where: str, data: dict) -> dict:
     for key in ('run_in_s', 'measure_s'):
         ticks = out[key] * rate
         if abs(ticks - round(ticks)) > 1e-6:
+            where = '--set' if key in overridden or 'rate_hz' in overridden else source
             raise ConfigError(f'{where}: {key}={out[key]} is not a whole number of '
                               f'{rate:g} Hz samples')
     return out
@@ -277,10 +290,12 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
     """Load (or default), apply ``--set`` overrides, validate everything."""
     data = load_yaml(path) if path is not None else {}
     where = str(path) if path is not None else 'defaults'
+    overridden = set()
     for text in overrides:
         key, value = parse_override(text) if isinstance(text, str) else text
         _apply_override(data, key, value)
-    values = _validate_values(where, data)
+        overridden.add(key)
+    values = _validate_values(where, data, frozenset(overridden))
     if values['domain_id'] < 0:
         values['domain_id'] = pick_domain_id()
     stick = P.StickParams.from_table(values['stick'], lever=values['lever_m'])
@@ -294,7 +309,7 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
         if why:
             raise ConfigError(f'{sub_path}: {why}')
     exp = Experiment(values, subject, sub_values, sub_path, stick,
-                     Path(path) if path is not None else None)
+                     Path(path) if path is not None else None, frozenset(overridden))
     node_parameters(exp)  # validates the nodes: overrides before anything starts
     return exp
 
@@ -360,7 +375,10 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
         try:
             params[node] = NP.validate(node, values)
         except NP.ParamError as exc:
-            raise ConfigError(str(exc))
+            key = f'nodes.{node}.{exc.key}' if exc.key else None
+            src = ('--set' if key in exp.overridden
+                   else str(exp.source) if exp.source else 'defaults')
+            raise ConfigError(f'{src}: {exc}')
     return params
 
 

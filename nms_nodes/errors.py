@@ -22,6 +22,8 @@ class ConfigError(NmsError, ValueError):
 class ParamError(ConfigError):
     """A node parameter is invalid; the message names the node, key and value."""
 
+    key: str | None = None  # the parameter, where one is to blame
+
 
 class BagError(NmsError, ValueError):
     """A bag cannot be read, repaired or exported."""

@@ -111,33 +111,49 @@ def validate(node: str, values: dict) -> dict:
         raise ParamError(f'{node}: missing parameter {sorted(missing)[0]!r}')
     out = {}
     for key, sp in specs.items():
-        val = values[key]
-        bad = ParamError(f'{node}: {key}={val!r} is not a valid {sp.type} ({sp.doc})')
-        if sp.type == 'bool':
-            if not isinstance(val, bool):
-                raise bad
-        elif sp.type == 'string':
-            if not isinstance(val, str) or (sp.choices and val not in sp.choices):
-                raise ParamError(f'{node}: {key}={val!r} must be one of '
-                                 f'{", ".join(sp.choices or ())}')
-        elif sp.type in ('double', 'int'):
-            if isinstance(val, bool) or not isinstance(val, (int, float)) \
-                    or not math.isfinite(val):
-                raise bad
-            if (sp.lo is not None and val < sp.lo) or (sp.hi is not None and val > sp.hi):
-                raise ParamError(f'{node}: {key}={val!r} is out of range [{sp.lo}, {sp.hi}]')
-            val = float(val) if sp.type == 'double' else int(val)
-        else:
-            if not isinstance(val, (list, tuple)) or any(
-                    isinstance(x, bool) or not isinstance(x, (int, float)) for x in val):
-                raise bad
-            val = [int(x) for x in val] if sp.type == 'int[]' else [float(x) for x in val]
-        out[key] = val
+        try:
+            out[key] = _check(node, key, sp, values[key])
+        except ParamError as exc:
+            exc.key = key
+            raise
     _cross_checks(node, out)
     return out
 
 
+def _check(node: str, key: str, sp: Spec, val):
+    """One value against its spec; returns it normalised (int/float, lists)."""
+    bad = ParamError(f'{node}: {key}={val!r} is not a valid {sp.type} ({sp.doc})')
+    if sp.type == 'bool':
+        if not isinstance(val, bool):
+            raise bad
+    elif sp.type == 'string':
+        if not isinstance(val, str) or (sp.choices and val not in sp.choices):
+            raise ParamError(f'{node}: {key}={val!r} must be one of '
+                             f'{", ".join(sp.choices or ())}')
+    elif sp.type in ('double', 'int'):
+        if isinstance(val, bool) or not isinstance(val, (int, float)) \
+                or not math.isfinite(val):
+            raise bad
+        if (sp.lo is not None and val < sp.lo) or (sp.hi is not None and val > sp.hi):
+            raise ParamError(f'{node}: {key}={val!r} is out of range [{sp.lo}, {sp.hi}]')
+        val = float(val) if sp.type == 'double' else int(val)
+    else:
+        if not isinstance(val, (list, tuple)) or any(
+                isinstance(x, bool) or not isinstance(x, (int, float)) for x in val):
+            raise bad
+        val = [int(x) for x in val] if sp.type == 'int[]' else [float(x) for x in val]
+    return val
+
+
 def _cross_checks(node: str, v: dict) -> None:
+    if v.get('mode') == 'position':
+        # a value validation accepts must run: position mode needs the commanded trajectory
+        # of the stick-perturbation experiment, which the roll-tracking graph does not have
+        err = ParamError(f'{node}: mode=position needs the stick-perturbation experiment '
+                         f'(SPEC A5), which is not available yet; roll tracking runs the '
+                         f'stick in admittance mode')
+        err.key = 'mode'
+        raise err
     for name in ('i1', 'i2'):
         if f'{name}_k' in v:
             amp = [k for k in v if k.startswith(f'{name}_amp')][0]

@@ -62,8 +62,14 @@ def test_shipped_subject_files_are_there():
 @pytest.mark.parametrize('stick', [1, 2, 3])
 @pytest.mark.parametrize('path', SUBJECT_FILES, ids=lambda p: p.stem)
 def test_shipped_subject_loads_with_spec_values(path, stick):
-    """Every shipped subject file loads for every stick, and its SPEC keys equal the SPEC A2
-    hardware and A4 software tables transcribed in params.py."""
+    """Every shipped subject file loads for every stick it is made for (a per-stick file for
+    its own stick only, issue 16), and its SPEC keys equal the SPEC A2 hardware and A4
+    software tables transcribed in params.py."""
+    if '_stick' in path.stem and int(path.stem[-1]) != stick:
+        with pytest.raises(C.ConfigError, match=f'this subject file is for stick '
+                           f'{path.stem[-1]}, the experiment uses stick={stick}'):
+            C.load_subject(str(path), stick)
+        return
     subj, values, got_path = C.load_subject(str(path), stick)
     assert got_path == path
     assert set(P.SUBJECT_KEYS) <= set(values)

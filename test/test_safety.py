@@ -272,7 +272,7 @@ def test_exit_deadline_ends_a_stuck_process():
     """A node whose teardown hangs (here: a sleep, as rclpy's would in C) still exits after
     the deadline, with its own exit code and its Python stack in its log."""
     script = ('import time, types\n'
-              'from nms_nodes.nodes.common import exit_deadline\n'
+              'from nms_nodes.nodes.process import exit_deadline\n'
               'node = types.SimpleNamespace(exit_code=7)\n'
               'exit_deadline(node, 0.3)\n'
               'exit_deadline(node, 60.0)  # armed once: the first deadline stands\n'
@@ -289,7 +289,7 @@ def test_exit_deadline_ends_a_process_stuck_with_the_gil():
     destructor waiting on a lock would): the stack still reaches the log and SIGALRM ends
     the process."""
     script = ('import re, types\n'
-              'from nms_nodes.nodes.common import exit_deadline\n'
+              'from nms_nodes.nodes.process import exit_deadline\n'
               'node = types.SimpleNamespace(exit_code=0)\n'
               'exit_deadline(node, 0.3)\n'
               "re.match('(a+)+$', 'a' * 60 + 'b')\n")

@@ -2,7 +2,7 @@
 # disturbances, model subject, stick in admittance mode. SI units unless the key says.
 # Every key can be overridden: nms experiment FILE --out DIR --set runs=2 --set stick=3
 experiment: roll_tracking
-description: SPEC A6 roll tracking, subject 3, standard stick, 8 runs
+description: SPEC A6 closed-loop roll tracking with two multisine disturbances
 subject: subject3          # a name in config/subjects/ or a path to a subject YAML
 stick: 1                   # 1 standard, 2 no spring, 3 high mass (SPEC A1)
 runs: 8                    # runs per configuration, same disturbances (SPEC A6)

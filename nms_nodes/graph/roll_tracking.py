@@ -34,6 +34,7 @@ STICK_T, ARM_T, CTRL_T = '/nms/stick/state', '/nms/arm/state', '/nms/controller/
 CMD_T, DISP_T = '/nms/pilot/command', '/nms/display/state'
 
 POSITION_LIMIT, VELOCITY_LIMIT, MOMENT_LIMIT, ACCEL_LIMIT, MOMENT_RATE_LIMIT = 1, 2, 4, 8, 16
+SAFE_STATE = 32  # status flag: the servo holds (safe state), the pilot moment is ignored
 
 
 class StageSignal:
@@ -182,15 +183,32 @@ class StickCore:
     def hold_step(self) -> np.ndarray:
         """One step in the safe state (no pilot moment); returns the new state."""
         self.status = 0
-        x, _ = self.step_map(self.x, np.column_stack((np.zeros(4), self.u[self.k])))
+        x, xs = self.step_map(self.x, np.column_stack((np.zeros(4), self.u[self.k])))
         self.x = self._limit(x)
+        self.xs_prev = xs[:, 0]
         return self.x
+
+    def safe_record(self) -> np.ndarray:
+        """The record of the current state (tick k), flagged as in the safe state."""
+        return self._record()
+
+    def safe_step(self) -> np.ndarray:
+        """One step of the safe state on the wire: the record of tick k + 1."""
+        self.hold_step()
+        self.k += 1
+        return self._record()
+
+    def at_rest(self, tol_v: float = 1e-3, tol_x: float = 1e-5) -> bool:
+        """Braked to rest on the position hold (rad/s, rad)."""
+        return self.safe_state and abs(self.x[1]) < tol_v and \
+            abs(self.x[0] - self.u[self.k][0]) < tol_x
 
     def _record(self) -> np.ndarray:
         k, s = self.k, self.servo
         return np.concatenate((
             [k, k * self.run.h, self.x[0], self.x[1], self.i1[k][0], self.mode,
-             s.a0, s.a1, s.b_m, s.b_u], self.u[k], self.xs_prev, [self.status]))
+             s.a0, s.a1, s.b_m, s.b_u], self.u[k], self.xs_prev,
+            [self.status | (SAFE_STATE if self.safe_state else 0)]))
 
     def start(self):
         return [(STICK_T, self._record())]

@@ -14,7 +14,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
-from nms_nodes.nodes.common import run
+from nms_nodes.nodes.process import run
 
 RESULT_TOPIC = '/nms/identification/result'
 

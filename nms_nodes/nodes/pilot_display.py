@@ -2,7 +2,8 @@
 
 import sys
 
-from nms_nodes.nodes.common import CoreNode, run
+from nms_nodes.nodes.core_node import CoreNode
+from nms_nodes.nodes.process import run
 
 
 class PilotDisplayNode(CoreNode):

@@ -2,40 +2,54 @@
 
 Raw CDR from the subscriptions goes straight into ``rosbags``' writer (no deserialisation);
 the ticks of the records in each message (one, or a block) are read from the bytes to
-count lost, duplicated and reordered records. The bag
-is closed (metadata.yaml written) when every data topic has delivered its records, or on
-``stop``. MCAP chunks are kept small so a killed recorder loses little (see ROS2_NOTES).
+count lost, duplicated and reordered records. When every data topic has delivered the
+records the run planned, the recorder reports ``complete`` and goes on recording (the
+stick's safe-state samples after the last tick); it closes the bag (metadata.yaml written)
+on the orchestrator's ``close``, on ``shutdown`` or when its process ends. MCAP chunks are
+kept small so a killed recorder loses little (see ``nms bag repair``). In lock-step it
+publishes its progress, by which the stick servo paces the graph (``LOCKSTEP_WINDOW``).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 
 from rclpy.node import Node
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, Int64, String
 
-from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
-from nms_msgs_py.cdr import CdrError, records
-from nms_nodes.nodes.common import (descriptor, exit_deadline, HEARTBEAT_S, log_transition,
-                                    qos_profile, run, TEARDOWN_S)
+from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, RECORDER_PROGRESS_TOPIC, STATUS_TOPIC,
+                         TOPICS)
+from nms_msgs_py.cdr import records
 from nms_nodes import node_params as NP
+from nms_nodes.errors import CdrError
+from nms_nodes.nodes.core_node import for_me
+from nms_nodes.nodes.process import exit_deadline, run, TEARDOWN_S
+from nms_nodes.nodes.qos import qos_profile
+from nms_nodes.nodes.ros_params import descriptor
+from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 
+__all__ = ['RecorderNode']
 
 FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
+PROGRESS_EVERY = 64  # ticks between progress reports (lock-step pacing)
+RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
 
 
 class _TopicLog:
-    def __init__(self, expected: int):
-        self.expected = expected
-        self.count = 0
+    """Accounting of one data topic: records are counted by their ticks."""
+
+    def __init__(self, planned: int):
+        self.planned = planned
+        self.count = 0         # records received
+        self.messages = 0      # messages received (a message holds one record or a block)
         self.next_tick = 0
-        self.gaps = 0          # ticks never received (lost)
+        self.gaps = 0          # ticks never received, though later ones were (lost)
         self.reordered = 0     # ticks older than one already seen
+        self.after_plan = 0    # records past the run's last tick (the stick's safe tail)
         self.bytes = 0
         self.first_ns = None
         self.last_ns = None
@@ -44,6 +58,8 @@ class _TopicLog:
         self.count += 1
         self.first_ns = self.first_ns or now
         self.last_ns = now
+        if tick >= self.planned:
+            self.after_plan += 1
         if tick >= self.next_tick:
             self.gaps += tick - self.next_tick
             self.next_tick = tick + 1
@@ -51,36 +67,44 @@ class _TopicLog:
             self.reordered += 1
             self.gaps -= 1  # it was counted as lost when the gap opened
 
+    @property
+    def complete(self) -> bool:
+        return self.next_tick >= self.planned
+
     def as_dict(self):
         wall = ((self.last_ns or 0) - (self.first_ns or 0)) * 1e-9
-        return {'count': self.count, 'expected': self.expected,
-                'lost': max(self.expected - self.count, 0), 'gaps': self.gaps,
-                'reordered': self.reordered, 'bytes': self.bytes,
+        in_plan = self.count - self.after_plan
+        return {'count': self.count, 'expected': self.planned, 'messages': self.messages,
+                'lost': self.gaps,
+                # planned records never produced: the run stopped before their ticks
+                'not_produced': max(self.planned - in_plan - self.gaps, 0),
+                'gaps': self.gaps, 'reordered': self.reordered,
+                'after_plan': self.after_plan, 'bytes': self.bytes,
                 'wall_rate_hz': (self.count - 1) / wall if wall > 0 else None}
 
 
-class RecorderNode(Node):
+class RecorderNode(StatusReporter, Node):
     NODE = 'recorder'
 
-    def __init__(self):
-        super().__init__(self.NODE)
+    def __init__(self, *, context=None, parameter_overrides=None):
+        super().__init__(self.NODE, context=context,
+                         parameter_overrides=parameter_overrides or [])
         for key, spec in NP.SPECS[self.NODE].items():
             self.declare_parameter(key, 'mcap', descriptor=descriptor(spec))
         NP.validate(self.NODE, {k: self.get_parameter(k).value for k in NP.SPECS[self.NODE]})
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
-        self.status_pub = self.create_publisher(String, STATUS_TOPIC.name,
-                                                qos_profile(STATUS_TOPIC.qos))
+        self._init_status()
+        self.progress_pub = self.create_publisher(Int64, RECORDER_PROGRESS_TOPIC.name,
+                                                  qos_profile(RECORDER_PROGRESS_TOPIC.qos))
         self.subs = []
-        for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC):
+        for tp in TOPICS + RECORDED:
             msg_cls = Float64MultiArray if tp.layout is not None else String
             self.subs.append(self.create_subscription(
                 msg_cls, tp.name, self._cb(tp), qos_profile(tp.qos), raw=True))
-        self._last_status = 0.0
         self.writer = None
         self.conns = {}
         self.logs: dict[str, _TopicLog] = {}
-        self.run = None
-        self.state = 'connecting'
+        self.progress_sent = 0
         self.finished = False
         self.exit_code = 0
         self.create_timer(HEARTBEAT_S, self._heartbeat)
@@ -90,16 +114,11 @@ class RecorderNode(Node):
         self._last_flush = 0.0
         self.status()  # 'connecting' is reported (and logged) even if the first beat connects
 
-    def status(self, state=None, **extra):
-        if state:
-            self.state = state
-        body = {'node': self.NODE, 'state': self.state, 'pid': os.getpid(),
-                'run': self.run['run'] if self.run else None,
-                'tick': min((lg.next_tick for lg in self.logs.values()), default=None),
-                **extra}
-        log_transition(self, body)
-        self.status_pub.publish(String(data=json.dumps(body)))
-        self._last_status = time.monotonic()
+    def status_tick(self):
+        return self._progress()
+
+    def _progress(self):
+        return min((lg.next_tick for lg in self.logs.values()), default=None)
 
     def _heartbeat(self):
         if self.state == 'connecting':
@@ -123,9 +142,10 @@ class RecorderNode(Node):
         self.writer.open()
         self.conns = {tp.name: self.writer.add_connection(tp.name, tp.msg_type,
                                                           typestore=self.typestore)
-                      for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC)}
+                      for tp in TOPICS + RECORDED}
         n = int(cmd['n_ticks'])
         self.logs = {tp.name: _TopicLog(tp.records_per_run(n)) for tp in TOPICS}
+        self.progress_sent = 0
         self.t_open = time.monotonic()
 
     def _close(self, aborted: str | None = None):
@@ -155,22 +175,32 @@ class RecorderNode(Node):
                     ticks = (-1,)
                 log = self.logs[name]
                 log.bytes += len(raw)
+                log.messages += 1
                 for tick in ticks:
                     log.add(int(tick), now)
-                now_m = time.monotonic()
-                if now_m - self._last_status > HEARTBEAT_S:  # see CoreNode._data_cb
-                    self._heartbeat()
-                if now_m - self._last_flush > FLUSH_S:
-                    self._flush()
-                if all(lg.count >= lg.expected for lg in self.logs.values()):
-                    self._close()
+                self._after_data()
         return cb
+
+    def _after_data(self):
+        now_m = time.monotonic()
+        if now_m - self._last_status > HEARTBEAT_S:  # see CoreNode._data_cb
+            self._heartbeat()
+        if now_m - self._last_flush > FLUSH_S:
+            self._flush()
+        progress = self._progress() or 0
+        if progress >= self.progress_sent + PROGRESS_EVERY:
+            self.progress_sent = progress
+            self.progress_pub.publish(Int64(data=progress))
+        if self.state == 'running' and all(lg.complete for lg in self.logs.values()):
+            self.status('complete')
 
     def _control(self, raw: bytes):
         from rclpy.serialization import deserialize_message
         try:
             cmd = json.loads(deserialize_message(raw, String).data)
         except ValueError:
+            return
+        if not isinstance(cmd, dict) or not for_me(cmd, self.NODE):
             return
         op = cmd.get('cmd')
         if op == 'prepare':
@@ -184,8 +214,8 @@ class RecorderNode(Node):
             self.status('armed')
         elif op == 'go':
             self.status('running')
-        elif op == 'stop':
-            self._close(aborted=cmd.get('reason', 'stopped'))
+        elif op == 'close':
+            self._close(aborted=cmd.get('reason'))
             self.state = 'ready'
         elif op == 'shutdown':
             self._close(aborted='shutdown')

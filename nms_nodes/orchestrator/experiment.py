@@ -3,108 +3,81 @@
 It replaces launch files (not available from PyPI). One experiment = one ROS domain with
 discovery limited to this host; every node is its own process with a generated
 ``--params-file``; the orchestrator talks to them over ``/nms/control`` and ``/nms/status``.
+
+Every way a run can end early (a node's fault, a crash, a hang, Ctrl-C, SIGTERM, SIGHUP)
+takes one path: the stick servo is told to stop and brakes to rest on the wire, the other
+cores stop, the recorder records the braking and closes the bag, the manifest says why.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 import json
 import os
 from pathlib import Path
-import platform
 import signal
-import subprocess
-import sys
 import time
 
-from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, LOOP_NODES, NODE_NAMES, STATUS_TOPIC
-from nms_nodes import __version__
+from nms_msgs_py import CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC
 from nms_nodes import config as C
 from nms_nodes import graph as G
-from nms_nodes import node_params as NP
-from nms_nodes.errors import ExperimentError
+from nms_nodes.errors import ConfigError, ExperimentError
+from nms_nodes.orchestrator.manifest import finalise_manifests, write_manifest
+from nms_nodes.orchestrator.placement import place, restore
+from nms_nodes.orchestrator.processes import (FASTDDS_PROFILE, kill_all, Proc, PROFILE_VARS,
+                                              ros_env, spawn)
+from nms_nodes.orchestrator.progress import RunProgress
+
+__all__ = ['Orchestrator', 'run_experiment']
+
+SAFE_WAIT_S = 2.5    # longest wait for the stick to report itself braked to rest
+CLOSE_WAIT_S = 5.0   # longest wait for the recorder to close the bag
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
-def _die_with_parent():
-    """In the child before exec: SIGINT when the orchestrator dies, however it dies (also
-    SIGKILL), so no node outlives it; SIGINT lets rclpy shut the node down cleanly."""
-    import ctypes
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGINT)
+class Interrupted(ExperimentError):
+    """A signal ended the experiment (Ctrl-C, SIGTERM, SIGHUP)."""
+
+    def __init__(self, signum: int):
+        name = signal.Signals(signum).name
+        super().__init__('interrupted by SIGINT (Ctrl-C)' if name == 'SIGINT'
+                         else f'terminated by {name}')
+        self.stamp_ns = time.time_ns()
 
 
-def _terminated(signum, frame):
-    raise ExperimentError(f'terminated by {signal.Signals(signum).name}')
+def _interrupted(signum, frame):
+    raise Interrupted(signum)
 
 
-# Fast DDS repairs a lost reliable sample when the writer's periodic heartbeat makes the
-# reader ask for it: every 3 s by default. A status sample dropped under full load then
-# arrived 2-3 s late, which a sub-second supervision reads as a hang; an e-stop message
-# could be as late. The low-rate topics that supervision and safety depend on get a 50 ms
-# heartbeat (rmw_fastrtps applies a profile named after the topic). The data topics keep
-# the default: a short period on them cost real-time cycles, and their own flow carries
-# piggy-backed heartbeats.
-_FAST_TOPICS = (STATUS_TOPIC.name, CONTROL_TOPIC.name, ESTOP_TOPIC.name)
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<!-- written by nms for every participant of this experiment -->
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-""" + ''.join(f"""  <data_writer profile_name="{topic}">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
-    </times>
-  </data_writer>
-""" for topic in _FAST_TOPICS) + '</profiles>\n'
-PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
-
-
-def ros_env(domain_id: int, profile: Path | None = None) -> dict:
-    """Environment of the experiment's processes: its domain, localhost discovery, Fast DDS,
-    and nms' Fast DDS profile unless the user names one."""
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
-    env.pop('ROS_STATIC_PEERS', None)
-    if profile is not None and not any(env.get(k) for k in PROFILE_VARS):
-        env.update({k: str(profile) for k in PROFILE_VARS})
-    return env
-
-
-@dataclass
-class Proc:
-    name: str
-    popen: subprocess.Popen
-    log: Path
-    status: dict = field(default_factory=dict)
-    report: dict = field(default_factory=dict)  # last end-of-run status (stats, topics)
-    fault: dict = field(default_factory=dict)   # the status that reported an error
-
-    def tail(self, n: int = 3) -> str:
-        try:
-            lines = [ln for ln in self.log.read_text(errors='replace').splitlines() if ln.strip()]
-        except OSError:
-            return ''
-        return ' | '.join(lines[-n:])
+def check_out_dir(out: Path) -> None:
+    """The run directory can be made and holds no runs yet (ConfigError otherwise)."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f'--out {out}: exists and is not a directory')
+    if out.is_dir() and any(out.glob('run[0-9]*')):
+        raise ConfigError(f'--out {out}: already holds runs; choose a new --out')
+    try:
+        (out / 'params').mkdir(parents=True, exist_ok=True)
+        (out / 'logs').mkdir(exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f'--out {out}: cannot create it ({exc.strerror or exc})')
 
 
 class Orchestrator:
-    """Runs one validated :class:`~nms_nodes.config.Experiment` into ``out``."""
+    """Runs one validated :class:`~nms_nodes.config.Experiment` into ``out``.
 
-    def __init__(self, exp: C.Experiment, out: Path, *, echo=print):
-        self.exp, self.out, self.echo = exp, Path(out), echo
+    ``progress``: 'auto' | 'bar' | 'lines' | 'none' (see :class:`RunProgress`)."""
+
+    def __init__(self, exp: C.Experiment, out: Path, *, echo=print, progress: str = 'none'):
+        self.exp, self.out, self.echo, self.progress_mode = exp, Path(out), echo, progress
         self.params = C.node_parameters(exp)
         self.procs: dict[str, Proc] = {}
         self.node = None
         self.executor = None
-        self.statuses: dict[str, dict] = {}
         self.cpus: dict = {}
         self._own_cpus: dict = {}
 
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
-        if self.out.exists() and any(self.out.glob('run*')):
-            raise ExperimentError(f'{self.out}: already holds runs; choose a new --out')
-        (self.out / 'params').mkdir(parents=True, exist_ok=True)
-        (self.out / 'logs').mkdir(exist_ok=True)
+        check_out_dir(self.out)
         profile = self.out / 'params' / 'fastdds.xml'
         profile.write_text(FASTDDS_PROFILE)
         env = ros_env(self.exp.values['domain_id'], profile)
@@ -112,36 +85,34 @@ class Orchestrator:
                                                'RMW_IMPLEMENTATION', *PROFILE_VARS)
                            if k in env})
         bags = []
-        # SIGTERM/SIGHUP take the same path as a failed run: stop the nodes, close the bag
-        old = {sig: signal.signal(sig, _terminated) for sig in (signal.SIGTERM, signal.SIGHUP)}
+        # Ctrl-C, SIGTERM and SIGHUP take the same path as a failed run
+        old = {sig: signal.signal(sig, _interrupted) for sig in SIGNALS}
         try:
             self._start_ros()
-            self._spawn(env)
+            self.procs = spawn(self.out, NODE_NAMES, self.params, env)
             self._wait_ready()
-            self.cpus = self._place()
-            for r in range(self.exp.values['runs']):
+            pids = {n: p.popen.pid for n, p in self.procs.items()}
+            self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
+                                              self.exp.values['clock'], pids)
+            for r in range(1, self.exp.values['runs'] + 1):
                 bags.append(self._run_one(r))
             self._shutdown()
         except BaseException:
-            self._kill_all()
+            kill_all(self.procs.values())
             raise
         finally:
             self._stop_ros()
-            for tid, cpus in self._own_cpus.items():
-                try:
-                    os.sched_setaffinity(tid, cpus)
-                except OSError:  # a thread that has ended
-                    pass
+            restore(self._own_cpus)
             for sig, handler in old.items():
                 signal.signal(sig, handler)
-        self._finalise_manifests(bags)
+        finalise_manifests(bags, self.procs)
         return bags
 
     def _start_ros(self):
         import rclpy
         from rclpy.experimental import EventsExecutor
         from std_msgs.msg import String
-        from nms_nodes.nodes.common import qos_profile
+        from nms_nodes.nodes.qos import qos_profile
         self._rclpy, self._String = rclpy, String
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
@@ -159,21 +130,6 @@ class Orchestrator:
             self.node.destroy_node()
             self._rclpy.try_shutdown(context=self.context)
             self.node = None
-
-    def _spawn(self, env):
-        for name in NODE_NAMES:
-            pfile = self.out / 'params' / f'{name}.yaml'
-            C.write_params_file(pfile, name, self.params.get(name, {}))
-            log = self.out / 'logs' / f'{name}.log'
-            cmd = [sys.executable, '-m', f'nms_nodes.nodes.{name}', '--ros-args',
-                   '--params-file', str(pfile)]
-            with open(log, 'w') as f:
-                # own process group: a Ctrl-C at the terminal reaches the orchestrator only,
-                # which then stops the nodes in order.
-                popen = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, start_new_session=True,
-                                         preexec_fn=_die_with_parent)
-            self.procs[name] = Proc(name, popen, log)
 
     def _on_status(self, msg):
         try:
@@ -196,6 +152,7 @@ class Orchestrator:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
+    # --------------------------------------------------------------- supervision
     def _check_procs(self):
         now = time.monotonic()
         # nodes report at 10 Hz, also from their data path when busy; in real time the
@@ -246,142 +203,117 @@ class Orchestrator:
         self.echo(f'graph connected in {time.monotonic() - t0:.1f} s '
                   f'(ROS_DOMAIN_ID={self.exp.values["domain_id"]})')
 
-    def _place(self) -> dict:
-        """CPU layout of the processes (``cpu_layout``); returns what each got, read back.
-
-        In lock-step the stick and the arm hand each tick to each other: one runs while the
-        other waits. On one CPU the hand-off is a local wake-up; on two, each tick crosses
-        CPUs twice, and in a VM a cross-CPU wake-up is an interrupt through the hypervisor.
-        The other nodes, the recorder and this process take the remaining CPUs, so they
-        never preempt the loop. Measured on the 2-core VM in interleaved 97 s runs: 3.06-3.92x
-        real time against 2.35-2.56x placed by the OS (30 s runs with the two on different
-        CPUs on purpose: 2.1-2.4x).
-        """
-        mode = self.exp.values['cpu_layout']
-        if mode == 'auto':
-            mode = 'loop_core' if self.exp.values['clock'] == 'lockstep' else 'free'
-        try:
-            allowed = sorted(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            return {'layout': 'free', 'note': 'CPU affinity not available'}
-        if mode == 'free' or len(allowed) < 2:
-            return {'layout': 'free', 'note': None if mode == 'free' else 'one CPU only'}
-        loop, rest = {allowed[-1]}, set(allowed[:-1])
-        placed = {'layout': 'loop_core'}
-        pids = {n: p.popen.pid for n, p in self.procs.items()}
-        pids['orchestrator'] = os.getpid()
-        # this process is given back its CPUs at the end (it may be a test or a notebook)
-        self._own_cpus = {int(t): os.sched_getaffinity(int(t))
-                          for t in os.listdir(f'/proc/{os.getpid()}/task')}
-        for name, pid in pids.items():
-            cpus = loop if name in LOOP_NODES else rest
-            try:  # every thread: affinity is per thread (DDS threads exist already)
-                tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
-                for tid in tids:
-                    os.sched_setaffinity(tid, cpus)
-                placed[name] = sorted(set().union(*(os.sched_getaffinity(t) for t in tids)))
-            except OSError as exc:
-                placed[name] = f'not placed ({exc.strerror or exc})'
-        return placed
-
     def _send(self, **cmd):
         self.control.publish(self._String(data=json.dumps(cmd)))
 
+    # --------------------------------------------------------------- one run
     def _run_one(self, r: int) -> Path:
+        """Run ``r`` (1-based, as ``runNN`` on disk and in every log)."""
         v = self.exp.values
-        bag = self.out / f'run{r + 1:02d}'
+        bag = self.out / f'run{r:02d}'
         n = self.exp.n_ticks
-        seed = v['seed'] + r
+        seed = v['seed'] + r - 1
         for p in self.procs.values():
             p.report = {}
         t0 = time.monotonic()
         last = {'tick': -1, 't': time.monotonic()}
+        sim_total = n / v['rate_hz']
+        bar = RunProgress(self.progress_mode, sim_total, f'run {r}/{v["runs"]}')
 
         def progress():
-            tick = min((p.status.get('tick') or 0) for p in self.procs.values())
+            tick = min((self.procs[c].status.get('tick') or 0) for c in CORE_NODES)
             if tick != last['tick']:
                 last.update(tick=tick, t=time.monotonic())
+                bar.update(tick / v['rate_hz'])
             return last['t'] + v['stall_timeout_s']
 
         def finished():
-            states = {n: p.status.get('state') for n, p in self.procs.items()}
-            return all(s == 'done' for n, s in states.items() if n != 'recorder') \
-                and self.procs['recorder'].report.get('run') == r \
-                and all(p.report.get('run') == r for p in self.procs.values())
+            return all(self.procs[c].status.get('state') == 'done'
+                       and self.procs[c].report.get('run') == r for c in CORE_NODES) \
+                and self.procs['recorder'].status.get('state') == 'complete'
 
         try:
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
                        bag=str(bag), blocks=G.message_blocks(self.params, v['block_ticks']),
-                       rt_priority=v['rt_priority'])
-            self._wait(f'run {r + 1} to arm', lambda: all(
+                       rt_priority=v['rt_priority'], pace_by_recorder=v['clock'] == 'lockstep')
+            self._wait(f'run {r} to arm', lambda: all(
                 p.status.get('state') == 'armed' and p.status.get('run') == r
                 for p in self.procs.values()), 10.0)
             t0 = time.monotonic()
             self._send(cmd='go', run=r)
-            self._wait(f'run {r + 1}', finished, v['stall_timeout_s'], progress)
+            self._wait(f'run {r}', finished, v['stall_timeout_s'], progress)
+            wall = time.monotonic() - t0
+            self._close_bag(r, None)
         except ExperimentError as exc:
-            # stop the others, let the recorder close the bag, record why and when
+            bar.close()
             t_abort = time.time()
-            self._send(cmd='stop', run=r, reason=str(exc))
-            end = time.monotonic() + 2.0
-            while time.monotonic() < end and not self.procs['recorder'].report.get('topics') \
-                    and self.procs['recorder'].popen.poll() is None:
-                self._spin(0.05)
-            self._write_manifest(bag, r, seed, time.monotonic() - t0, aborted=str(exc),
-                                 aborted_at=t_abort)
-            raise ExperimentError(f'run {r + 1}: {exc}')
-        wall = time.monotonic() - t0
-        self._write_manifest(bag, r, seed, wall)
-        sim_s = n / v['rate_hz']
-        self.echo(f'run {r + 1}/{v["runs"]}: {sim_s:.2f} s simulated in {wall:.1f} s '
-                  f'({sim_s / wall:.2f}x real time) -> {bag}')
+            self._abort(r, exc)
+            self._write(bag, r, seed, time.monotonic() - t0, aborted=str(exc),
+                        aborted_at=t_abort)
+            raise ExperimentError(f'run {r}: {exc}')
+        bar.close()
+        m = self._write(bag, r, seed, wall)
+        lost = {tp: st['lost'] for tp, st in m['topics'].items() if st.get('lost')}
+        if lost:  # never in lock-step (paced by the recorder); in real time, a starved one
+            tp, k = max(lost.items(), key=lambda kv: kv[1])
+            raise ExperimentError(f'run {r}: recorder fell behind: {k} records lost on {tp}'
+                                  + (f' (and {sum(lost.values()) - k} on other topics)'
+                                     if len(lost) > 1 else ''))
+        self.echo(self._run_line(r, m, bag))
         return bag
 
-    def _write_manifest(self, bag: Path, r: int, seed: int, wall: float, aborted=None,
-                        aborted_at=None):
-        rec = self.procs['recorder'].report
-        nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
-                     'stats': p.report.get('stats')} for n, p in self.procs.items()}
-        topics = rec.get('topics', {}) if rec.get('run') == r else {}
-        sim_s = self.exp.n_ticks / self.exp.values['rate_hz']
-        for st in topics.values():
-            st['rate_hz'] = st['count'] / sim_s if sim_s else None
-        manifest = {
-            'format': 'nms-run-manifest/1',
-            'software': {'nms': __version__, 'python': platform.python_version(),
-                         'rmw': 'rmw_fastrtps_cpp', 'ros_distro': 'jazzy'},
-            'experiment': self.exp.values['experiment'],
-            'run': r, 'run_name': bag.name, 'seed': seed,
-            'clock': self.exp.values['clock'],
-            'n_ticks': self.exp.n_ticks, 'rate_hz': self.exp.values['rate_hz'],
-            'measurement': {'start_s': self.exp.values['run_in_s'],
-                            'duration_s': self.exp.values['measure_s']},
-            'wall_s': wall, 'realtime_factor': sim_s / wall if wall else None,
-            'nodes': nodes,
-            'topics': topics,
-            'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
-            'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
-            'cpus': self.cpus,
-            'aborted': aborted,
-            'aborted_at': aborted_at,  # Unix time of the abort decision
-            'faults': {n: p.fault for n, p in self.procs.items() if p.fault},
-            'config': {'experiment': self.exp.values, 'subject': self.exp.subject_values,
-                       'subject_file': str(self.exp.subject_path),
-                       'experiment_file': str(self.exp.source) if self.exp.source else None,
-                       'node_parameters': self.params},
-        }
-        bag.mkdir(parents=True, exist_ok=True)
-        with open(bag / 'manifest.json', 'w') as f:
-            json.dump(manifest, f, indent=1, default=str)
+    def _run_line(self, r: int, m: dict, bag: Path) -> str:
+        v = self.exp.values
+        sim_s = self.exp.n_ticks / v['rate_hz']
+        line = f'run {r}/{v["runs"]}: {sim_s:.2f} s simulated in {m["wall_s"]:.1f} s'
+        lt = m.get('loop_timing')
+        if v['clock'] == 'lockstep':
+            line += f' ({m["realtime_factor"]:.2f}x real time)'
+        elif lt:
+            cycles = max(self.exp.n_ticks, 1)
+            line += (f'; real-time loop: {lt["missed_cycles"]} missed cycles '
+                     f'({100 * lt["missed_cycles"] / cycles:.3f} %), jitter p99 '
+                     f'{lt["jitter_p99_ms"]:.3f} ms, {lt["late_ticks"]} late ticks')
+        return line + f' -> {bag}'
 
-    def _finalise_manifests(self, bags):
-        codes = {n: p.popen.poll() for n, p in self.procs.items()}
-        for bag in bags:
-            path = bag / 'manifest.json'
-            m = json.loads(path.read_text())
-            for n, c in codes.items():
-                m['nodes'][n]['exit_code'] = c
-            path.write_text(json.dumps(m, indent=1, default=str))
+    def _abort(self, r: int, exc: ExperimentError):
+        """Stop the run: the stick brakes to rest on the wire while the recorder records,
+        then the bag is closed."""
+        stamp = getattr(exc, 'stamp_ns', None) or time.time_ns()
+        old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS}  # one abort only
+        try:
+            self._send(cmd='stop', run=r, reason=str(exc), stamp_ns=stamp,
+                       nodes=list(CORE_NODES))
+            stick = self.procs['stick_servo']
+
+            def braked():
+                safe = stick.status.get('safe') or {}
+                return 'at_rest' in safe or stick.popen.poll() is not None \
+                    or (stick.fault and 'safe' not in stick.fault)
+            end = time.monotonic() + SAFE_WAIT_S
+            while time.monotonic() < end and not braked():
+                self._spin(0.02)
+            self._close_bag(r, str(exc), strict=False)
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+
+    def _close_bag(self, r: int, reason: str | None, strict: bool = True):
+        rec = self.procs['recorder']
+        self._send(cmd='close', run=r, reason=reason, nodes=['recorder'])
+
+        def closed():
+            return rec.report.get('run') == r and 'topics' in rec.report
+        if strict:
+            self._wait(f'the recorder to close run {r}', closed, CLOSE_WAIT_S)
+            return
+        end = time.monotonic() + CLOSE_WAIT_S
+        while time.monotonic() < end and not closed() and rec.popen.poll() is None:
+            self._spin(0.05)
+
+    def _write(self, bag, r, seed, wall, **kw) -> dict:
+        return write_manifest(bag, exp=self.exp, params=self.params, procs=self.procs, run=r,
+                              seed=seed, wall=wall, cpus=self.cpus, **kw)
 
     def _shutdown(self, timeout: float = 10.0):
         self._send(cmd='shutdown')
@@ -389,69 +321,13 @@ class Orchestrator:
         while time.monotonic() < end and any(p.popen.poll() is None
                                              for p in self.procs.values()):
             self._spin(0.05)
-        self._kill_all()
+        kill_all(self.procs.values())
         bad = {n: p.popen.returncode for n, p in self.procs.items() if p.popen.returncode}
         if bad:
             raise ExperimentError('nodes exited with errors: ' + ', '.join(
                 f'{n} ({c})' for n, c in bad.items()))
 
-    def _kill_all(self):
-        for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-            alive = [p for p in self.procs.values() if p.popen.poll() is None]
-            if not alive:
-                return
-            for p in alive:
-                try:
-                    os.killpg(p.popen.pid, sig)
-                except ProcessLookupError:
-                    pass
-            end = time.monotonic() + wait
-            for p in alive:
-                try:
-                    p.popen.wait(timeout=max(0.0, end - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
 
-
-def run_experiment(path, out, overrides=(), echo=print) -> list[Path]:
+def run_experiment(path, out, overrides=(), echo=print, progress: str = 'none') -> list[Path]:
     exp = C.load_experiment(path, overrides)
-    return Orchestrator(exp, out, echo=echo).run()
-
-
-def send_estop(domain_id: int, reason: str, timeout: float = 10.0) -> int:
-    """Emergency stop from outside the experiment: call the stick's Trigger service and
-    publish on ``/nms/estop``. Returns how many servos acknowledged (0 or 1)."""
-    os.environ.update({k: v for k, v in ros_env(domain_id).items()
-                       if k.startswith(('ROS_', 'RMW_'))})
-    import rclpy
-    from rclpy.experimental import EventsExecutor
-    from std_msgs.msg import String
-    from std_srvs.srv import Trigger
-    from nms_nodes.nodes.common import qos_profile
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node('nms_estop', context=ctx)
-    ex = EventsExecutor(context=ctx)
-    ex.add_node(node)
-    try:
-        pub = node.create_publisher(String, ESTOP_TOPIC.name, qos_profile(ESTOP_TOPIC.qos))
-        cli = node.create_client(Trigger, ESTOP_TOPIC.name)
-        end = time.monotonic() + timeout
-        # discovery takes 0.25-2.5 s (ROS2_NOTES): wait for the service or the subscriber
-        while time.monotonic() < end and not cli.service_is_ready() \
-                and pub.get_subscription_count() == 0:
-            ex.spin_once(timeout_sec=0.05)
-        acked = 0
-        if cli.service_is_ready():
-            fut = cli.call_async(Trigger.Request())
-            while time.monotonic() < end and not fut.done():
-                ex.spin_once(timeout_sec=0.05)
-            acked = int(bool(fut.done() and fut.result().success))
-        if pub.get_subscription_count():
-            pub.publish(String(data=reason))  # also reaches servos without the service
-            ex.spin_once(timeout_sec=0.2)
-        return acked or int(pub.get_subscription_count() > 0)
-    finally:
-        ex.remove_node(node)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+    return Orchestrator(exp, out, echo=echo, progress=progress).run()

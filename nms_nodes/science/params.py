@@ -18,6 +18,7 @@ STICKS = {
     2: (1.5, 0.0, 26.1),     # no spring
     3: (4.0, 400.0, 26.1),   # high mass
 }
+STICK_NAMES = {1: 'standard', 2: 'no spring', 3: 'high mass'}
 
 #: [choice] lever elbow -> grip (SPEC A1): adult forearm plus half a hand.
 LEVER_M = 0.35

@@ -1,0 +1,222 @@
+"""The node shell around one science core per run: run control, data in and out, status.
+
+Run control (``/nms/control``, JSON): ``prepare`` builds the core for a run (ticks, seed,
+clock), each node answers ``armed``; ``go`` starts the data flow; ``stop`` ends the run
+(the stick servo first brakes to rest on the wire, see ``stick_servo``); ``shutdown`` ends
+the process. A command with a ``nodes`` list is for those nodes only. Status
+(``/nms/status``) is published at 10 Hz and on events; the orchestrator treats a node
+silent for ``hang_timeout_s`` as hung.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from nms_msgs_py import CONTROL_TOPIC, TOPICS
+from nms_msgs_py.cdr import MultiArrayEncoder, records
+from nms_nodes import graph as G
+from nms_nodes.graph.roll_tracking import Blocker
+from nms_nodes.nodes.diagnostics import GcPauses, page_faults, Stats
+from nms_nodes.nodes.process import exit_deadline, TEARDOWN_S
+from nms_nodes.nodes.qos import qos_profile
+from nms_nodes.nodes.ros_params import declare_validated
+from nms_nodes.nodes.sched import realtime_priority, RT_RANK
+from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
+
+__all__ = ['CoreNode', 'for_me']
+
+
+def for_me(cmd: dict, name: str) -> bool:
+    """A control command addressed to node ``name`` (no ``nodes`` list: to every node)."""
+    return 'nodes' not in cmd or name in cmd['nodes']
+
+
+class CoreNode(StatusReporter, Node):
+    """A node that runs one science core per run; subclasses set NODE and may pace output.
+
+    ``context`` and ``parameter_overrides`` are rclpy's (a test runs nodes in-process
+    with a private context)."""
+
+    NODE = ''
+
+    def __init__(self, *, context=None, parameter_overrides=None):
+        super().__init__(self.NODE, context=context,
+                         parameter_overrides=parameter_overrides or [])
+        self.values = declare_validated(self, self.NODE)
+        self.published = [tp for tp in TOPICS if tp.publisher == self.NODE]
+        self.inputs = [tp for tp in TOPICS if self.NODE in tp.consumers]
+        self.pubs = {tp.name: self.create_publisher(Float64MultiArray, tp.name,
+                                                    qos_profile(tp.qos))
+                     for tp in self.published}
+        self.layouts = {tp.name: tp.layout for tp in TOPICS}
+        # data go as raw CDR both ways: no Python message objects per sample
+        self._encode = {tp.name: MultiArrayEncoder(tp.layout.label, tp.layout.size)
+                        for tp in self.published}
+        self.subs = [self.create_subscription(
+            Float64MultiArray, tp.name, self._data_cb(tp.name), qos_profile(tp.qos), raw=True)
+            for tp in self.inputs]
+        self._init_status()
+        self.control_sub = self.create_subscription(String, CONTROL_TOPIC.name, self._control,
+                                                    qos_profile(CONTROL_TOPIC.qos))
+        self.core = None
+        self.finished = False
+        self.exit_code = 0
+        self.stats = Stats()
+        self.gc_pauses = GcPauses()
+        self.counts: dict[str, int] = {}
+        self.blocker = Blocker({}, 0)
+        self.sched = 'SCHED_OTHER'
+        self.t_go = 0.0
+        self.t_done = 0.0
+        self.cpu_go = 0.0
+        self.faults_go = (0, 0)
+        self.heartbeat = self.create_timer(HEARTBEAT_S, self._heartbeat)
+        self.status()  # 'connecting' is reported (and logged) even if the first beat connects
+
+    def status_tick(self):
+        return getattr(self.core, 'k', None)
+
+    # ------------------------------------------------------------------ status
+    def _matched(self) -> bool:
+        ok = all(self.pubs[tp.name].get_subscription_count() >= len(tp.consumers) + 1
+                 for tp in self.published)
+        ok = ok and all(s.get_publisher_count() >= 1 for s in self.subs)
+        return ok and self.control_sub.get_publisher_count() >= 1 \
+            and self.status_pub.get_subscription_count() >= 1
+
+    def _heartbeat(self):
+        if self.state == 'connecting' and self._matched():
+            self.state = 'ready'
+        self.status()
+
+    # ------------------------------------------------------------------ run control
+    def _control(self, msg: String):
+        try:
+            cmd = json.loads(msg.data)
+        except ValueError:
+            self.get_logger().error(f'bad control message {msg.data!r}')
+            return
+        if not isinstance(cmd, dict) or not for_me(cmd, self.NODE):
+            return
+        op = cmd.get('cmd')
+        if op == 'prepare':
+            self.run = cmd
+            self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
+                                    int(cmd['seed']))
+            self.stats = Stats()
+            prio = int(cmd.get('rt_priority', 0)) if cmd.get('clock') == 'realtime' else 0
+            prio = prio and prio + RT_RANK.get(self.NODE, 0)
+            if prio or self.sched != 'SCHED_OTHER':
+                self.sched = realtime_priority(prio)
+            self.counts = {tp.name: 0 for tp in self.published}
+            self.blocker = Blocker({k: int(b) for k, b in cmd.get('blocks', {}).items()},
+                                   int(cmd['n_ticks']))
+            self.prepare(cmd)
+            self.status('armed')
+        elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
+            self.t_go = time.monotonic()
+            self.cpu_go = time.process_time()
+            self.faults_go = page_faults()
+            self.gc_pauses.reset()
+            self.status('running')
+            self.go(cmd)
+            self._check_done()
+        elif op == 'stop':
+            self.stop_run(cmd)
+        elif op == 'shutdown':
+            self.finished = True
+            exit_deadline(self, TEARDOWN_S)
+
+    def prepare(self, cmd: dict):
+        """Hook: per-run set-up beyond the core (e.g. pacing)."""
+
+    def go(self, cmd: dict):
+        if hasattr(self.core, 'start'):
+            self.emit(self.core.start())
+
+    def stop_run(self, cmd: dict):
+        """The run is stopped (aborted by the orchestrator, or after it ended)."""
+        self.core, self.run = None, None
+        if self.state != 'error':
+            self.status('ready')
+
+    def _data_cb(self, topic: str):
+        layout = self.layouts[topic]
+
+        def cb(raw: bytes):
+            if self.core is None:
+                return
+            t0 = time.perf_counter()
+            try:
+                out = []
+                for rec in records(raw, layout.label, layout.size):
+                    rec = rec.copy()
+                    if not self.received(topic, rec):
+                        continue
+                    out += self.core.offer(topic, rec)
+            except Exception as exc:  # a lost/reordered sample or a model fault ends the run
+                self.model_fault(f'{self.NODE}: {exc}')
+                return
+            self.stats.add(time.perf_counter() - t0)
+            self.emit(out)
+            self._check_done()
+            # under lock-step load the executor serves timers late (seconds): a busy node
+            # also reports from its data path, so supervision sees it alive
+            if time.monotonic() - self._last_status > HEARTBEAT_S:
+                self._heartbeat()
+        return cb
+
+    def model_fault(self, reason: str):
+        """The core failed (a lost record, a model fault): the run ends with an error."""
+        self.status('error', reason=reason)
+        self.core = None
+
+    def received(self, topic: str, rec: np.ndarray) -> bool:
+        """Hook: a record arrived (before the core sees it); False drops it."""
+        return True
+
+    def emit(self, out):
+        """Publish records; a topic with a block size > 1 goes out in blocks of that many
+        (and with its last record), see ``roll_tracking.block_sizes``."""
+        for topic, rec in out:
+            ready = self.blocker.add(topic, rec)
+            if len(ready) == 1:
+                self.publish(topic, ready[0])
+            elif ready:
+                self.pubs[topic].publish(self._encode[topic](np.stack(ready)))
+                self.counts[topic] += len(ready)
+
+    def publish(self, topic: str, rec: np.ndarray):
+        self.pubs[topic].publish(self._encode[topic](rec))
+        self.counts[topic] += 1
+
+    def done_stats(self) -> dict:
+        wall = max(self.t_done - self.t_go, 1e-9)
+        cpu = time.process_time() - self.cpu_go
+        return {**self.stats.as_dict(), 'wall_s': wall, 'cpu_s': cpu,
+                'cpu_percent': 100.0 * cpu / wall, 'published': dict(self.counts),
+                'scheduling': self.sched,
+                # page faults in the run: a major one is a disk read inside a tick
+                'page_faults': dict(zip(('major', 'minor'), np.subtract(
+                    page_faults(), self.faults_go).tolist())),
+                'gc': self.gc_pauses.as_dict()}
+
+    def _check_done(self):
+        if self.core is not None and self.core.done and self.state == 'running' \
+                and self.output_flushed():
+            self.t_done = time.monotonic()
+            if self.end_run():
+                self.status('done', stats=self.done_stats())
+
+    def end_run(self) -> bool:
+        """Hook: the run's last step is done; False defers 'done' (the stick servo first
+        brakes to rest on the wire and reports done itself)."""
+        return True
+
+    def output_flushed(self) -> bool:
+        return True

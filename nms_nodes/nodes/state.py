@@ -1,0 +1,55 @@
+"""Node state on ``/nms/status`` (JSON), shared by every node: the orchestrator's view."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from std_msgs.msg import String
+
+from nms_msgs_py import STATUS_TOPIC
+from nms_nodes.nodes.qos import qos_profile
+
+__all__ = ['HEARTBEAT_S', 'StatusReporter']
+
+HEARTBEAT_S = 0.1  # status period; the orchestrator aborts after hang_timeout_s (0.8 s)
+
+
+class StatusReporter:
+    """Mixin for an rclpy Node: ``status(state, **extra)`` publishes the node's state and
+    logs every change of it. States: connecting -> ready -> armed -> running -> done | error
+    (and back to ready on stop). While in error the reason is repeated by every report."""
+
+    NODE = ''
+
+    def _init_status(self):
+        self.status_pub = self.create_publisher(String, STATUS_TOPIC.name,
+                                                qos_profile(STATUS_TOPIC.qos))
+        self.state = 'connecting'
+        self.run = None
+        self.reason = None
+        self._logged_state = None
+        self._last_status = 0.0
+
+    def status_tick(self):
+        """The node's progress (tick) for the status body."""
+        return None
+
+    def status(self, state: str | None = None, **extra):
+        if state:
+            self.state = state
+        if state == 'error' and 'reason' in extra:
+            self.reason = extra['reason']
+        body = {'node': self.NODE, 'state': self.state, 'pid': os.getpid(),
+                'run': self.run['run'] if self.run else None, 'tick': self.status_tick(),
+                **extra}
+        if self.state == 'error':
+            body.setdefault('reason', self.reason or f'{self.NODE}: error')
+        if body['state'] != self._logged_state:
+            why = f': {body["reason"]}' if 'reason' in body else ''
+            self.get_logger().info(f'state {self._logged_state} -> {body["state"]} '
+                                   f'(run {body["run"]}){why}')
+            self._logged_state = body['state']
+        self.status_pub.publish(String(data=json.dumps(body)))
+        self._last_status = time.monotonic()

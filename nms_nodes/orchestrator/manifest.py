@@ -1,0 +1,93 @@
+"""The run manifest (``runNN/manifest.json``): what ran, how, and how it ended."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+import platform
+
+from nms_nodes import __version__
+
+__all__ = ['finalise_manifests', 'run_summary', 'write_manifest']
+
+FORMAT = 'nms-run-manifest/2'
+
+
+def run_summary(exp) -> str:
+    """One line of what the experiment runs (the manifest's ``summary``): made from the
+    resolved values, so it always says what was run."""
+    from nms_nodes.science.params import STICK_NAMES
+    v = exp.values
+    return (f'{v["experiment"]}, {exp.subject_path.stem}, stick {v["stick"]} '
+            f'({STICK_NAMES[v["stick"]]}), {v["runs"]} run(s) of '
+            f'{v["run_in_s"] + v["measure_s"]:g} s, {v["clock"]} clock, remnant '
+            f'{"on" if v["remnant"] else "off"}')
+
+
+def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed: int,
+                   wall: float, cpus: dict, aborted: str | None = None,
+                   aborted_at: float | None = None) -> dict:
+    v = exp.values
+    rec = procs['recorder'].report
+    nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
+                 'stats': p.report.get('stats')} for n, p in procs.items()}
+    topics = rec.get('topics', {}) if rec.get('run') == run else {}
+    sim_s = exp.n_ticks / v['rate_hz']
+    for st in topics.values():
+        st['rate_hz'] = st['count'] / sim_s if sim_s else None
+    faults = {n: p.fault for n, p in procs.items() if p.fault}
+    stick = procs['stick_servo']
+    safe = (stick.status.get('safe') or (stick.fault or {}).get('safe')
+            or ((nodes['stick_servo']['stats'] or {}).get('safe_tail')))
+    manifest = {
+        'format': FORMAT,
+        'software': {'nms': __version__, 'python': platform.python_version(),
+                     'rmw': 'rmw_fastrtps_cpp', 'ros_distro': 'jazzy'},
+        'experiment': v['experiment'],
+        'description': v['description'],
+        'summary': run_summary(exp),
+        'run': run, 'run_name': bag.name, 'runs': v['runs'], 'seed': seed,
+        'clock': v['clock'],
+        'n_ticks': exp.n_ticks, 'rate_hz': v['rate_hz'],
+        'measurement': {'start_s': v['run_in_s'], 'duration_s': v['measure_s']},
+        'wall_s': wall,
+        # lock-step only: real time runs at 1x by definition, its quality is loop_timing
+        'realtime_factor': sim_s / wall if wall and v['clock'] == 'lockstep' else None,
+        'nodes': nodes,
+        'topics': topics,
+        'records_lost': sum(t.get('lost', 0) for t in topics.values()),
+        'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
+        'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
+        'cpus': cpus,
+        'aborted': aborted,
+        'aborted_at': aborted_at,  # Unix time of the abort decision
+        'faults': faults,
+        'safe_state': safe,        # the stick's safe state on the wire, if it entered it
+        'estop': _estop(safe),
+        'config': {'experiment': v, 'subject': exp.subject_values,
+                   'subject_file': str(exp.subject_path),
+                   'experiment_file': str(exp.source) if exp.source else None,
+                   'node_parameters': params},
+    }
+    bag.mkdir(parents=True, exist_ok=True)
+    with open(bag / 'manifest.json', 'w') as f:
+        json.dump(manifest, f, indent=1, default=str)
+    return manifest
+
+
+def _estop(safe: dict | None) -> dict | None:
+    """An emergency stop's own record: the reason exactly as given."""
+    if not safe or not str(safe.get('reason') or '').startswith('emergency stop'):
+        return None
+    return {k: safe.get(k) for k in ('request_reason', 'source', 'request_stamp_ns',
+                                     'first_safe_ns', 'react_ms')}
+
+
+def finalise_manifests(bags, procs) -> None:
+    codes = {n: p.popen.poll() for n, p in procs.items()}
+    for bag in bags:
+        path = bag / 'manifest.json'
+        m = json.loads(path.read_text())
+        for n, c in codes.items():
+            m['nodes'][n]['exit_code'] = c
+        path.write_text(json.dumps(m, indent=1, default=str))

@@ -1,0 +1,103 @@
+"""Node processes of an experiment: their environment, start, and their end."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC
+from nms_nodes import config as C
+from nms_nodes.nodes.process import PARENT_ENV
+
+__all__ = ['FASTDDS_PROFILE', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'spawn']
+
+# Fast DDS repairs a lost reliable sample when the writer's periodic heartbeat makes the
+# reader ask for it: every 3 s by default. A status sample dropped under full load then
+# arrived 2-3 s late, which a sub-second supervision reads as a hang; an e-stop message
+# could be as late. The low-rate topics that supervision and safety depend on get a 50 ms
+# heartbeat (rmw_fastrtps applies a profile named after the topic). The data topics keep
+# the default: a short period on them cost real-time cycles, and their own flow carries
+# piggy-backed heartbeats.
+_FAST_TOPICS = (STATUS_TOPIC.name, CONTROL_TOPIC.name, ESTOP_TOPIC.name)
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<!-- written by nms for every participant of this experiment -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+""" + ''.join(f"""  <data_writer profile_name="{topic}">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+""" for topic in _FAST_TOPICS) + '</profiles>\n'
+PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
+def ros_env(domain_id: int, profile: Path | None = None) -> dict:
+    """Environment of the experiment's processes: its domain, localhost discovery, Fast DDS,
+    and nms' Fast DDS profile unless the user names one."""
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
+    env.pop('ROS_STATIC_PEERS', None)
+    if profile is not None and not any(env.get(k) for k in PROFILE_VARS):
+        env.update({k: str(profile) for k in PROFILE_VARS})
+    return env
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+    status: dict = field(default_factory=dict)
+    report: dict = field(default_factory=dict)  # last end-of-run status (stats, topics)
+    fault: dict = field(default_factory=dict)   # the status that reported an error
+
+    def tail(self, n: int = 3) -> str:
+        try:
+            lines = [ln for ln in self.log.read_text(errors='replace').splitlines() if ln.strip()]
+        except OSError:
+            return ''
+        return ' | '.join(lines[-n:])
+
+
+def spawn(out: Path, names, params: dict, env: dict) -> dict[str, Proc]:
+    """Start one process per node with its generated ``--params-file`` and log."""
+    env = {**env, PARENT_ENV: str(os.getpid())}  # the node follows this process' death
+    procs = {}
+    for name in names:
+        pfile = out / 'params' / f'{name}.yaml'
+        C.write_params_file(pfile, name, params.get(name, {}))
+        log = out / 'logs' / f'{name}.log'
+        cmd = [sys.executable, '-m', f'nms_nodes.nodes.{name}', '--ros-args',
+               '--params-file', str(pfile)]
+        with open(log, 'w') as f:
+            # own session: a Ctrl-C at the terminal reaches the orchestrator only, which
+            # then stops the nodes in order (the stick braked to rest first)
+            popen = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        procs[name] = Proc(name, popen, log)
+    return procs
+
+
+def kill_all(procs) -> None:
+    """SIGINT, then SIGTERM, then SIGKILL to every process still alive."""
+    for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        alive = [p for p in procs if p.popen.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            try:
+                os.killpg(p.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + wait
+        for p in alive:
+            try:
+                p.popen.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
