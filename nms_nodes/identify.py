@@ -9,24 +9,27 @@ Table-5-style CSV and a report (Bode plots as PNG, summary as Markdown and HTML)
 from __future__ import annotations
 
 import csv
+from dataclasses import dataclass, replace
 import html
 import json
+import math
 import os
 from pathlib import Path
 import time
 
 import numpy as np
 
+from nms_msgs_py import CORE_NODES
 from nms_nodes import __version__
-from nms_nodes.bag import find_bags, manifest, signals
-from nms_nodes.errors import BagError
-from nms_nodes.node_params import i1_signal, i2_signal
+from nms_nodes.bag import find_bags, manifest
+from nms_nodes.errors import BagError, IdentificationError
 from nms_nodes.science import params as P
 from nms_nodes.science.closed_form import H_e_H_x
 from nms_nodes.science.cramer_rao import bound, bound_error
 from nms_nodes.science.describing import estimate, stick_responses
-from nms_nodes.science.identification import (FREE_DEFAULT, fit, fit_responses, fit_warnings,
-                                             IdentificationError, with_values)
+from nms_nodes.science.identification import (check_free, FREE_DEFAULT, fit, fit_responses,
+                                              fit_warnings, SAME_J, SAME_VALUE,
+                                              START_SPREAD, with_values)
 from nms_nodes.science.stability import closed_loop
 
 SIGNALS = ('e', 'x_s', 'm_s', 'i_1', 'i_2')
@@ -35,17 +38,131 @@ CRITERIA = {
     'ml': 'maximum likelihood: the x_s responses to i_1 and i_2, each weighted by its '
           'variance (run scatter pooled with the neighbouring non-excited bins)',
 }
+#: Largest fraction of the measurement in which the stick may be at a limit (or in its
+#: safe state): beyond it the loop was not the linear one the analysis fits.
+LIMIT_FRACTION = 0.01
+_STATUS_BITS = ((1, 'position'), (2, 'velocity'), (4, 'moment'), (8, 'acceleration'),
+                (16, 'moment rate'), (32, 'safe state'))
 
 
-def _config_key(m: dict) -> str:
-    c = m['config']
-    return json.dumps({'subject': c['subject'], 'stick': c['experiment']['stick'],
-                       'nodes': {n: c['node_parameters'][n] for n in
-                                 ('stick_servo', 'pilot_display')}}, sort_keys=True)
+def _get(bag, m: dict, *keys):
+    """A manifest field; BagError naming the missing key (an edited or foreign manifest)."""
+    cur = m
+    for i, k in enumerate(keys):
+        if not isinstance(cur, dict) or k not in cur:
+            raise BagError(f'{bag}: manifest.json has no {".".join(keys[:i + 1])} (not '
+                           f'written by nms, or edited)')
+        cur = cur[k]
+    return cur
+
+
+def _number(bag, m: dict, *keys) -> float:
+    v = _get(bag, m, *keys)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise BagError(f'{bag}: manifest.json: {".".join(keys)}={v!r} is not a number')
+    return float(v)
+
+
+def _config_key(bag, m: dict) -> str:
+    c = _get(bag, m, 'config')
+    return json.dumps({'subject_file': _get(bag, m, 'config', 'subject_file'),
+                       'stick': _get(bag, m, 'config', 'experiment', 'stick'),
+                       'nodes': {n: _get(bag, m, 'config', 'node_parameters', n)
+                                 for n in CORE_NODES},
+                       'subject': c.get('subject')}, sort_keys=True, default=str)
+
+
+@dataclass(frozen=True)
+class Model:
+    """What a run simulated, from its node parameters: the closed loop and disturbances."""
+
+    subject: P.Subject
+    stick: P.StickParams
+    roll: P.RollParams
+    i_1: object  # Multisine or None
+    i_2: object
+    values: dict  # flat subject values (SPEC keys and remnant keys)
+    rate_hz: float
+    noise_free: bool
+
+
+def model_of(npar: dict, where: str = 'node parameters', error=BagError) -> Model:
+    """The model a run's node parameters describe (the truth for a model subject); ``error``
+    (one line, naming ``where``) if they are incomplete."""
+    from nms_nodes import node_params as NP
+    try:
+        sp, ap, cp, pp = (npar[n] for n in CORE_NODES)
+        arm, ctrl, pil = NP.arm_params(ap), NP.controller_params(cp), NP.pilot_params(pp)
+        pil = replace(pil, motor_noise_std=float(cp['motor_noise_std']))
+        values = {**{k: ap[k] for k in ('I_a', 'B_m', 'K_pec', 'B_c', 'K_e', 'K_c')},
+                  **{k: cp[k] for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL', 'tau_nI',
+                                        'dt_n')},
+                  **{k: pp[k] for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p', 'remnant',
+                                        'remnant_std', 'remnant_corner')},
+                  'motor_noise_std': cp['motor_noise_std']}
+        model = Model(P.Subject('recorded', arm, ctrl, pil), NP.stick_params(sp),
+                      NP.roll_params(pp), NP.i1_signal(sp), NP.i2_signal(pp), values,
+                      float(sp['rate_hz']),
+                      (not pil.remnant or pil.remnant_std == 0.0) and pil.motor_noise == 0.0)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise error(f'{where}: incomplete or invalid node parameters '
+                    f'({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ""})')
+    return model
+
+
+def model_problems(npar: dict) -> list[str]:
+    """Where the node parameters leave the closed-form model (SPEC A3: the internal model is
+    an exact copy of the arm and the stick)."""
+    try:
+        im = {**{f'im_{k}': npar['arm_plant'][k] for k in ('I_a', 'B_m', 'K_pec', 'B_c', 'K_e',
+                                                           'K_c', 'm_max')},
+              **{f'im_{k}': npar['stick_servo'][k] for k in ('mass_kg', 'spring_N_m',
+                                                             'damping_Ns_m', 'lever_m')}}
+        bad = [k for k, v in im.items() if npar['nms_controller'][k] != v]
+    except KeyError as exc:
+        return [f'node parameters lack {exc}']
+    if bad:
+        return [f'the internal model differs from the arm or stick ({", ".join(bad)}): the '
+                f'analysis assumes an exact copy (SPEC A3)']
+    return []
+
+
+def excitation_problems(model: Model) -> list[str]:
+    """Why the disturbances of a run cannot give the describing functions, as lines."""
+    out = []
+    for name, sine in (('i_1', model.i_1), ('i_2', model.i_2)):
+        if sine is None:
+            out.append(f'{name} is off: both disturbances must be on (no excitation)')
+    if out:
+        return out
+    w1, w2 = model.i_1.window, model.i_2.window
+    if w1 != w2:
+        return [f'i_1 and i_2 have different windows ({w1:g} s and {w2:g} s)']
+    n = w1 * model.rate_hz
+    if abs(n - round(n)) > 1e-6:
+        return [f'the multisine window {w1:g} s is not a whole number of samples at '
+                f'{model.rate_hz:g} Hz']
+    for name, sine in (('i_1', model.i_1), ('i_2', model.i_2)):
+        k = np.asarray(sine.k)
+        if len(k) < 2:
+            out.append(f'{name} has {len(k)} sine(s): the two-input estimate needs 2 or more')
+        elif np.any(np.diff(k) <= 0):
+            out.append(f'{name}: the periods per window k must increase, got {k.tolist()}')
+        if np.any(k >= round(n) / 2):
+            out.append(f'{name}: k up to {int(k.max())} is above the Nyquist frequency of '
+                       f'{round(n)} samples per window')
+        if np.any(np.asarray(sine.amp) == 0):
+            out.append(f'{name} has sines of zero amplitude (k = '
+                       f'{np.asarray(sine.k)[np.asarray(sine.amp) == 0].tolist()})')
+    both = sorted(set(np.asarray(model.i_1.k).tolist()) & set(np.asarray(model.i_2.k).tolist()))
+    if both:
+        out.append(f'i_1 and i_2 both excite k = {both}: their responses cannot be told apart')
+    return out
 
 
 def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
-    """Group runs by configuration: {key: [(bag, manifest, window signals)]}.
+    """Group runs by configuration: {key: [(bag, manifest, window)]}, window the signals of
+    each whole period of the measurement (``_window``).
 
     Manifests are checked first (a bad run fails before any bag is read); the bags are then
     read in parallel processes: reading is Python-bound and dominates the analysis time.
@@ -55,11 +172,15 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
         m = manifest(bag)
         if m is None:
             raise BagError(f'{bag}: no manifest.json (not recorded by nms?)')
+        if not isinstance(m, dict):
+            raise BagError(f'{bag}: manifest.json is not a mapping')
         if m.get('experiment') != 'roll_tracking':
             raise IdentificationError(f'{bag}: experiment {m.get("experiment")!r} is not '
                                       f'roll_tracking')
         if m.get('aborted'):
-            raise IdentificationError(f'{bag}: run was aborted ({m["aborted"]})')
+            raise IdentificationError(f'{bag}: run was aborted ('
+                                      f'{str(m["aborted"]).splitlines()[0]})')
+        _plan(bag, m)  # every check that needs no signals
         mans.append(m)
     if len(bags) > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -69,48 +190,100 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
         windows = [_window(bags[0], mans[0])] if bags else []
     groups: dict[str, list] = {}
     for bag, m, win in zip(bags, mans, windows):
-        groups.setdefault(_config_key(m), []).append((bag, m, win))
+        groups.setdefault(_config_key(bag, m), []).append((bag, m, win))
     return groups
 
 
-def _window(bag: Path, m: dict) -> dict:
-    npar = m['config']['node_parameters']
-    sp, pp = npar['stick_servo'], npar['pilot_display']
-    if not sp['i1_enabled'] or not pp['i2_enabled']:
-        raise IdentificationError(f'{bag}: both disturbances must be on (no excitation)')
-    rate = m['rate_hz']
-    win = sp['i1_window_s']
-    if pp['i2_window_s'] != win:
-        raise IdentificationError(f'{bag}: i_1 and i_2 have different windows')
-    n0 = int(round(m['measurement']['start_s'] * rate))
-    n = int(round(win * rate))
-    if m['measurement']['duration_s'] + 1e-9 < win:
+def _plan(bag, m: dict) -> dict:
+    """What to read from a run: its model, first sample, samples per period and whole
+    periods (checked: excitation, a measurement of one period or more)."""
+    npar = _get(bag, m, 'config', 'node_parameters')
+    model = model_of(npar, f'{bag}: manifest.json')
+    why = excitation_problems(model)
+    if why:
+        raise IdentificationError(f'{bag}: {why[0]}')
+    rate = _number(bag, m, 'rate_hz')
+    if rate != model.rate_hz:
+        raise BagError(f'{bag}: manifest.json: rate_hz {rate:g} differs from the nodes\' '
+                       f'{model.rate_hz:g}')
+    win = model.i_1.window
+    start, dur = (_number(bag, m, 'measurement', k) for k in ('start_s', 'duration_s'))
+    periods = int(np.floor(dur / win + 1e-9))
+    if periods < 1:
         raise IdentificationError(
-            f'{bag}: measurement of {m["measurement"]["duration_s"]:g} s is too short: one '
-            f'period of the disturbances is {win:g} s')
-    sig = signals(bag, SIGNALS + ('t',))  # only the topics the analysis needs
-    if len(sig['t']) < n0 + n:
-        raise IdentificationError(f'{bag}: recording ends before the measurement window')
-    out = {k: sig[k][n0:n0 + n] for k in SIGNALS}
+            f'{bag}: measurement of {dur:g} s is too short: one period of the disturbances '
+            f'is {win:g} s')
+    return {'model': model, 'n0': int(round(start * rate)), 'n': int(round(win * rate)),
+            'periods': periods, 'period_s': win, 'duration_s': dur}
+
+
+def _window(bag: Path, m: dict) -> dict:
+    """The measurement's whole periods: {signal: (periods, samples per period)}, with
+    'periods', 'unused_s' (of the measurement, s) and 'notes'."""
+    from nms_msgs_py import EXPORT_COLUMNS, STICK_STATE
+    from nms_msgs_py.convert import signals_from_records
+    from nms_nodes.bag import read_records
+    from nms_nodes.errors import RecordsError
+    plan = _plan(bag, m)
+    n0, n, periods = plan['n0'], plan['n'], plan['periods']
+    stick_topic = '/nms/stick/state'
+    topics = {tp for c, tp, _ in EXPORT_COLUMNS if c in SIGNALS + ('t',)} | {stick_topic}
+    recs = read_records(bag, topics)
+    if not recs:
+        raise BagError(f'{bag}: no nms data topics in this bag')
+    try:
+        sig = signals_from_records(recs, SIGNALS + ('t',))
+    except RecordsError as exc:
+        raise BagError(f'{bag}: {exc}')
+    notes = []
+    have = (len(sig['t']) - n0) // n
+    if have < 1:
+        raise IdentificationError(f'{bag}: recording ends before the measurement window '
+                                  f'({len(sig["t"])} samples, the window ends at sample '
+                                  f'{n0 + n})')
+    if have < periods:
+        notes.append(f'{bag.name}: the recording ends {periods - have} period(s) early '
+                     f'(a repaired bag?): {have} used')
+        periods = have
+    unused = plan['duration_s'] - periods * plan['period_s']
+    end = n0 + periods * n
+    out = {k: sig[k][n0:end].reshape(periods, n) for k in SIGNALS}
+    for k in SIGNALS:
+        if not np.all(np.isfinite(out[k])):
+            raise IdentificationError(f'{bag}: {k} is not finite in the measurement window')
     for name in ('i_1', 'i_2'):
         if not np.any(out[name]):
             raise IdentificationError(f'{bag}: {name} is zero (no excitation)')
-    return out
+    status = recs[stick_topic][:, STICK_STATE.index['status']]
+    status = status[(recs[stick_topic][:, 0] >= n0) & (recs[stick_topic][:, 0] < end)]
+    hit = status != 0
+    if np.any(hit):
+        flags = int(np.bitwise_or.reduce(status.astype(np.int64)))
+        which = ', '.join(w for b, w in _STATUS_BITS if flags & b) or f'status {flags}'
+        what = (f'the stick was at its limits ({which}) in {int(hit.sum())} of {hit.size} '
+                f'samples of the measurement')
+        if hit.mean() > LIMIT_FRACTION:
+            raise IdentificationError(f'{bag}: {what}: the loop left its linear range '
+                                      f'(unstable, or limits too tight) and the linear '
+                                      f'analysis does not apply')
+        notes.append(f'{bag.name}: {what}')
+    return {**out, 'periods': periods, 'unused_s': unused, 'notes': notes}
 
 
-def _subject_for(m: dict, subject_file: str | None) -> tuple[P.Subject, dict]:
-    """Fixed values: a given subject file, else the subject the runs were made with."""
+def _subject_for(model: Model, subject_file: str | None, stick: int
+                 ) -> tuple[P.Subject, dict, str]:
+    """Fixed values: a given subject file, else the subject the runs were made with; and
+    where they came from (``configuration.hardware_source``)."""
     from nms_nodes.config import load_subject
     if subject_file:
-        subj, values, _ = load_subject(subject_file, m['config']['experiment']['stick'])
-        return subj, values
-    values = m['config']['subject']
-    return P.subject_from_values('recorded', values), values
+        subj, values, path = load_subject(subject_file, stick)
+        return subj, values, f'subject file {path}'
+    return model.subject, model.values, 'recorded subject'
 
 
-def _stick_for(m: dict) -> P.StickParams:
-    from nms_nodes.node_params import stick_params
-    return stick_params(m['config']['node_parameters']['stick_servo'])
+def _segments(runs: list) -> list[dict]:
+    """Every whole period of every run, each a repetition of the same disturbances."""
+    return [{k: r[2][k][p] for k in SIGNALS} for r in runs for p in range(r[2]['periods'])]
 
 
 def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
@@ -118,51 +291,65 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
              criterion: str = 'spec') -> dict:
     """Identify one configuration; returns the results dictionary (JSON-ready).
 
-    criterion: 'spec' (SPEC A6's J over the describing functions) or 'ml' (the likelihood of
-    the stick responses, which reaches the Cramer-Rao bound; see ``fit_responses``). The
-    describing functions are estimated and reported either way.
+    runs: one group of :func:`load_runs`. Each whole period of the measurement of each run
+    is one repetition: they are averaged (SPEC A6 step 1) and their scatter is the
+    run-to-run variance. criterion: 'spec' (SPEC A6's J over the describing functions) or
+    'ml' (the likelihood of the stick responses, which reaches the Cramer-Rao bound; see
+    ``fit_responses``). The describing functions are estimated and reported either way.
     """
     if criterion not in CRITERIA:
         raise IdentificationError(f'criterion must be one of {", ".join(CRITERIA)}, got '
                                   f'{criterion!r}')
+    if variance not in ('auto', 'runs', 'noise', 'pooled'):
+        raise IdentificationError(f'variance must be auto, runs, noise or pooled, got '
+                                  f'{variance!r}')
+    free = check_free(free)
     t0 = time.monotonic()
-    m0 = runs[0][1]
-    npar = m0['config']['node_parameters']
-    i1, i2 = i1_signal(npar['stick_servo']), i2_signal(npar['pilot_display'])
-    window = npar['stick_servo']['i1_window_s']
+    bag0, m0 = runs[0][0], runs[0][1]
+    model = model_of(_get(bag0, m0, 'config', 'node_parameters'), f'{bag0}: manifest.json')
+    i1, i2, stick, roll = model.i_1, model.i_2, model.stick, model.roll
+    window = i1.window
+    segs = _segments(runs)
+    n_seg = len(segs)
+    noise_free = all(model_of(r[1]['config']['node_parameters']).noise_free for r in runs)
+    asked = variance
     if variance == 'auto':
-        # run scatter needs enough runs to be a usable weight; below that pool it with the
-        # remnant seen at the non-excited bins
-        variance = 'runs' if len(runs) >= 6 else 'pooled'
-    df = estimate([r[2] for r in runs], i1.k, i2.k, window, variance=variance,
-                  detrend=detrend)
-    subject, fixed = _subject_for(m0, subject_file)
-    stick = _stick_for(m0)
-    if len(runs) < 2 and variance == 'runs':
-        raise IdentificationError('need at least 2 runs for run-to-run variance (or use '
-                                  '--variance noise)')
+        # run scatter needs enough repetitions to be a usable weight; below that pool it
+        # with the remnant seen at the non-excited bins. Noise-free runs are all alike:
+        # only the non-excited bins (start-up transient, numerical error) say anything
+        variance = 'noise' if noise_free else 'runs' if n_seg >= 6 else 'pooled'
+    if variance == 'runs' and n_seg < 2:
+        raise IdentificationError('need at least 2 runs or periods for run-to-run variance '
+                                  '(or use --variance noise)')
+    if variance == 'runs' and noise_free:
+        raise IdentificationError('the runs are noise-free (remnant off): their run-to-run '
+                                  'scatter is zero; use --variance noise (or auto)')
+    df = estimate(segs, i1.k, i2.k, window, variance=variance, detrend=detrend)
+    stick_no = _get(bag0, m0, 'config', 'experiment', 'stick')
+    subject, fixed, source = _subject_for(model, subject_file, stick_no)
     sr = None
     if criterion == 'ml':
-        if len(runs) < 2:
-            raise IdentificationError('criterion ml needs at least 2 runs')
-        sr = stick_responses([r[2] for r in runs], i1.k, i2.k, window, detrend=detrend)
-        res = fit_responses(sr, subject, stick, free=free)
+        sr = stick_responses(segs, i1.k, i2.k, window, detrend=detrend)
+        res = fit_responses(sr, subject, stick, free=free, roll=roll)
     else:
-        res = fit(df, subject, stick, free=free, bias_correction=bias_correction)
+        res = fit(df, subject, stick, free=free, bias_correction=bias_correction, roll=roll)
     if not res.converged:
         raise IdentificationError(f'fit did not converge: {res.message}')
-    if not np.all(np.isfinite(res.sd)):
+    if not np.all(np.isfinite(res.values)) or not np.all(np.isfinite(res.sd)):
         raise IdentificationError('fit is not identifiable (infinite standard deviation)')
-    truth = m0['config']['subject'] if subject_file is None else None
+    truth = model.values if subject_file is None else None
     true_stab, cr, cr_fit = None, None, None
     if truth is not None:
-        true_subject = P.subject_from_values('true', truth)
-        true_stab = closed_loop(true_subject, stick).as_dict()
-        if bound_error(true_subject) is None and true_stab['stable']:
-            cr = bound(true_subject, stick, i1, i2, len(runs), free=res.names).cr
+        true_stab = closed_loop(model.subject, stick, roll).as_dict()
+        if bound_error(model.subject) is None and true_stab['stable']:
+            h = 1.0 / model.rate_hz
+            cr = bound(model.subject, stick, i1, i2, n_seg, free=res.names, roll=roll,
+                       h=h).cr
             if res.stability.stable:  # the Fisher sd is taken there: compare like with like
-                at_fit = with_values(true_subject, dict(zip(res.names, res.values)))
-                cr_fit = bound(at_fit, stick, i1, i2, len(runs), free=res.names).cr
+                at_fit = with_values(model.subject, dict(zip(res.names, res.values)))
+                cr_fit = bound(at_fit, stick, i1, i2, n_seg, free=res.names, roll=roll,
+                               h=h).cr
+
     def cplx(h, v):
         return [{'re': float(a.real), 'im': float(a.imag), 'var': float(b)}
                 for a, b in zip(h, v)]
@@ -181,21 +368,49 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
             'i_1': cplx(sr.y1, sr.var1), 'i_2': cplx(sr.y2, sr.var2),
             'model': {'i_1': cplx(res.model[0], np.zeros(len(sr.y1))),
                       'i_2': cplx(res.model[1], np.zeros(len(sr.y2)))}}
+    periods = [r[2]['periods'] for r in runs]
+    notes = [n for r in runs for n in r[2]['notes']]
+    unused = max(r[2]['unused_s'] for r in runs)
+    if unused > 1e-6:
+        notes.append(f'the measurement holds {min(periods)} whole period(s) of {window:g} s; '
+                     f'up to {unused:.6g} s of it is not used')
+    if noise_free:
+        notes.append('noise-free runs (no remnant, no motor noise): the sd are what is left '
+                     'of the start-up transient and the numerical error in the window, not a '
+                     'noise level; there is no Cramer-Rao bound')
+    notes += model_problems(m0['config']['node_parameters'])
+    how = (f"SPEC A4's population means (its seven stable columns) and "
+           f'{len(res.starts) - 1} Latin-hypercube points within a factor {START_SPREAD:g} of '
+           f'them')
     return {
         'format': 'nms-identification/1', 'software': __version__,
         'analysis': 'roll_tracking', 'bags': [str(r[0]) for r in runs], 'n_runs': len(runs),
         'configuration': {'subject_file': m0['config']['subject_file'],
-                          'stick': m0['config']['experiment']['stick'],
+                          'stick': stick_no,
+                          'hardware_source': source,
                           'fixed': {k: v for k, v in fixed.items() if k not in res.names}},
+        'measurement': {'period_s': window, 'periods_per_run': periods,
+                        'repetitions': n_seg, 'unused_s': unused},
+        'noise_free': noise_free,
         'method': {'free': list(res.names), 'bias_correction': bias_correction,
-                   'variance': variance, 'detrend_order': detrend,
-                   'criterion': criterion, 'criterion_text': CRITERIA[criterion]},
+                   'variance': variance, 'variance_asked': asked, 'detrend_order': detrend,
+                   'criterion': criterion, 'criterion_text': CRITERIA[criterion],
+                   'starts': {
+                       'n': len(res.starts), 'reached_best': res.n_best,
+                       'how': how,
+                       'tolerance': {'J': f'{SAME_J:g} (1 + J_best)',
+                                     'values_relative': SAME_VALUE},
+                       'values': [{'start': dict(zip(res.names, s0)),
+                                   'end': None if s1 is None else dict(zip(res.names, s1)),
+                                   'J': j, 'reached_best': ok}
+                                  for s0, s1, j, ok in res.starts]}},
         'frequencies_rad_s': {'i_1': df.w1.tolist(), 'i_2': df.w2.tolist()},
         'H_e': {'i_1': cplx(df.H_e1, df.var_e1), 'i_2': cplx(df.H_e2, df.var_e2)},
         'H_x': {'i_1': cplx(df.H_x1, df.var_x1), 'i_2': cplx(df.H_x2, df.var_x2)},
         'parameters': params,
         'correlation': {'names': list(res.names), 'matrix': res.corr.tolist()},
         'warnings': fit_warnings(res) + _below_bound(res, cr_fit, criterion),
+        'notes': notes,
         'J': res.J, 'n_residuals': res.n_residuals, 'iterations': res.iterations,
         'stability': res.stability.as_dict(),
         'true_stability': true_stab,
@@ -217,8 +432,15 @@ def _below_bound(res, cr, criterion) -> list:
 
 
 def label(result: dict) -> str:
+    """'subject4 st1': the subject file's name and the stick (``label`` if set)."""
+    if result.get('label'):
+        return result['label']
     name = Path(result['configuration']['subject_file']).stem.split('_stick')[0]
     return f'{name} st{result["configuration"]["stick"]}'
+
+
+def _z(value, true, sd, fmt: str) -> str:
+    return fmt.format((value - true) / sd) if sd and math.isfinite(sd) else 'n/a'
 
 
 def write_table(results: list[dict], path: Path) -> None:
@@ -242,16 +464,19 @@ def write_report(result: dict, out: Path) -> list[Path]:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     out.mkdir(parents=True, exist_ok=True)
-    # rebuild the fitted model on a dense grid
-    m = manifest(Path(result['bags'][0]))
-    subject, _ = _subject_for(m, None)
-    fitted = with_values(subject, {k: v['value'] for k, v in result['parameters'].items()})
-    stick = _stick_for(m)
+    # rebuild the fitted model on a dense grid: the fixed values the fit used, and its own
+    bag = Path(result['bags'][0])
+    m = manifest(bag) or {}
+    model = model_of(_get(bag, m, 'config', 'node_parameters'), f'{bag}: manifest.json')
+    stick = model.stick
+    fixed = {**model.values, **result['configuration']['fixed']}
+    fitted = P.subject_from_values('fitted', {
+        **fixed, **{k: v['value'] for k, v in result['parameters'].items()}})
     wd = np.logspace(np.log10(0.3), np.log10(60.0), 300)
     he, hx = H_e_H_x(wd, fitted.arm, fitted.controller, fitted.pilot, stick)
     true = None
     if all('true' in p for p in result['parameters'].values()):
-        ts = with_values(subject, {k: v['true'] for k, v in result['parameters'].items()})
+        ts = model.subject  # the truth: what the runs simulated
         true = H_e_H_x(wd, ts.arm, ts.controller, ts.pilot, stick)
     fig, ax = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
     for col, (name, model) in enumerate((('H_e', he), ('H_x', hx))):
@@ -291,7 +516,7 @@ def write_report(result: dict, out: Path) -> list[Path]:
         true = p.get('true')
         rows.append((n, f'{p["value"]:.4g}', f'{p["sd"]:.2g}',
                      '' if true is None else f'{true:.4g}',
-                     '' if true is None else f'{(p["value"] - true) / p["sd"]:+.2f}',
+                     '' if true is None else _z(p["value"], true, p["sd"], '{:+.2f}'),
                      f'{p["cramer_rao_sd"]:.2g}' if 'cramer_rao_sd' in p else ''))
     st = result['stability']
     md = [f'# Roll-tracking identification: {label(result)}', '',
@@ -304,6 +529,9 @@ def write_report(result: dict, out: Path) -> list[Path]:
     verdict = 'stable' if st['stable'] else 'UNSTABLE'
     md += ['', f'Closed loop with the fitted values: **{verdict}**'
            f' (largest real part of the roots {st["max_real_part"]:.3f} 1/s).', '']
+    md += [f'- Fixed (hardware) values: {_hardware_text(result)}',
+           f'- {_starts_text(result)}', '']
+    md += [f'- Note: {n}' for n in result.get('notes', [])]
     md += [f'- Warning: {w}' for w in result.get('warnings', [])]
     md += ['', '![Bode plots](bode.png)', '']
     (out / 'summary.md').write_text('\n'.join(md))
@@ -320,9 +548,37 @@ def write_report(result: dict, out: Path) -> list[Path]:
     return [png, out / 'summary.md', out / 'summary.html']
 
 
+def _writable(path: Path, what: str) -> Path:
+    """``path`` as a file this command may write (checked before any analysis runs)."""
+    path = Path(path)
+    if path.is_dir():
+        raise IdentificationError(f'{path}: is a directory; {what} must be a file name')
+    if path.parent.exists() and not path.parent.is_dir():
+        raise IdentificationError(f'{path.parent}: is not a directory')
+    return path
+
+
+def _clean(obj):
+    """JSON-ready: NaN and infinities (an undefined correlation) become null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
 def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | None = None,
                  free=FREE_DEFAULT, subject_file=None, bias_correction=True,
                  variance='auto', criterion='spec', echo=print) -> list[dict]:
+    """``nms identify roll-tracking``: every configuration among ``paths``, each printed
+    with :func:`summary_text`; results.json holds one result (or a list of them)."""
+    out = _writable(out, '--out')
+    table = _writable(table, '--table') if table else None
+    if report and Path(report).exists() and not Path(report).is_dir():
+        raise IdentificationError(f'{report}: exists and is not a directory (--report)')
+    free = check_free(free)
     groups = load_runs(find_bags(paths))
     results = []
     for runs in groups.values():
@@ -330,36 +586,70 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
                        bias_correction=bias_correction, variance=variance,
                        criterion=criterion)
         results.append(res)
-        echo(summary_text(res))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, 'w') as f:
-        json.dump(results[0] if len(results) == 1 else results, f, indent=1)
-    if table:
-        write_table(results, Path(table))
-    if report:
-        for res in results:
-            sub = Path(report)
-            if len(results) > 1:
-                sub = sub / label(res).replace(' ', '_')
-            write_report(res, sub)
+    labels = [label(r) for r in results]
+    for r, lab in zip(results, labels):
+        if labels.count(lab) > 1:  # same subject and stick, other settings (lever, rate...)
+            r['label'] = f'{lab} #{labels[:results.index(r) + 1].count(lab)}'
+    for r in results:
+        echo(summary_text(r))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with open(out, 'w') as f:
+            json.dump(_clean(results[0] if len(results) == 1 else results), f, indent=1)
+        if table:
+            table.parent.mkdir(parents=True, exist_ok=True)
+            write_table(results, table)
+        if report:
+            for res in results:
+                sub = Path(report)
+                if len(results) > 1:
+                    sub = sub / label(res).replace(' ', '_').replace('#', '')
+                write_report(res, sub)
+    except OSError as exc:
+        raise IdentificationError(f'{exc.filename or out}: cannot write: '
+                                  f'{exc.strerror or exc}')
     return results
+
+
+def _hardware_text(res: dict) -> str:
+    src = res['configuration'].get('hardware_source', 'recorded subject')
+    if src == 'recorded subject':
+        return (f'recorded subject: the values of {res["configuration"]["subject_file"]} the '
+                f'runs were made with (for a model subject, the truth)')
+    return src
+
+
+def _starts_text(res: dict) -> str:
+    st = res['method'].get('starts')
+    if not st:
+        return 'fit: one start'
+    return (f'fit: {st["reached_best"]} of {st["n"]} starts reached the best minimum '
+            f'({st["how"]})')
 
 
 def summary_text(res: dict) -> str:
     crit = res.get('method', {}).get('criterion', 'spec')
-    lines = [f'{label(res)}: {res["n_runs"]} runs, criterion {crit}, J = {res["J"]:.1f}, '
-             f'closed loop {"stable" if res["stability"]["stable"] else "UNSTABLE"}']
+    ms = res.get('measurement', {})
+    per = ms.get('periods_per_run', [1])
+    per_text = (f'{per[0]} period' + 's' * (per[0] > 1) if len(set(per)) == 1
+                else f'{min(per)}-{max(per)} periods')
+    lines = [f'{label(res)}: {res["n_runs"]} runs x {per_text} of {ms.get("period_s", 0):g} s '
+             f'averaged, criterion {crit}, J = {res["J"]:.1f}, closed loop '
+             f'{"stable" if res["stability"]["stable"] else "UNSTABLE"}',
+             f'  fixed (hardware) values: {_hardware_text(res)}',
+             f'  {_starts_text(res)}']
     has_cr = any('cramer_rao_sd' in p for p in res['parameters'].values())
     lines.append(f'  {"param":8s} {"estimate":>10s} {"sd":>9s} {"true":>9s} {"z":>6s}'
                  + (f' {"CR sd":>9s}' if has_cr else ''))
     for n, p in res['parameters'].items():
         t = p.get('true')
-        lines.append(f'  {n:8s} {p["value"]:10.4f} {p["sd"]:9.4f} '
-                     + (f'{t:9.4f} {(p["value"] - t) / p["sd"]:+6.2f}' if t is not None else '')
+        lines.append(f'  {n:8s} {p["value"]:10.4f} {p["sd"]:9.3g} '
+                     + (f'{t:9.4f} {_z(p["value"], t, p["sd"], "{:+6.2f}"):>6s}'
+                        if t is not None else '')
                      + (f' {p["cramer_rao_sd"]:9.4f}' if 'cramer_rao_sd' in p else ''))
     if has_cr:
         lines.append('  CR sd: the Cramer-Rao bound at the true values for these runs (the '
                      'least sd any unbiased estimator can have)')
+    lines += [f'  note: {n}' for n in res.get('notes', [])]
     lines += [f'  warning: {w}' for w in res.get('warnings', [])]
     return '\n'.join(lines)

@@ -36,12 +36,15 @@ from nms_nodes.science.multisine import Multisine
 from nms_nodes.science.params import RollParams, StickParams, Subject
 
 
-def remnant_psd(w, subject: Subject) -> np.ndarray:
+def remnant_psd(w, subject: Subject, h: float | None = None) -> np.ndarray:
     """Two-sided spectrum (rad^2 per rad/s) of the remnant r: first-order low-pass with
-    std ``remnant_std`` (the 500 Hz hold is neglected: w_c h = 0.02)."""
+    std ``remnant_std`` of white noise held over each step of ``h`` (s), which shapes it by
+    sinc^2(w h / 2) (at 500 Hz 0.9994 at the top excited frequency; None: not held)."""
     p = subject.pilot
     wc = p.remnant_corner
-    return p.remnant_std ** 2 * (wc / np.pi) / (np.asarray(w) ** 2 + wc ** 2)
+    w = np.asarray(w, dtype=float)
+    hold = 1.0 if h is None else np.sinc(w * h / (2 * np.pi)) ** 2
+    return p.remnant_std ** 2 * (wc / np.pi) / (w ** 2 + wc ** 2) * hold
 
 
 def remnant_to_signals(w, subject: Subject, stick: StickParams,
@@ -56,17 +59,19 @@ def remnant_to_signals(w, subject: Subject, stick: StickParams,
             'm_s': Z_s * x_s}
 
 
-def _noise_var(w, T_xs, subject: Subject, sine: Multisine, n_runs: int) -> np.ndarray:
-    return 8 * np.pi * remnant_psd(w, subject) * np.abs(T_xs) ** 2 \
+def _noise_var(w, T_xs, subject: Subject, sine: Multisine, n_runs: int,
+               h: float | None = None) -> np.ndarray:
+    return 8 * np.pi * remnant_psd(w, subject, h) * np.abs(T_xs) ** 2 \
         / (n_runs * sine.window * sine.amp ** 2)
 
 
 def response_noise_var(w, subject: Subject, stick: StickParams, sine: Multisine,
-                       n_runs: int, roll: RollParams = RollParams()) -> np.ndarray:
+                       n_runs: int, roll: RollParams = RollParams(),
+                       h: float | None = None) -> np.ndarray:
     """Variance of the run-averaged x_s response to ``sine`` at its frequencies ``w``
     (8 pi S_r |T_x|^2 / (R W a^2), see the module text)."""
     return _noise_var(w, remnant_to_signals(w, subject, stick, roll)['x_s'], subject, sine,
-                      n_runs)
+                      n_runs, h)
 
 
 def synthetic_responses(subject: Subject, stick: StickParams, i_1: Multisine,
@@ -137,11 +142,14 @@ def bound_error(subject: Subject) -> str | None:
 
 
 def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
-          n_runs: int, *, free=FREE_DEFAULT, roll: RollParams = RollParams()) -> Bound:
+          n_runs: int, *, free=FREE_DEFAULT, roll: RollParams = RollParams(),
+          h: float | None = None) -> Bound:
     """Cramer-Rao bound and the fit's covariance at ``subject``'s parameters (closed form).
 
     ``subject`` carries the remnant intensity; motor noise (a second source) is not covered
-    (ValueError, see :func:`bound_error`).
+    (ValueError, see :func:`bound_error`). ``n_runs``: repetitions of the multisine period
+    averaged (runs x whole periods per run: the information grows with each); ``h``: the
+    simulation step (s), over which the remnant's white noise is held (:func:`remnant_psd`).
     """
     why = bound_error(subject)
     if why:
@@ -151,7 +159,7 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
                                else subject.controller, n) for n in free], float)
     w1, w2 = i_1.w, i_2.w
     T1, T2 = (remnant_to_signals(w, subject, stick, roll) for w in (w1, w2))
-    var_y = np.concatenate([_noise_var(w, T['x_s'], subject, sine, n_runs)
+    var_y = np.concatenate([_noise_var(w, T['x_s'], subject, sine, n_runs, h)
                             for w, T, sine in ((w1, T1, i_1), (w2, T2, i_2))])
 
     def y(theta):
@@ -211,11 +219,14 @@ def p_within(b: Bound, target: float) -> np.ndarray:
     return 2 * norm.cdf(target * np.abs(b.values) / b.cr) - 1
 
 
-def design_text(b: Bound, n_runs: int, target: float = 0.15) -> str:
-    """The bound as an experiment-design table (``nms design``)."""
+def design_text(b: Bound, n_runs: int, target: float = 0.15, periods: int = 1) -> str:
+    """The bound as an experiment-design table (``nms design``); ``b`` is the bound for
+    ``n_runs`` runs of ``periods`` averaged multisine periods each, and the runs needed are
+    runs of as many periods."""
     need = runs_needed(b, n_runs, target)
-    lines = [f'Cramer-Rao bound for {n_runs} runs (the least sd any unbiased estimator can '
-             f'have; the ML criterion reaches it):',
+    each = f' of {periods} periods each' if periods > 1 else ''
+    lines = [f'Cramer-Rao bound for {n_runs} runs{each} (the least sd any unbiased estimator '
+             f'can have; the ML criterion reaches it):',
              f'  {"param":8s} {"value":>9s} {"CR sd":>9s} {"sd %":>7s} '
              f'{f"P(within {100 * target:g} %)":>18s} {"runs for 95 %":>14s}']
     for n, v, sd, p, k in zip(b.names, b.values, b.cr, p_within(b, target), need):

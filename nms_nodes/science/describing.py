@@ -8,10 +8,12 @@ the 2x2 system [E_1 X_1; E_2 X_2] [H_e; H_x] = [M_1; M_2] is solved.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from nms_nodes.errors import IdentificationError
 from nms_nodes.science.multisine import WINDOW_S
 
 
@@ -35,13 +37,20 @@ class DescribingFunctions:
     var_x2: np.ndarray
 
 
+@functools.lru_cache(maxsize=64)
+def _spline_matrix(x_from: bytes, x_to: bytes) -> np.ndarray:
+    """The cubic spline through values at x_from, evaluated at x_to, as a matrix (it is
+    linear in the values): the fit calls the interpolation thousands of times on the same
+    frequencies, and one spline costs ~0.2 ms to build."""
+    a, b = np.frombuffer(x_from), np.frombuffer(x_to)
+    return CubicSpline(a, np.eye(len(a)))(b)
+
+
 def _interp(w_from, values, w_to):
     """Interpolate a smooth complex response: cubic spline of log|.| and unwrapped phase
     over log w (responses are close to straight lines there; delays only tilt the phase)."""
-    lw = np.log(w_from)
-    mag = CubicSpline(lw, np.log(np.abs(values)))(np.log(w_to))
-    ph = CubicSpline(lw, np.unwrap(np.angle(values)))(np.log(w_to))
-    return np.exp(mag + 1j * ph)
+    M = _spline_matrix(np.log(w_from).tobytes(), np.log(w_to).tobytes())
+    return np.exp(np.log(np.abs(values)) @ M.T + 1j * (np.unwrap(np.angle(values)) @ M.T))
 
 
 def remove_drift(x: np.ndarray, k_excited: np.ndarray, order: int) -> np.ndarray:
@@ -100,11 +109,19 @@ def _estimate_one(sig: dict, k1, k2, window):
     return (w1, w2, *from_responses(w1, w2, R1, R2))
 
 
-def _noise_bins(k: int, halfwidth: int, excited: np.ndarray) -> list[int]:
+def _noise_bins(k: int, halfwidth: int, excited: np.ndarray, least: int = 2) -> list[int]:
     """The non-excited bins within +-halfwidth of bin k (``excited``: (bins,) mask with the
-    excited bins and DC set), where the remnant alone shows."""
-    return [j for j in range(k - halfwidth, k + halfwidth + 1)
-            if 0 < j < len(excited) and not excited[j]]
+    excited bins and DC set), where the remnant alone shows; where fewer than ``least`` are
+    that close (sines packed at the low end of a short window), the ``least`` nearest."""
+    n = len(excited)
+    nb = [j for j in range(k - halfwidth, k + halfwidth + 1) if 0 < j < n and not excited[j]]
+    if len(nb) >= least:
+        return nb
+    free = np.flatnonzero(~excited)
+    if len(free) < least:
+        raise IdentificationError(f'only {len(free)} bins of the window are not excited: no '
+                                  f'noise can be seen beside the sines')
+    return sorted(free[np.argsort(np.abs(free - k), kind='stable')[:least]].tolist())
 
 
 def _excited_mask(n_bins: int, k1, k2) -> np.ndarray:
@@ -112,6 +129,19 @@ def _excited_mask(n_bins: int, k1, k2) -> np.ndarray:
     excited[np.concatenate([k1, k2])] = True
     excited[0] = True
     return excited
+
+
+def psd_sqrt(c: np.ndarray) -> np.ndarray:
+    """A square root L (L L^H = c) of a Hermitian positive semi-definite matrix.
+
+    The noise of (e, x_s, m_s) has one source (the remnant, or with noise-free runs what is
+    left of the start-up transient), so its covariance is rank one up to the spread of the
+    loop's responses across the neighbouring bins, and singular to rounding: a Cholesky
+    factorisation fails on it. The eigen-decomposition takes it, rounding's negative
+    eigenvalues set to zero.
+    """
+    lam, V = np.linalg.eigh(c)
+    return V * np.sqrt(np.clip(lam, 0.0, None))[None, :]
 
 
 def _noise_variance(avg: dict, k1, k2, window, n_mc: int, seed: int, halfwidth: int = 5):
@@ -137,11 +167,7 @@ def _noise_variance(avg: dict, k1, k2, window, n_mc: int, seed: int, halfwidth: 
     base2 = {n: F[i, k2] for i, n in enumerate(names)}
     draws1, draws2 = [], []
     for kk, base, draws in ((k1, base1, draws1), (k2, base2, draws2)):
-        chols = []
-        for k in kk:
-            c, _ = cov_at(int(k))
-            chols.append(np.linalg.cholesky(c + 1e-30 * np.eye(3)))
-        L = np.array(chols)                                      # (n, 3, 3)
+        L = np.array([psd_sqrt(cov_at(int(k))[0]) for k in kk])  # (n, 3, 3)
         for _ in range(n_mc):
             z = (rng.standard_normal((len(kk), 3)) + 1j * rng.standard_normal((len(kk), 3)))
             d = np.einsum('nij,nj->ni', L, z / np.sqrt(2))

@@ -20,15 +20,31 @@ from nms_nodes.errors import IdentificationError
 from nms_nodes.science.closed_form import H_e_H_x, responses
 from nms_nodes.science.describing import (DescribingFunctions, from_responses,
                                           StickResponses)
-from nms_nodes.science.params import RollParams, StickParams, Subject
+from nms_nodes.science.params import (RollParams, SOFTWARE, StickParams, Subject,
+                                      UNSTABLE_COLUMNS)
 from nms_nodes.science.stability import closed_loop, Stability
 
 FREE_DEFAULT = ('K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f')
 FITTABLE = ('K_p', 'tau_pL', 'tau_pI', 'dt_p', 'K_n', 'tau_nL', 'tau_nI', 'dt_n', 'K_f',
             'tau_fL', 'tau_fI')
-#: Generic start (a typical subject, not the true values): the fit must find its own way.
-START = {'K_p': 0.5, 'dt_p': 0.25, 'K_n': 2.0, 'tau_nI': 0.25, 'K_f': 3.0, 'tau_pL': 0.1,
-         'tau_pI': 0.1, 'tau_nL': 0.1, 'dt_n': 0.02, 'tau_fL': 0.1, 'tau_fI': 0.4}
+
+
+def population_means() -> dict[str, float]:
+    """Mean of each software parameter over the seven stable columns of SPEC A4's table."""
+    cols = [v for k, v in SOFTWARE.items() if k not in UNSTABLE_COLUMNS]
+    return {n: float(np.mean([c[n] for c in cols])) for n in FITTABLE}
+
+
+#: Where the fit starts: the population means of SPEC A4 (no one subject's values); a mean
+#: of zero (tau_pL, tau_pI: not reported, zero in the table) starts at 0.1 s, since the
+#: search runs in log space.
+START = {n: (m if m > 0 else 0.1) for n, m in population_means().items()}
+#: Multi-start around START: a Latin hypercube of this many points in log space, each
+#: parameter within a factor START_SPREAD either way (fixed seed: the same starts each time).
+N_LHS, START_SPREAD, START_SEED = 8, 3.0, 20240611
+#: A start reached the best minimum when its J is within SAME_J (1 + J_best) of the best
+#: and each of its values within SAME_VALUE (relative) of the best one's.
+SAME_J, SAME_VALUE = 1e-6, 1e-3
 
 
 def with_values(subject: Subject, values: dict) -> Subject:
@@ -74,6 +90,12 @@ class Fit:
     subject: Subject
     stability: Stability
     model: tuple  # (H_e1, H_x1, H_e2, H_x2) at the optimum, as compared with the data
+    starts: tuple = ()  # (start values, end values, J, reached the best minimum) per start
+
+    @property
+    def n_best(self) -> int:
+        """How many starts reached the best minimum."""
+        return sum(1 for s in self.starts if s[3])
 
 
 def bounds(name: str) -> tuple[float, float]:
@@ -125,6 +147,19 @@ def check_free(free) -> tuple:
     return free
 
 
+def start_points(free, start: dict | None = None) -> np.ndarray:
+    """The fit's starts (n, len(free)) in natural units: the centre (START, or ``start``
+    where given) and a Latin hypercube of N_LHS points around it (log space, within a
+    factor START_SPREAD of the centre each way), inside the search box."""
+    from scipy.stats import qmc
+    c = {**START, **(start or {})}
+    x0 = np.log([c[n] for n in free])
+    u = qmc.LatinHypercube(d=len(free), rng=START_SEED).random(N_LHS)
+    xs = np.vstack([x0, x0 + np.log(START_SPREAD) * (2.0 * u - 1.0)])
+    lo, hi = (np.log(b) for b in zip(*(bounds(n) for n in free)))
+    return np.exp(np.clip(xs, lo + 1e-9, hi - 1e-9))
+
+
 def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, roll) -> Fit:
     """Multi-start trust-region Gauss-Newton of ``model(theta)`` against complex ``data``,
     each weighted by ``wts`` (parameters in log space); sd and correlations from the Fisher
@@ -133,19 +168,29 @@ def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, ro
         d = (data - model(np.exp(x))) * wts
         return np.concatenate([d.real, d.imag])
 
-    s0 = {**START, **(start or {})}
-    x0 = np.log([s0[n] for n in free])
     lo, hi = (np.log(b) for b in zip(*(bounds(n) for n in free)))
-    # Multi-start: the criterion has local minima (a gain traded against a delay); the
-    # starts are the generic start and the same scaled down and up, never the true values.
-    sol = None
-    for scale in (1.0, 0.5, 2.0):
-        xs = np.clip(x0 + np.log(scale), lo + 1e-9, hi - 1e-9)
-        cand = least_squares(resid, xs, bounds=(lo, hi), x_scale='jac', max_nfev=max_nfev,
-                             method='trf')
-        if sol is None or cand.cost < sol.cost:
-            sol = cand
+    # Multi-start: the criterion has local minima (a gain traded against a delay), and no
+    # start may depend on the subject (see start_points)
+    starts = start_points(free, start)
+    sols = []
+    for x0 in starts:
+        try:
+            sols.append(least_squares(resid, np.log(x0), bounds=(lo, hi), x_scale='jac',
+                                      max_nfev=max_nfev, method='trf'))
+        except ValueError:  # residuals not finite at this start: the others may do
+            sols.append(None)
+    done = [s for s in sols if s is not None and np.isfinite(s.cost)]
+    if not done:
+        raise IdentificationError('fit failed: the model is not finite at any start')
+    sol = min(done, key=lambda s: s.cost)
     theta = np.exp(sol.x)
+
+    def same(s):
+        return (s is not None and s.cost - sol.cost <= SAME_J * (1.0 + sol.cost)
+                and bool(np.all(np.abs(np.exp(s.x) / theta - 1.0) <= SAME_VALUE)))
+    runs = tuple((tuple(map(float, x0)), None if s is None else tuple(map(float, np.exp(s.x))),
+                  None if s is None else float(s.cost), bool(same(s)))
+                 for x0, s in zip(starts, sols))
     # Fisher information in the natural parameters: d r / d theta = (d r / d x) / theta
     Jac = sol.jac / theta[None, :]
     fisher = Jac.T @ Jac
@@ -155,12 +200,13 @@ def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, ro
         raise IdentificationError('parameters are not identifiable from these data '
                                   '(singular Fisher information)')
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    corr = cov / np.outer(sd, sd)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        corr = cov / np.outer(sd, sd)
     subj = with_values(subject, dict(zip(free, theta)))
     J = float(np.sum(sol.fun ** 2) / 2.0)  # |.|^2 / var, both parts
     return Fit(free, theta, sd, corr, J, sol.fun.size, int(sol.nfev), bool(sol.success),
                str(sol.message), subj, closed_loop(subj, stick, roll),
-               tuple(np.split(model(theta), parts)))
+               tuple(np.split(model(theta), parts)), runs)
 
 
 def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
