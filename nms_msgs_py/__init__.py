@@ -40,7 +40,6 @@ from nms_msgs_py.contract import (
     TOPICS,
     topic_by_name,
 )
-from nms_msgs_py.convert import from_data, records_to_arrays, to_data
 
 __all__ = [
     'ARM_STATE',
@@ -70,3 +69,12 @@ __all__ = [
     'to_data',
     'topic_by_name',
 ]
+
+
+def __getattr__(name):
+    # the converters need numpy: loaded on first use, so that the contract alone (e.g. the
+    # e-stop client's, whose start-up counts) imports fast
+    if name in ('from_data', 'records_to_arrays', 'to_data'):
+        from nms_msgs_py import convert
+        return getattr(convert, name)
+    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

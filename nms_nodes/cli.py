@@ -58,7 +58,7 @@ def _identify(args) -> int:
 def _estop(args) -> int:
     if args.watch:
         return _estop_watch(args)
-    from nms_nodes.orchestrator.estop import send_estop
+    from nms_nodes.estop import send_estop
     res = send_estop(args.domain_id, args.reason, timeout=args.timeout)
     print(res.text(), file=sys.stdout if res.acks else sys.stderr)
     return 0 if res.acks else 1
@@ -66,7 +66,7 @@ def _estop(args) -> int:
 
 def _estop_watch(args) -> int:
     """Hold the e-stop paths open; every Enter stops the stick (q or end of input leaves)."""
-    from nms_nodes.orchestrator.estop import EstopClient
+    from nms_nodes.estop import EstopClient
     client = EstopClient(args.domain_id)
     try:
         connected = client.wait_connected(args.timeout)

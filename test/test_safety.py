@@ -1,5 +1,6 @@
-"""Fault injection: e-stop, crashed, hung and stalled nodes, a killed recorder, two
-experiments at once. Each test injects the fault and checks the promised outcome."""
+"""Fault injection: crashed, hung and stalled nodes, a killed recorder, two experiments at
+once (the e-stop paths and the watchdog: test_estop.py). Each test injects the fault and
+checks the promised outcome."""
 
 import json
 import os
@@ -98,26 +99,6 @@ def assert_no_orphans(out):
     wait_for(lambda: not node_pids(out), 5.0, 'node processes to exit')
 
 
-def test_estop_puts_stick_in_safe_state_and_aborts(tmp_path, domain_id):
-    proc = start_running(tmp_path, domain_id, *LONG)
-    t0 = time.monotonic()
-    res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'estop', '--domain-id',
-                          str(domain_id), '--reason', 'test'], capture_output=True, text=True,
-                         timeout=30)
-    assert res.returncode == 0, res.stderr
-    rc, err = finish(proc)
-    assert rc == 1 and 'emergency stop' in err and err.strip().count('\n') == 0, err
-    assert time.monotonic() - t0 < 10
-    m = B.manifest(tmp_path / 'run01')
-    assert 'emergency stop' in m['aborted']
-    safe = m['faults']['stick_servo']['safe']
-    assert safe['react_ms'] < 20.0                 # safe state within 20 ms
-    assert abs(safe['xd_s_rest']) < 1e-3           # braked to rest
-    assert 'ABORTED' in B.info(tmp_path / 'run01')  # the bag is closed and readable
-    assert len(B.read_records(tmp_path / 'run01')['/nms/arm/state']) > 100
-    assert_no_orphans(tmp_path)
-
-
 @pytest.mark.parametrize('victim', ['arm_plant', 'pilot_display'])
 def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
     proc = start_running(tmp_path, domain_id, *LONG)
@@ -137,8 +118,10 @@ def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
 
 @pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
 def test_hung_node_is_detected_within_a_second(tmp_path, domain_id, clock):
-    """SIGSTOP: the process is alive but silent; supervision (or, in real time, the stick's
-    watchdog, which is faster) decides to abort less than 1 s after the hang."""
+    """SIGSTOP of the controller: the process is alive but silent. Lock-step: supervision
+    names it (hang_timeout_s 0.8 s; the stick's lock-step watchdog waits 2 s). Real time:
+    the stick's watchdog, far faster, stops the run once the arm has used the controller's
+    lead. Either way the abort is decided less than 1 s after the hang."""
     # the rate guard off: host stalls in a noisy hour would stop the run before the hang
     proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
                          'nodes.stick_servo.rate_fault_fraction=1.0')
@@ -149,23 +132,11 @@ def test_hung_node_is_detected_within_a_second(tmp_path, domain_id, clock):
     os.kill(pid, signal.SIGSTOP)
     wait_for(lambda: proc.poll() is not None, 15, 'the orchestrator to abort')
     rc, err = finish(proc)
-    assert rc == 1 and ('nms_controller stopped responding' in err or 'watchdog' in err), err
+    want = ('nms_controller stopped responding' if clock == 'lockstep'
+            else 'stick_servo: watchdog: no pilot moment for 8 cycles')
+    assert rc == 1 and want in err, err
     m = B.manifest(tmp_path / 'run01')
     assert m['aborted_at'] - t_hang < 1.0, m['aborted']
-    assert_no_orphans(tmp_path)
-
-
-def test_realtime_watchdog_trips_on_a_stalled_arm(tmp_path, domain_id):
-    """Real time: the arm stops answering; after watchdog_cycles (8 = 16 ms, so that the
-    normal scheduling delays of a loaded 2-core machine do not trip it) the stick enters its
-    safe state: detection plus reaction < 20 ms, braked to rest, run aborted."""
-    proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
-                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=8')
-    os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
-    rc, err = finish(proc)
-    assert rc == 1 and 'watchdog: no pilot moment for 8 cycles' in err, err
-    safe = B.manifest(tmp_path / 'run01')['faults']['stick_servo']['safe']
-    assert 8 * 2.0 + safe['react_ms'] < 20.0 and abs(safe['xd_s_rest']) < 1e-3
     assert_no_orphans(tmp_path)
 
 
@@ -181,7 +152,7 @@ def test_killed_recorder_leaves_a_repairable_bag(tmp_path, domain_id):
     res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'bag', 'repair', str(bag)],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    fixed = tmp_path / 'run01-repaired'
+    fixed = tmp_path / 'repaired' / 'run01'
     recs = B.read_records(fixed)
     # chunks are closed every 0.25 s: at most that much is lost before the kill
     n = len(recs['/nms/stick/state'])
@@ -234,9 +205,11 @@ def test_no_orphans_when_the_orchestrator_is_terminated_or_killed(tmp_path, doma
     proc = start_running(tmp_path, domain_id, *LONG)
     proc.send_signal(sig)
     rc, err = finish(proc)
-    if sig == signal.SIGTERM:
+    if sig == signal.SIGTERM:  # the rest of that path: test_estop.py
         assert rc == 1 and 'terminated by SIGTERM' in err, err
         assert 'terminated by SIGTERM' in B.manifest(tmp_path / 'run01')['aborted']
+    else:
+        assert rc == -signal.SIGKILL
     assert_no_orphans(tmp_path)
 
 
@@ -263,8 +236,9 @@ def test_realtime_loop_missing_its_rate_aborts(tmp_path, domain_id):
             pass
     rc, err = finish(proc)
     assert rc == 1 and 'stick_servo: rate:' in err and 'cycles late' in err, err
-    m = B.manifest(tmp_path / 'run01')
-    assert abs(m['faults']['stick_servo']['safe']['xd_s_rest']) < 1e-3
+    from test_estop import safe_tail
+    safe_tail(tmp_path / 'run01')  # braked to rest on the wire, read from the bag
+    assert B.manifest(tmp_path / 'run01')['safe_state']['source'] == 'rate guard'
     assert_no_orphans(tmp_path)
 
 

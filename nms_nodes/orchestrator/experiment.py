@@ -140,6 +140,8 @@ class Orchestrator:
         if name in self.procs:
             st['received'] = time.monotonic()
             self.procs[name].status = st
+            if 'safe' in st:
+                self.procs[name].safe = st['safe']
             if st.get('state') == 'error' and not self.procs[name].fault:
                 self.procs[name].fault = st
             if 'stats' in st or 'topics' in st:
@@ -214,7 +216,7 @@ class Orchestrator:
         n = self.exp.n_ticks
         seed = v['seed'] + r - 1
         for p in self.procs.values():
-            p.report = {}
+            p.report, p.safe = {}, {}
         t0 = time.monotonic()
         last = {'tick': -1, 't': time.monotonic()}
         sim_total = n / v['rate_hz']
@@ -287,8 +289,7 @@ class Orchestrator:
             stick = self.procs['stick_servo']
 
             def braked():
-                safe = stick.status.get('safe') or {}
-                return 'at_rest' in safe or stick.popen.poll() is not None \
+                return 'at_rest' in stick.safe or stick.popen.poll() is not None \
                     or (stick.fault and 'safe' not in stick.fault)
             end = time.monotonic() + SAFE_WAIT_S
             while time.monotonic() < end and not braked():

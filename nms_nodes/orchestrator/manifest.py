@@ -37,8 +37,7 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         st['rate_hz'] = st['count'] / sim_s if sim_s else None
     faults = {n: p.fault for n, p in procs.items() if p.fault}
     stick = procs['stick_servo']
-    safe = (stick.status.get('safe') or (stick.fault or {}).get('safe')
-            or ((nodes['stick_servo']['stats'] or {}).get('safe_tail')))
+    safe = stick.safe or ((nodes['stick_servo']['stats'] or {}).get('safe_tail'))
     manifest = {
         'format': FORMAT,
         'software': {'nms': __version__, 'python': platform.python_version(),

@@ -56,6 +56,7 @@ class Proc:
     status: dict = field(default_factory=dict)
     report: dict = field(default_factory=dict)  # last end-of-run status (stats, topics)
     fault: dict = field(default_factory=dict)   # the status that reported an error
+    safe: dict = field(default_factory=dict)    # the stick's latest safe-state report
 
     def tail(self, n: int = 3) -> str:
         try:

@@ -10,7 +10,8 @@ Two paths, tried in this order:
    (0.25 s or 2.3 s on these machines, ROS2_NOTES), which is why the local port comes first.
 
 A long-lived client (``nms estop --watch``, the experimenter's view) holds both open, so a
-stop costs no start-up and no discovery.
+stop costs no start-up and no discovery. Importing this module loads no numpy and no rclpy:
+a new process's start-up is part of the time to the safe state.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import os
 import socket
 import time
 
-from nms_msgs_py import ESTOP_TOPIC, estop_socket, STATUS_TOPIC
+# the contract module alone: this path must start fast (no numpy, no rclpy until DDS)
+from nms_msgs_py.contract import ESTOP_TOPIC, estop_socket, STATUS_TOPIC
 
 __all__ = ['EstopClient', 'EstopResult', 'send_estop']
 

@@ -1,0 +1,199 @@
+"""Emergency stop, end to end: every path is timed from the request's stamp to the first
+safe-state stick sample in the bag (its log time is when the recorder received it, so the
+figures include the wire), and the braking that follows is read from the bag too."""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from nms_msgs_py import STICK_STATE
+from nms_nodes import bag as B
+from nms_nodes.graph.roll_tracking import SAFE_STATE
+
+from test_safety import assert_no_orphans, finish, LONG, start_running
+
+pytestmark = pytest.mark.ros
+
+PERIOD_NS = 2_000_000  # 500 Hz
+ESTOP = [sys.executable, '-m', 'nms_nodes.cli', 'estop']
+
+
+def stick_log(bag: Path):
+    """(log time ns, record) of every stick state in the bag, in tick order."""
+    from rosbags.highlevel import AnyReader
+    from nms_msgs_py.cdr import records
+    out = []
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == '/nms/stick/state']
+        for _, t, raw in reader.messages(connections=conns):
+            for rec in records(raw, STICK_STATE.label, STICK_STATE.size):
+                out.append((t, rec.copy()))
+    out.sort(key=lambda tr: tr[1][0])
+    return np.array([t for t, _ in out]), np.array([r for _, r in out])
+
+
+def strings(bag: Path, topic: str) -> list[tuple[int, str]]:
+    from rosbags.highlevel import AnyReader
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [(t, reader.deserialize(raw, c.msgtype).data)
+                for c, t, raw in reader.messages(connections=conns)]
+
+
+def safe_tail(bag: Path):
+    """The safe-state samples: (log times ns, records); checks they are the end of the
+    recording, contiguous, flagged, and braked to rest within the servo's limits."""
+    t, rec = stick_log(bag)
+    S = STICK_STATE.index
+    flags = rec[:, S['status']].astype(int)
+    safe = np.flatnonzero(flags & SAFE_STATE)
+    assert len(safe) >= 2, 'no safe-state samples on the wire'
+    assert (np.diff(rec[:, 0]) == 1).all(), 'stick ticks not contiguous'
+    assert (safe == np.arange(safe[0], len(rec))).all(), 'safe samples are not the tail'
+    tail = rec[safe]
+    assert abs(tail[-1, S['xd_s']]) < 1e-3                       # at rest
+    acc = np.diff(tail[:, S['xd_s']]) * 500.0
+    assert np.abs(acc).max() <= 1000.0 * 1.001                   # acceleration limit
+    # published at the stick's rate on the wall clock, not in one burst
+    span = (t[safe][-1] - t[safe][0]) / (len(safe) - 1)
+    assert span > 0.5 * PERIOD_NS, f'safe samples {span / 1e6:.3f} ms apart'
+    return t[safe], tail
+
+
+def react_ns(bag: Path, stamp_ns: int) -> int:
+    t, _ = safe_tail(bag)
+    return int(t[0] - stamp_ns)
+
+
+@pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
+def test_estop_from_another_shell_within_a_second(tmp_path, domain_id, clock):
+    """nms estop: from before the command starts (its own start-up included) to the first
+    safe sample on the wire < 1 s; the stick acknowledges; the reason, with odd characters,
+    reaches the manifest unchanged; the braking is in the bag."""
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
+                         'nodes.stick_servo.rate_fault_fraction=1.0')
+    reason = 'hand slipped: "émergence" 100 % / test'
+    t_cmd = time.time_ns()
+    res = subprocess.run(ESTOP + ['--domain-id', str(domain_id), '--reason', reason],
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0, res.stderr
+    assert 'acknowledged' in res.stdout and 'stick_servo (pid' in res.stdout, res.stdout
+    rc, err = finish(proc)
+    assert rc == 1 and f'emergency stop: {reason}' in err and err.count('\n') == 1, err
+    bag = tmp_path / 'run01'
+    m = B.manifest(bag)
+    assert m['estop']['request_reason'] == reason
+    assert m['aborted'].endswith(f'emergency stop: {reason}')
+    total = react_ns(bag, t_cmd)
+    assert total < 1e9, f'{total / 1e6:.0f} ms from the command to the safe state'
+    # the request's own stamp: the part after start-up, also from the bag
+    assert react_ns(bag, m['estop']['request_stamp_ns']) < total
+    assert m['safe_state']['at_rest']
+    assert_no_orphans(tmp_path)
+
+
+def test_estop_watch_within_50_ms(tmp_path, domain_id):
+    """A long-lived client (nms estop --watch): Enter -> first safe sample < 50 ms."""
+    proc = start_running(tmp_path, domain_id, *LONG, 'clock=realtime',
+                         'nodes.stick_servo.rate_fault_fraction=1.0')
+    watch = subprocess.Popen(ESTOP + ['--domain-id', str(domain_id), '--watch'],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert 'stick servo connected' in watch.stdout.readline()
+        watch.stdin.write('\n')
+        watch.stdin.flush()
+        ack = watch.stdout.readline()
+        assert 'acknowledged' in ack, ack
+        watch.stdin.write('q\n')
+        watch.stdin.flush()
+        assert watch.wait(10) == 0
+    finally:
+        watch.kill()
+    rc, err = finish(proc)
+    assert rc == 1 and 'emergency stop: experimenter' in err, err
+    bag = tmp_path / 'run01'
+    stamp = B.manifest(bag)['estop']['request_stamp_ns']
+    assert react_ns(bag, stamp) < 50e6
+    assert_no_orphans(tmp_path)
+
+
+def test_estop_inside_the_stick_within_one_tick(tmp_path, domain_id):
+    """Real time, the 500 Hz loop busy: from the stick's reception of a stop to its first
+    safe sample published, less than one tick (the stick's own stamps); from the request's
+    stamp to that sample in the bag, less than two ticks (the port is read once per
+    executor return, at least once per tick) plus the recorder's reception."""
+    from nms_nodes.estop import send_estop
+    proc = start_running(tmp_path, domain_id, *LONG, 'clock=realtime',
+                         'nodes.stick_servo.rate_fault_fraction=1.0')
+    res = send_estop(domain_id, 'one tick')
+    assert res.path == 'the local e-stop port' and res.acks
+    finish(proc)
+    bag = tmp_path / 'run01'
+    safe = B.manifest(bag)['safe_state']
+    assert safe['first_safe_ns'] - safe['received_ns'] < PERIOD_NS
+    assert react_ns(bag, safe['request_stamp_ns']) < 2 * PERIOD_NS + 2_000_000
+    assert_no_orphans(tmp_path)
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
+def test_ctrl_c_and_sigterm_take_the_safety_path(tmp_path, domain_id, sig, clock):
+    """Ctrl-C (SIGINT) does what SIGTERM does: the stick is safe within a few ticks of the
+    signal (from the stop command's stamp, in the bag, to the first safe sample), the bag
+    is closed with the braking in it, the manifest says why, no node logs a traceback."""
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
+                         'nodes.stick_servo.rate_fault_fraction=1.0')
+    proc.send_signal(sig)
+    rc, err = finish(proc)
+    name = 'interrupted by SIGINT (Ctrl-C)' if sig == signal.SIGINT else 'terminated by SIGTERM'
+    assert rc == 1 and name in err, err
+    bag = tmp_path / 'run01'
+    m = B.manifest(bag)
+    assert name in m['aborted']
+    stops = [json.loads(d) for _, d in strings(bag, '/nms/control')]
+    stamp = [c for c in stops if c.get('cmd') == 'stop'][0]['stamp_ns']
+    assert react_ns(bag, stamp) < 10 * PERIOD_NS
+    for log in (tmp_path / 'logs').glob('*.log'):
+        text = log.read_text()
+        assert 'Traceback' not in text and 'FATAL' not in text, (log.name, text[-2000:])
+    assert 'ABORTED' in B.info(bag)
+    assert_no_orphans(tmp_path)
+
+
+def test_estop_with_nothing_on_the_domain(domain_id):
+    """Nothing to stop: one line saying so within a few seconds, exit 1."""
+    t0 = time.monotonic()
+    res = subprocess.run(ESTOP + ['--domain-id', str(domain_id)], capture_output=True,
+                         text=True, timeout=30)
+    assert res.returncode == 1
+    assert res.stderr.startswith('nothing stopped: no stick servo answered on ROS domain')
+    assert res.stderr.count('\n') == 1 and not res.stdout
+    assert time.monotonic() - t0 < 6.0
+
+
+def test_realtime_watchdog_safe_on_the_wire(tmp_path, domain_id):
+    """Real time: the arm stops answering. From its last moment received (the fault is
+    detectable from then) the stick sends one more state, then counts watchdog_cycles (8)
+    ticks without a moment: the first safe sample goes out 9 periods (18 ms) plus the
+    reaction later (< 19 ms, the stick's stamps), and reaches the bag within 25 ms (the
+    recorder's reception on a loaded machine adds up to a few ms); braked to rest."""
+    proc = start_running(tmp_path, domain_id, *LONG, 'clock=realtime',
+                         'nodes.stick_servo.watchdog_cycles=8',
+                         'nodes.stick_servo.rate_fault_fraction=1.0')
+    from test_safety import node_pids
+    os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
+    rc, err = finish(proc)
+    assert rc == 1 and 'watchdog: no pilot moment for 8 cycles' in err, err
+    bag = tmp_path / 'run01'
+    safe = B.manifest(bag)['safe_state']
+    assert safe['source'] == 'watchdog'
+    assert safe['first_safe_ns'] - safe['request_stamp_ns'] < 9 * PERIOD_NS + 1e6
+    assert react_ns(bag, safe['request_stamp_ns']) < 25e6
+    assert_no_orphans(tmp_path)
