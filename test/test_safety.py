@@ -215,10 +215,12 @@ def test_no_orphans_when_the_orchestrator_is_terminated_or_killed(tmp_path, doma
 
 def test_realtime_loop_missing_its_rate_aborts(tmp_path, domain_id):
     """Real time: the arm is slowed (SIGSTOP 8 ms / SIGCONT 6 ms, so it misses about half the
-    cycles but never the watchdog's 8 in a row); rate supervision stops the run: safe state,
-    one-line reason, no orphans."""
+    cycles); rate supervision stops the run: safe state on the wire, one-line reason, no
+    orphans."""
+    # the watchdog relaxed: on a loaded host a stop of the arm can outlast 8 cycles, and it
+    # is the rate guard this test is about
     proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
-                         'measure_s=600.0')
+                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=100')
     arm = node_pids(tmp_path)['arm_plant']
     t_end = time.monotonic() + 20.0
     try:
@@ -271,3 +273,39 @@ def test_exit_deadline_ends_a_process_stuck_with_the_gil():
                          timeout=60)
     assert res.returncode == -signal.SIGALRM, (res.returncode, res.stderr)
     assert 'Timeout' in res.stderr and '<string>' in res.stderr, res.stderr
+
+
+def test_lockstep_never_loses_records_with_a_slow_recorder(tmp_path, domain_id):
+    """Lock-step with one message per record (block_ticks=1) and the recorder starved
+    (stopped 30 ms of every 40): the graph is paced by the recorder, so nothing is lost and
+    the data are exactly the reference's, however slow the reader (issue: 1 305 records
+    were lost on a slow host before the pacing)."""
+    from nms_nodes.graph import reference_simulation
+    proc = start(tmp_path, domain_id, 'runs=1', 'run_in_s=0.5', 'measure_s=12.0',
+                 'block_ticks=1')
+    wait_for(lambda: running(tmp_path, proc), 60, 'the run to start')
+    rec = node_pids(tmp_path)['recorder']
+    try:
+        while proc.poll() is None:  # the fault being injected
+            os.kill(rec, signal.SIGSTOP)
+            time.sleep(0.03)
+            os.kill(rec, signal.SIGCONT)
+            time.sleep(0.01)
+    except ProcessLookupError:
+        pass
+    finally:
+        try:
+            os.kill(rec, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    rc, err = finish(proc, 300)
+    assert rc == 0, err
+    m = B.manifest(tmp_path / 'run01')
+    assert m['records_lost'] == 0
+    assert all(t['count'] == t['expected'] and t['messages'] == t['count']
+               for t in m['topics'].values()), m['topics']
+    ref = reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'])
+    got = B.read_records(tmp_path / 'run01')
+    for topic in ref:
+        assert (ref[topic] == got[topic]).all(), topic
+    assert_no_orphans(tmp_path)
