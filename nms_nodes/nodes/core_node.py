@@ -54,6 +54,7 @@ class CoreNode(StatusReporter, Node):
                                                     qos_profile(tp.qos))
                      for tp in self.published}
         self.layouts = {tp.name: tp.layout for tp in TOPICS}
+        self.planned: dict[str, int] = {}  # records of the run by topic (set at prepare)
         # data go as raw CDR both ways: no Python message objects per sample
         self._encode = {tp.name: MultiArrayEncoder(tp.layout.label, tp.layout.size)
                         for tp in self.published}
@@ -114,6 +115,7 @@ class CoreNode(StatusReporter, Node):
             if prio or self.sched != 'SCHED_OTHER':
                 self.sched = realtime_priority(prio)
             self.counts = {tp.name: 0 for tp in self.published}
+            self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks'])) for tp in TOPICS}
             self.blocker = Blocker({k: int(b) for k, b in cmd.get('blocks', {}).items()},
                                    int(cmd['n_ticks']))
             self.prepare(cmd)
@@ -154,9 +156,10 @@ class CoreNode(StatusReporter, Node):
             t0 = time.perf_counter()
             try:
                 out = []
+                planned = self.planned.get(topic, 0)
                 for rec in records(raw, layout.label, layout.size):
-                    rec = rec.copy()
-                    if not self.received(topic, rec):
+                    # past the run's last tick: the stick's safe samples, not for the cores
+                    if rec[0] >= planned or not self.received(topic, rec := rec.copy()):
                         continue
                     out += self.core.offer(topic, rec)
             except Exception as exc:  # a lost/reordered sample or a model fault ends the run
