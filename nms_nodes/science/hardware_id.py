@@ -1,0 +1,538 @@
+"""Hardware identification of SPEC A5: maximum likelihood with a Kalman filter per recording
+(the filter-error method), its Cramer-Rao bound, the rejection rule, and the design check
+that K_e and K_c are not identifiable with the test signal.
+
+Estimation model (SPEC A2, A5), continuous time, states
+``[x_m, x_l, xd_l, q_c, q_w, qd_w]``, known inputs ``[x_s, xd_s, q_e]``:
+
+    B_m x_m'  = m_max (q_c + q_w) - K_e (x_m - x_l)
+    I_a x_l'' = K_e (x_m - x_l) - K_pec x_l - m_s
+    m_s       = K_c (x_l - x_s) + B_c (x_l' - x_s') + v            (output, v white)
+    tau_q q_c' = K_q q_e - q_c
+    q_w'' + 2 zeta_w omega_w q_w' + omega_w^2 q_w = omega_w^2 w      (w white)
+
+Discretised exactly at the record's rate: x_s on each step is the cubic Hermite
+interpolant of the samples and their derivative (5-point central differences of the
+measured x_s), xd_s is its derivative (so the two inputs are one consistent trajectory),
+q_e is linear over the step (first-order hold); w's covariance over a step by Van Loan.
+The Kalman filter starts from the deviation state 0 with the stationary covariance (the
+data are deviations: each signal less its mean over the window's first 0.2 s) and gives
+the exact Gaussian likelihood from its innovations e_k and their variances S_k:
+
+    -log L = 1/2 sum_k (log 2 pi S_k + e_k^2 / S_k).
+
+The predicted covariance is propagated until it is stationary to 1e-12 (relative), then the
+steady gain is used. Fisher scoring with Levenberg-Marquardt step control maximises L over
+B_m, I_a, K_pec, B_c, K_q, tau_q (K_e, K_c fixed); the sensitivities of e_k and S_k are
+central differences, computed for all parameters in one batched filter pass. The Fisher
+information of the innovations,
+
+    F_ij = sum_k de_k/dth_i de_k/dth_j / S_k + 1/2 dS_k/dth_i dS_k/dth_j / S_k^2,
+
+is the scoring matrix, and its inverse the Cramer-Rao covariance of each estimate.
+
+Noise [choice, documented in :class:`~nms_nodes.science.perturbation.NoiseModel`]: SPEC's
+w = 2 Nm and v = 0.1 Nm are sds per 500 Hz sample of m_max w and of v. Read so, the bound
+of one recording of subject 3 (:func:`design_bound`, printed by bench/hardware_id_mc.py)
+lies below SPEC A2's run-to-run sigma for every parameter (B_m, K_pec, B_c, I_a), as it
+must (the run-to-run spread also holds the real change with the offset force), and is of
+its order for B_c and I_a, whose spread is mostly estimation noise. Read as the sd of the
+coloured moment m_max q_w instead (2 Nm), the bound on K_pec and B_m exceeds that spread.
+statsmodels' state-space MLEModel would serve the filtering (its Cython Kalman filter takes
+a time-varying state intercept for known inputs) but not this estimator: it is discrete
+time only (the discretisation above stays ours), fits by quasi-Newton on the likelihood
+without Fisher scoring, and brings pandas and patsy; it is not a dependency.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import linalg, signal
+
+from nms_nodes.errors import IdentificationError
+from nms_nodes.science.params import ArmParams, RATE_HZ
+from nms_nodes.science.perturbation import (coloured_ss, NoiseModel, poly_hold, van_loan)
+
+#: SPEC A5: estimated per recording (K_e and K_c fixed).
+FREE = ('B_m', 'I_a', 'K_pec', 'B_c', 'K_q', 'tau_q')
+#: All model parameters (for the identifiability check).
+ALL = FREE + ('K_e', 'K_c')
+#: SPEC A5: a recording is rejected if any of these is negative.
+MUST_BE_POSITIVE = ('B_m', 'I_a', 'K_pec', 'B_c', 'tau_q')
+UNITS = {'B_m': 'Nm s/rad', 'I_a': 'kg m^2', 'K_pec': 'Nm/rad', 'B_c': 'Nm s/rad',
+         'K_q': '1', 'tau_q': 's', 'K_e': 'Nm/rad', 'K_c': 'Nm/rad'}
+#: Generic start (not any subject's values): the fit finds its own way.
+START = {'B_m': 0.4, 'I_a': 0.06, 'K_pec': 7.0, 'B_c': 10.0, 'K_q': 1.0, 'tau_q': 0.08,
+         'K_e': 30.0, 'K_c': 300.0}
+#: SPEC A5 data window around the test signal (s) and the mean-subtraction span (s).
+BEFORE_S, AFTER_S, MEAN_S = 0.2, 0.1, 0.2
+
+
+@dataclass(frozen=True)
+class Window:
+    """Estimator input (SPEC A5): signals from BEFORE_S before the test signal to AFTER_S
+    after it, each less its mean over the first MEAN_S. x_s (rad), v_s (rad/s, derivative
+    of the measured x_s), m_s (Nm), q_e (1); rate_hz (Hz)."""
+
+    x_s: np.ndarray
+    v_s: np.ndarray
+    m_s: np.ndarray
+    q_e: np.ndarray
+    rate_hz: float = RATE_HZ
+
+    def __len__(self) -> int:
+        return len(self.m_s)
+
+
+def derivative(x, rate_hz: float) -> np.ndarray:
+    """d/dt of a sampled signal (per s): 5-point central differences (relative error
+    (w h)^4 / 30: 3e-4 at 150 rad/s and 500 Hz), 3-point then one-sided at the ends."""
+    x = np.asarray(x, float)
+    v = np.gradient(x, 1.0 / rate_hz, edge_order=2)
+    v[2:-2] = (x[:-4] - 8 * x[1:-3] + 8 * x[3:-1] - x[4:]) * rate_hz / 12.0
+    return v
+
+
+def data_window(x_s, m_s, q_e, rate_hz: float, start: int, stop: int, *,
+                before_s: float = BEFORE_S, after_s: float = AFTER_S,
+                mean_s: float = MEAN_S) -> Window:
+    """Cut SPEC A5's window from whole-test signals (n,): ``start``/``stop`` are the sample
+    indices of the test signal's first sample and of the first sample after it."""
+    x_s, m_s, q_e = (np.asarray(a, float) for a in (x_s, m_s, q_e))
+    n = len(x_s)
+    if len(m_s) != n or len(q_e) != n:
+        raise IdentificationError(f'signals differ in length: x_s {n}, m_s {len(m_s)}, '
+                                  f'q_e {len(q_e)}')
+    a, b = start - int(round(before_s * rate_hz)), stop + int(round(after_s * rate_hz))
+    if a < 0 or b > n or stop <= start:
+        raise IdentificationError(f'window [{a}, {b}) does not fit a recording of {n} '
+                                  f'samples (test signal [{start}, {stop}))')
+    v = derivative(x_s, rate_hz)[a:b]
+    k = int(round(mean_s * rate_hz))
+    out = [s[a:b] - s[a:a + k].mean() for s in (x_s, m_s, q_e)]
+    return Window(out[0], v, out[1], out[2], rate_hz)
+
+
+# --- the model, discretised ------------------------------------------------------------------
+
+def continuous_model(p: dict, m_max: float = 40.0):
+    """(A, B, G, C, D) of the estimation model (module text) for parameter mapping p."""
+    Bm, Ia, Kp, Bc, Ke, Kc = (p[k] for k in ('B_m', 'I_a', 'K_pec', 'B_c', 'K_e', 'K_c'))
+    Kq, tq = p['K_q'], p['tau_q']
+    Aw, Gw = coloured_ss(p.get('omega_w', 2 * np.pi), p.get('zeta_w', 0.75))
+    A = np.zeros((6, 6))
+    A[0, 0], A[0, 1], A[0, 3], A[0, 4] = -Ke / Bm, Ke / Bm, m_max / Bm, m_max / Bm
+    A[1, 2] = 1.0
+    A[2, 0], A[2, 1], A[2, 2] = Ke / Ia, -(Ke + Kp + Kc) / Ia, -Bc / Ia
+    A[3, 3] = -1.0 / tq
+    A[4:, 4:] = Aw
+    B = np.zeros((6, 3))
+    B[2, 0], B[2, 1] = Kc / Ia, Bc / Ia
+    B[3, 2] = Kq / tq
+    G = np.zeros((6, 1))
+    G[4:] = Gw
+    C = np.array([[0.0, Kc, Bc, 0.0, 0.0, 0.0]])
+    D = np.array([[-Kc, -Bc, 0.0]])
+    return A, B, G, C, D
+
+
+def _hold_matrices(h: float):
+    """T_i (3 x 6), i = 0..3: coefficients of tau^i / i! of the inputs [x_s, xd_s, q_e] on
+    a step, from the hold values p = [x_k, v_k, x_k+1, v_k+1, q_k, q_k+1] (cubic Hermite
+    for x_s and its derivative for xd_s, linear for q_e)."""
+    a2 = np.array([-3.0, -2.0 * h, 3.0, -h]) / h ** 2          # tau^2 coefficient of x_s
+    a3 = np.array([2.0, h, -2.0, h]) / h ** 3                  # tau^3
+    T = np.zeros((4, 3, 6))
+    T[0, 0, 0], T[1, 0, 1] = 1.0, 1.0
+    T[2, 0, :4], T[3, 0, :4] = 2 * a2, 6 * a3
+    T[0, 1, 1] = 1.0
+    T[1, 1, :4], T[2, 1, :4] = 2 * a2, 6 * a3
+    T[0, 2, 4] = 1.0
+    T[1, 2, 4], T[1, 2, 5] = -1.0 / h, 1.0 / h
+    return T
+
+
+@dataclass(frozen=True)
+class Discrete:
+    """x_k+1 = Phi x_k + Gamma p_k + w_k (cov Q); y_k = C x_k + D u_k + v_k (var R);
+    the prior of x_0: mean X0 u_0 (the equilibrium with the first inputs), covariance P0."""
+
+    Phi: np.ndarray
+    Gamma: np.ndarray
+    Q: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    R: float
+    P0: np.ndarray
+    X0: np.ndarray
+
+
+#: [choice] sd of the initial state's deviation from the equilibrium with the first inputs,
+#: beyond what the noise explains (x_m, x_l rad; xd_l rad/s; q_c; q_w, qd_w none): the known
+#: inputs before the window (the activation's wander in the run-in, the stick moving in
+#: admittance) leave the arm off that equilibrium.
+PRIOR_SD = (0.02, 0.02, 0.5, 0.02, 0.0, 0.0)
+
+
+def discretize(p: dict, noise: NoiseModel, rate_hz: float, m_max: float = 40.0, *,
+               prior_sd=PRIOR_SD) -> Discrete:
+    """The estimation model at rate_hz; raises FloatingPointError if it is unstable (no
+    stationary prior: a physically impossible parameter set, e.g. I_a < 0). The prior of
+    the first state is the noise's stationary covariance plus ``prior_sd`` squared."""
+    h = 1.0 / rate_hz
+    p = dict(p, omega_w=noise.omega_w, zeta_w=noise.zeta_w)
+    A, B, G, C, D = continuous_model(p, m_max)
+    Phi, *M = poly_hold(A, B, h, 3)
+    T = _hold_matrices(h)
+    Gamma = sum(Mi @ Ti for Mi, Ti in zip(M, T))
+    Q = van_loan(A, G, noise.w_intensity(m_max), h)
+    if not np.all(np.isfinite(Phi)) or np.max(np.abs(np.linalg.eigvals(Phi))) >= 1.0:
+        raise FloatingPointError('unstable model')
+    P0 = linalg.solve_discrete_lyapunov(Phi, Q)
+    P0 = 0.5 * (P0 + P0.T) + np.diag(np.square(prior_sd))
+    return Discrete(Phi, Gamma, Q, C, D, noise.v_sd ** 2, P0, -np.linalg.solve(A, B))
+
+
+def hold_values(win: Window) -> np.ndarray:
+    """(N - 1, 6) hold values p_k of each step (see :func:`_hold_matrices`)."""
+    x, v, q = win.x_s, win.v_s, win.q_e
+    return np.column_stack([x[:-1], v[:-1], x[1:], v[1:], q[:-1], q[1:]])
+
+
+def innovations(models: list[Discrete], win: Window, *, tol: float = 1e-12,
+                offset: bool = True):
+    """Kalman-filter innovations of one window under several models at once.
+
+    Returns e (B, N) (Nm) and S (B, N) (Nm^2). With ``offset`` the innovations are those
+    of m_s less a constant offset, the one that maximises the likelihood (generalised
+    least squares on the filter's response to a unit step in m_s: innovations are linear
+    in the data). Subtracting each signal's mean over the first 0.2 s (SPEC A5) leaves
+    m_s off the model's equilibrium by what the wander of q_w and of the activation made
+    of that mean; no state of the model can hold a constant for 3 s.
+
+    The covariance recursion runs until every model's predicted covariance is stationary
+    (relative change < tol), then the gain is held: the result is the exact likelihood's
+    to that tolerance. From there the filter is
+    time-invariant and runs mode by mode (``scipy.signal.lfilter`` on the eigenvectors of
+    Phi - K C; step by step if they are ill-conditioned).
+    """
+    nb, N = len(models), len(win)
+    Phi = np.stack([m.Phi for m in models])
+    Gam = np.stack([m.Gamma for m in models])
+    Q = np.stack([m.Q for m in models])
+    C = np.stack([m.C[0] for m in models])                     # (B, n)
+    D = np.stack([m.D[0] for m in models])                     # (B, 3)
+    R = np.array([m.R for m in models])
+    P = np.stack([m.P0 for m in models])
+    n = Phi.shape[1]
+    U = np.column_stack([win.x_s, win.v_s, win.q_e])           # (N, 3)
+    d = win.m_s[None, :] - D @ U.T                             # (B, N): y - D u
+    drive = np.zeros((nb, N, n))
+    drive[:, :-1] = hold_values(win) @ np.transpose(Gam, (0, 2, 1))   # (B, N - 1, n)
+    x0 = np.stack([m.X0 for m in models]) @ U[0]
+    if offset:   # the same filters on a unit step in m_s, no inputs, from rest
+        e, S = _filter(Phi, np.concatenate([d, np.ones((nb, N))]),
+                       np.concatenate([drive, np.zeros_like(drive)]),
+                       np.concatenate([x0, np.zeros_like(x0)]), C, Q, R, P, tol)
+        e, g, S = e[:nb], e[nb:], S[:nb]
+        delta = np.sum(e * g / S, axis=1) / np.sum(g * g / S, axis=1)
+        return e - delta[:, None] * g, S
+    return _filter(Phi, d, drive, x0, C, Q, R, P, tol)
+
+
+def _filter(Phi, d, drive, x0, C, Q, R, P, tol):
+    """Innovations (nd, N) and variances of data rows d (nd, N) -- nd a multiple of the
+    nb models, row i under model i % nb -- with drives (nd, N, n) and start states x0."""
+    nb, n = Phi.shape[0], Phi.shape[1]
+    nd, N = d.shape
+    PhiT = np.transpose(Phi, (0, 2, 1))
+    S = np.empty((nb, N))
+    K = np.empty((nb, N, n))
+    k_ss = N
+    for k in range(N):
+        PC = (P @ C[:, :, None])[:, :, 0]
+        S[:, k] = np.sum(C * PC, axis=1) + R
+        K[:, k] = (Phi @ PC[:, :, None])[:, :, 0] / S[:, k, None]
+        Pn = Phi @ P @ PhiT + Q - S[:, k, None, None] * K[:, k, :, None] * K[:, k, None, :]
+        if np.max(np.abs(Pn - P)) <= tol * np.max(np.abs(P)):
+            k_ss = k + 1
+            break
+        P = Pn
+    S[:, k_ss:] = S[:, k_ss - 1:k_ss]
+    K[:, k_ss:] = K[:, k_ss - 1:k_ss]
+    rep = nd // nb
+    PhiR, CR, KR = (np.concatenate([a] * rep) for a in (Phi, C, K))
+    e = np.empty((nd, N))
+    x = x0.copy()
+    for k in range(min(k_ss, N)):
+        e[:, k] = d[:, k] - np.sum(CR * x, axis=1)
+        x = (PhiR @ x[:, :, None])[:, :, 0] + drive[:, k] + KR[:, k] * e[:, k, None]
+    S = np.concatenate([S] * rep)
+    if k_ss >= N:
+        return e, S
+    for b in range(nd):    # time-invariant from k_ss: x+ = F x + drive + K d, e = d - C x
+        Kb = KR[b, k_ss]
+        F = PhiR[b] - np.outer(Kb, CR[b])
+        u = drive[b, k_ss:] + np.outer(d[b, k_ss:], Kb)       # (M, n): input at step k
+        lam, V = np.linalg.eig(F)
+        if np.linalg.cond(V) < 1e6:
+            z0 = np.linalg.solve(V, x[b].astype(complex))
+            w = np.linalg.solve(V, u.T.astype(complex))         # (n, M)
+            z = np.empty_like(w)
+            for i in range(n):   # z_k = lam z_k-1 + w_k-1, z at k_ss given
+                zi, _ = signal.lfilter([1.0], [1.0, -lam[i]], w[i, :-1],
+                                       zi=[lam[i] * z0[i]])
+                z[i, 0] = z0[i]
+                z[i, 1:] = zi
+            xs = np.real(V @ z).T                                # (M, n)
+        else:
+            xs = np.empty((N - k_ss, n))
+            xk = x[b]
+            for j in range(N - k_ss):
+                xs[j] = xk
+                xk = F @ xk + u[j]
+        e[b, k_ss:] = d[b, k_ss:] - xs @ CR[b]
+    return e, S
+
+
+def neg_log_likelihood(e: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """-log L of the innovations (per model, last axis is time)."""
+    return 0.5 * np.sum(np.log(2 * np.pi * S) + e * e / S, axis=-1)
+
+
+# --- the estimator ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Config:
+    """Estimator settings: the fixed parameters (SPEC A5: K_e = 30, K_c = 300; m_max = 40),
+    the noise model, the free parameters, their start, and the iteration limits."""
+
+    fixed: dict = field(default_factory=lambda: {'K_e': 30.0, 'K_c': 300.0})
+    m_max: float = 40.0
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    free: tuple = FREE
+    start: dict = field(default_factory=lambda: dict(START))
+    max_iter: int = 40
+    rel_step: float = 1e-5      # central-difference step, relative to the typical value
+    tol: float = 1e-7           # stop when the predicted decrease of -log L is below this
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One recording's estimate: values and Cramer-Rao sds of ``names`` (natural units),
+    correlations at the bound, -log L, the mean normalised innovation e^2/S (1 if the
+    noise model fits), iterations, and SPEC A5's acceptance."""
+
+    names: tuple
+    values: np.ndarray
+    sd: np.ndarray
+    corr: np.ndarray
+    nll: float
+    nis: float
+    iterations: int
+    converged: bool
+
+    def value(self, name: str) -> float:
+        return float(self.values[self.names.index(name)])
+
+    def sd_of(self, name: str) -> float:
+        return float(self.sd[self.names.index(name)])
+
+    @property
+    def rejected_because(self) -> str | None:
+        return rejection(dict(zip(self.names, self.values)))
+
+    @property
+    def accepted(self) -> bool:
+        return self.rejected_because is None
+
+
+def rejection(values: dict) -> str | None:
+    """SPEC A5's rule: why a recording's estimate is rejected (a negative B_m, I_a, K_pec,
+    B_c or tau_q), or None if it is accepted."""
+    bad = [f'{k}={values[k]:.4g}' for k in MUST_BE_POSITIVE if k in values and values[k] < 0]
+    return f'negative {", ".join(bad)}' if bad else None
+
+
+class _Problem:
+    """Likelihood of one window as a function of the free parameters (batched)."""
+
+    def __init__(self, win: Window, cfg: Config, free: tuple, base: dict):
+        self.win, self.cfg, self.free = win, cfg, tuple(free)
+        self.base = dict(base)
+        self.scale = np.array([abs(cfg.start.get(n, 1.0)) or 1.0 for n in self.free])
+
+    def models(self, thetas):
+        out = []
+        for th in thetas:
+            p = dict(self.base, **dict(zip(self.free, th)))
+            out.append(discretize(p, self.cfg.noise, self.win.rate_hz, self.cfg.m_max))
+        return out
+
+    def evaluate(self, theta, derivatives: bool):
+        """(nll, e, S, de (p, N), dS (p, N)); nll = inf for an impossible model."""
+        th = np.asarray(theta, float)
+        steps = self.cfg.rel_step * self.scale
+        thetas = [th]
+        if derivatives:
+            for i, s in enumerate(steps):
+                for sg in (1.0, -1.0):
+                    t = th.copy()
+                    t[i] += sg * s
+                    thetas.append(t)
+        try:
+            with np.errstate(all='raise'):
+                e, S = innovations(self.models(thetas), self.win)
+        except (FloatingPointError, np.linalg.LinAlgError, ValueError):
+            return np.inf, None, None, None, None
+        if not (np.all(np.isfinite(e)) and np.all(S > 0)):
+            return np.inf, None, None, None, None
+        nll = float(neg_log_likelihood(e[0], S[0]))
+        if not derivatives:
+            return nll, e[0], S[0], None, None
+        de = (e[1::2] - e[2::2]) / (2 * steps[:, None])
+        dS = (S[1::2] - S[2::2]) / (2 * steps[:, None])
+        return nll, e[0], S[0], de, dS
+
+
+def scoring(e, S, de, dS):
+    """(gradient of -log L, Fisher information) from innovations and their sensitivities."""
+    g = de @ (e / S) + 0.5 * dS @ (1.0 / S - e * e / S ** 2)
+    F = (de / S) @ de.T + 0.5 * (dS / S ** 2) @ dS.T
+    return g, 0.5 * (F + F.T)
+
+
+def identify(win: Window, cfg: Config = Config()) -> Estimate:
+    """SPEC A5 maximum-likelihood estimate of one recording (module text).
+
+    Levenberg-Marquardt on Fisher scoring: step (F + lam diag F) d = -g, accepted if -log L
+    falls (then lam / 3), else lam * 4; stops when the predicted decrease g.d / 2 < tol.
+    The sds are the square roots of diag F^-1 at the optimum.
+    """
+    free = tuple(cfg.free)
+    base = dict(START, **cfg.fixed)
+    prob = _Problem(win, cfg, free, base)
+    th = np.array([cfg.start[n] for n in free], float)
+    nll, e, S, de, dS = prob.evaluate(th, True)
+    if not np.isfinite(nll):
+        raise IdentificationError(f'the start {dict(zip(free, th))} gives no likelihood')
+    lam, it, converged = 1e-3, 0, False
+    for it in range(1, cfg.max_iter + 1):
+        g, F = scoring(e, S, de, dS)
+        dF = np.diag(F).copy()
+        while True:
+            try:
+                d = -np.linalg.solve(F + lam * np.diag(dF), g)
+            except np.linalg.LinAlgError:
+                lam *= 4.0
+                continue
+            nll_t = prob.evaluate(th + d, False)[0]
+            if nll_t < nll:
+                break
+            lam *= 4.0
+            if lam > 1e8:
+                break
+        pred = -0.5 * float(g @ d)
+        if lam > 1e8:
+            converged = pred < 1e3 * cfg.tol
+            break
+        th = th + d
+        lam = max(lam / 3.0, 1e-9)
+        nll, e, S, de, dS = prob.evaluate(th, True)
+        if pred < cfg.tol:
+            converged = True
+            break
+    g, F = scoring(e, S, de, dS)
+    cov = np.linalg.pinv(F)
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    corr = cov / np.outer(sd, sd)
+    return Estimate(free, th, sd, corr, nll, float(np.mean(e * e / S)), it, converged)
+
+
+def fisher_at(win: Window, values: dict, cfg: Config = Config(), free=FREE) -> np.ndarray:
+    """Fisher information (scoring matrix) of one window at the given parameter values."""
+    prob = _Problem(win, cfg, tuple(free), dict(START, **cfg.fixed, **values))
+    th = np.array([values[n] for n in free], float)
+    nll, e, S, de, dS = prob.evaluate(th, True)
+    if not np.isfinite(nll):
+        raise IdentificationError(f'no likelihood at {values}')
+    return scoring(e, S, de, dS)[1]
+
+
+# --- design: what the test signal can identify ---------------------------------------------
+
+@dataclass(frozen=True)
+class Bound:
+    """Cramer-Rao bound of one recording (expected Fisher information, averaged over
+    simulated recordings): names, true values, sds, correlations, and the condition number
+    of the scaled information (relative sds: F scaled by the values)."""
+
+    names: tuple
+    values: np.ndarray
+    sd: np.ndarray
+    corr: np.ndarray
+    condition: float
+
+    def text(self) -> str:
+        lines = [f'  {"param":6s} {"value":>9s} {"CR sd":>10s} {"sd %":>8s}']
+        for n, v, s in zip(self.names, self.values, self.sd):
+            lines.append(f'  {n:6s} {v:9.4g} {s:10.4g} {100 * s / abs(v):7.1f}%')
+        lines.append(f'  condition of the relative information: {self.condition:.3g}')
+        return '\n'.join(lines)
+
+
+def truth_values(arm: ArmParams, K_q: float, tau_q: float) -> dict:
+    """Estimation-model values of a model subject (K_q as the calibrated q_e sees it:
+    see :func:`expected_K_q`)."""
+    return {'B_m': arm.B_m, 'I_a': arm.I_a, 'K_pec': arm.K_pec, 'B_c': arm.B_c, 'K_q': K_q,
+            'tau_q': tau_q, 'K_e': arm.K_e, 'K_c': arm.K_c}
+
+
+def expected_K_q(arm: ArmParams) -> float:
+    """K_q the estimator should find for a model subject calibrated isometrically: the
+    calibration makes q_e the held moment / m_max, which with the stick fixed is
+    q_m / (1 + K_pec / K_c) (the skin and the parallel elastic take a share), so
+    q_m = (1 + K_pec / K_c) q_e at low frequency, whatever the subject's own K_q."""
+    return 1.0 + arm.K_pec / arm.K_c
+
+
+def design_bound(windows: list[Window], values: dict, cfg: Config = Config(),
+                 free=ALL) -> Bound:
+    """Cramer-Rao bound per recording from the Fisher information averaged over
+    ``windows`` (simulated recordings of one model subject at ``values``) -- with
+    ``free = ALL`` it shows whether K_e and K_c could be estimated too."""
+    free = tuple(free)
+    F = np.mean([fisher_at(w, values, replace(cfg, fixed={}), free) for w in windows],
+                axis=0)
+    th = np.array([values[n] for n in free])
+    cov = np.linalg.pinv(F)
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    Fr = F * np.outer(th, th)
+    return Bound(free, th, sd, cov / np.outer(sd, sd), float(np.linalg.cond(Fr)))
+
+
+# --- summaries (SPEC A5's report) ----------------------------------------------------------
+
+def summarize(estimates: list[Estimate]) -> dict:
+    """Per parameter over the accepted estimates: mean, sigma_(n-1), the Cramer-Rao sd
+    (root mean square of the recordings' sds) and n accepted (SPEC A5's report)."""
+    acc = [e for e in estimates if e.accepted]
+    if not acc:
+        return {}
+    names = acc[0].names
+    V = np.array([e.values for e in acc])
+    SD = np.array([e.sd for e in acc])
+    return {n: {'mean': float(V[:, i].mean()),
+                'sigma': float(V[:, i].std(ddof=1)) if len(acc) > 1 else float('nan'),
+                'cr_sd': float(np.sqrt(np.mean(SD[:, i] ** 2))), 'n': len(acc)}
+            for i, n in enumerate(names)}
+
+
+def by_offset(estimates: list[Estimate], offsets) -> dict:
+    """SPEC A5's per-offset-force averages: {offset: summarize(accepted at that offset)}."""
+    out = {}
+    for f in sorted(set(float(o) for o in offsets)):
+        out[f] = summarize([e for e, o in zip(estimates, offsets) if float(o) == f])
+    return out
