@@ -3,7 +3,7 @@
 from glob import glob
 import os
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 package_name = 'nms_nodes'
 
@@ -17,16 +17,18 @@ def _requirements():
 setup(
     name=package_name,
     version='0.1.0',
-    packages=[package_name, package_name + '.science', package_name + '.nodes', 'nms_msgs_py'],
+    packages=find_packages(include=[package_name, package_name + '.*', 'nms_msgs_py']),
+    package_data={package_name: ['py.typed'], 'nms_msgs_py': ['py.typed']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config/experiments', glob('config/experiments/*.yaml')),
         ('share/' + package_name + '/config/subjects', glob('config/subjects/*.yaml')),
-        ('share/' + package_name + '/config/nodes', glob('config/nodes/*.yaml')),
     ],
     install_requires=_requirements(),
-    extras_require={'test': ['pytest==9.2.0', 'hypothesis==6.155.2']},
+    # ruff and mypy run as tests (test/test_lint.py), so the one test command covers them
+    extras_require={'test': ['pytest==9.2.0', 'hypothesis==6.155.2', 'ruff==0.17.7',
+                             'mypy==2.4.1']},
     zip_safe=True,
     maintainer='nms maintainers',
     maintainer_email='maintainers@users.noreply.nms.example',

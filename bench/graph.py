@@ -50,7 +50,7 @@ def experiment(out: Path, *sets, may_abort: bool = False) -> dict:
     return json.loads(manifest.read_text())
 
 
-PING = r'''
+PING = r"""
 import sys, time
 import numpy as np
 import rclpy
@@ -92,7 +92,7 @@ while time.monotonic() - t0 < 60 and (role == 'b' or len(rtt) < n):
 if role == 'a':
     r = 1e3 * np.array(rtt[100:])  # the first round trips include discovery warm-up
     print(f'{np.percentile(r, 50):.4f} {np.percentile(r, 99):.4f} {r.max():.4f} {len(rtt)}')
-'''
+"""
 
 
 def ping_pong(n: int = 5000) -> tuple[float, float, float, float]:

@@ -4,6 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+__all__ = ['ARM_STATE', 'CONTROL_TOPIC', 'CONTROLLER_STATE', 'CORE_NODES', 'DATA_QOS',
+           'DATA_TOPICS', 'DISPLAY_STATE', 'estop_socket', 'ESTOP_TOPIC', 'EXPORT_COLUMNS',
+           'Field', 'FLOAT64_MULTI_ARRAY', 'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES',
+           'NODE_NAMES', 'PILOT_COMMAND', 'QosSpec', 'RECORDER_PROGRESS_TOPIC', 'STATUS_TOPIC',
+           'STICK_STATE', 'STRING', 'Topic', 'topic_by_name', 'TOPICS']
+
 FLOAT64_MULTI_ARRAY = 'std_msgs/msg/Float64MultiArray'
 
 #: The node processes of the roll-tracking graph (SPEC A6), in start order. CORE_NODES run
@@ -32,6 +38,7 @@ class Layout:
     fields: tuple[Field, ...]
     doc: str = ''
     index: dict[str, int] = field(init=False, repr=False, compare=False)
+    _slices: dict[str, slice] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         names = [f.name for f in self.fields]

@@ -9,6 +9,8 @@ import numpy as np
 from nms_msgs_py.contract import Layout
 from nms_nodes.errors import RecordsError
 
+__all__ = ['from_data', 'records_to_arrays', 'signals_from_records', 'to_data']
+
 
 def to_data(record: np.ndarray) -> array.array:
     """Record (float64, shape (layout.size,)) -> ``array('d')``, which rclpy takes as is."""
@@ -49,6 +51,7 @@ def signals_from_records(recs: dict, columns=None) -> dict[str, np.ndarray]:
     cols = {}
     for col, topic, fld in wanted:
         layout = topic_by_name(topic).layout
+        assert layout is not None  # export columns are data topics
         rows = np.asarray(recs[topic][:n])
         if not np.array_equal(rows[:, 0], np.arange(n)):
             raise RecordsError(f'{topic}: ticks not contiguous')

@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 import sys
 
+__all__ = ['build_parser', 'entry', 'main']
+
 
 def _experiment(args) -> int:
     from nms_nodes.orchestrator import run_experiment
@@ -158,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser('bag', help='inspect and export recorded bags')
     bsub = b.add_subparsers(dest='bag_command', required=True)
     x = bsub.add_parser('export', help='signals as .npz or .csv (SI units, one row per tick)',
-                        description='Export a run\'s signals, one row per tick, SI units: '
+                        description="Export a run's signals, one row per tick, SI units: "
                         + _export_columns() + '. The format follows --out: .npz (arrays by '
                         'name, units in the file) or .csv (a units comment line, a header).')
     x.add_argument('bag', help='a run directory (runNN)')
@@ -171,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_bag_repair)
     s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
                        'into its safe state')
-    s.add_argument('--domain-id', type=int, required=True, help='the experiment\'s '
+    s.add_argument('--domain-id', type=int, required=True, help="the experiment's "
                    'ROS_DOMAIN_ID (printed when the graph connects)')
     s.add_argument('--reason', default='experimenter',
                    help='why (recorded unchanged in the run manifest)')

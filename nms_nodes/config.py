@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 import random
 import re
+import sys
 
 import yaml
 
@@ -20,6 +21,10 @@ from nms_msgs_py import NODE_NAMES
 from nms_nodes.errors import ConfigError
 from nms_nodes.science import params as P
 from nms_nodes.science.multisine import SPEC_A6, WINDOW_S
+
+__all__ = ['config_dir', 'default_node_parameters', 'Experiment', 'EXPERIMENT_KEYS',
+           'load_experiment', 'load_subject', 'load_yaml', 'node_parameters', 'parse_override',
+           'pick_domain_id', 'resolve_subject_path', 'write_params_file']
 
 
 def config_dir() -> Path:
@@ -30,7 +35,7 @@ def config_dir() -> Path:
     here = Path(__file__).resolve().parent.parent / 'config'
     if here.is_dir():
         return here
-    for prefix in [os.sys.prefix] + os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+    for prefix in [sys.prefix] + os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
         cand = Path(prefix) / 'share' / 'nms_nodes' / 'config'
         if prefix and cand.is_dir():
             return cand
@@ -256,13 +261,14 @@ def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
         if typ is bool:
             value = _bool(where, key, value)
         elif typ in (int, float):
-            lo, hi = rng
+            lo, hi = rng  # type: ignore[misc]
             value = _number(where, key, value, lo, hi, integer=typ is int)
         elif typ is str:
             if not isinstance(value, str):
                 raise ConfigError(f'{where}: {key} must be a string, got {value!r}')
             if rng is not None and value not in rng:
-                raise ConfigError(f'{where}: {key}={value!r} must be one of {", ".join(rng)}')
+                raise ConfigError(f'{where}: {key}={value!r} must be one of '
+                                  f'{", ".join(map(str, rng))}')
         elif typ is dict:
             if not isinstance(value, dict):
                 raise ConfigError(f'{where}: {key} must be a mapping, got {value!r}')

@@ -17,6 +17,10 @@ from nms_nodes.science import params as P
 from nms_nodes.science.models import ADMITTANCE, POSITION
 from nms_nodes.science.multisine import Multisine
 
+__all__ = ['arm_params', 'controller_params', 'delay_error', 'i1_signal', 'i2_signal',
+           'MIN_DELAY_SAMPLES', 'pilot_params', 'roll_params', 'servo_mode', 'Spec', 'SPECS',
+           'stick_params', 'validate']
+
 
 @dataclass(frozen=True)
 class Spec:

@@ -30,6 +30,11 @@ from nms_nodes.science.multisine import Multisine
 from nms_nodes.science.params import (ArmParams, ControllerParams, PilotParams, RollParams,
                                       StickParams, Subject)
 
+__all__ = ['ACCEL_LIMIT', 'ARM_T', 'ArmCore', 'block_sizes', 'Blocker', 'CMD_T', 'ControllerCore',
+           'Cores', 'CTRL_T', 'DISP_T', 'lead_ticks', 'make_cores', 'MOMENT_LIMIT',
+           'MOMENT_RATE_LIMIT', 'PilotCore', 'POSITION_LIMIT', 'RunSpec', 'SAFE_STATE', 'simulate',
+           'StageSignal', 'STICK_T', 'StickCore', 'VELOCITY_LIMIT']
+
 STICK_T, ARM_T, CTRL_T = '/nms/stick/state', '/nms/arm/state', '/nms/controller/state'
 CMD_T, DISP_T = '/nms/pilot/command', '/nms/display/state'
 
@@ -175,8 +180,8 @@ class StickCore:
         hold = ServoModel.of(self.p, 1)
         self.servo = ServoModel(hold.a0, hold.a1, 0.0, hold.b_u)
         self.step_map = Rk4Map(stick_ss(self.servo), self.run.h)
-        hold = float(self.x[0])
-        self.u = StageSignal(lambda t: np.full_like(t, hold), self.run.h)
+        x_hold = float(self.x[0])
+        self.u = StageSignal(lambda t: np.full_like(t, x_hold), self.run.h)
         self.i1 = StageSignal(None, self.run.h)
         self.safe_state = True
 

@@ -5,6 +5,8 @@ import sys
 from nms_nodes.nodes.core_node import CoreNode
 from nms_nodes.nodes.process import run
 
+__all__ = ['main', 'PilotDisplayNode']
+
 
 class PilotDisplayNode(CoreNode):
     NODE = 'pilot_display'

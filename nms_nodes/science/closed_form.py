@@ -14,6 +14,9 @@ import numpy as np
 from nms_nodes.science.params import (ArmParams, ControllerParams, PilotParams, RollParams,
                                       StickParams, Subject)
 
+__all__ = ['arm_terms', 'H_e_H_x', 'internal_model', 'pilot_response', 'responses', 'Responses',
+           'roll_response', 'stick_impedance']
+
 
 def _lead_lag(s, gain, tau_l, tau_i):
     return gain * (1.0 + tau_l * s) / (1.0 + tau_i * s)

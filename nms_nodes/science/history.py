@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+__all__ = ['HermiteHistory']
+
 
 def _hermite(y0, y1, d0, d1, s: float, h: float):
     """Cubic Hermite value and derivative at fraction s of a step h (d0, d1 scaled by h)."""

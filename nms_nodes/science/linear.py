@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ['lead_lag', 'rk4_stages', 'Rk4Map', 'STAGE_C', 'StateSpace']
+
 #: RK4 stage times as fractions of the step.
 STAGE_C = (0.0, 0.5, 0.5, 1.0)
 
@@ -95,12 +97,12 @@ class Rk4Map:
         n, m = ss.A.shape[0], ss.B.shape[1]
         self.n, self.m, self.p = n, m, ss.C.shape[0]
         cols = np.eye(n + 4 * m)
-        xn, ys = [], []
+        x_cols, y_cols = [], []
         for col in cols:  # exact: the map is linear, so its columns are responses to units
             x1, y, _ = rk4_stages(ss, col[:n], col[n:].reshape(4, m), h)
-            xn.append(x1)
-            ys.append(y.ravel())
-        xn, ys = np.array(xn).T, np.array(ys).T
+            x_cols.append(x1)
+            y_cols.append(y.ravel())
+        xn, ys = np.array(x_cols).T, np.array(y_cols).T
         self.Phi, self.Gamma = xn[:, :n].copy(), xn[:, n:].copy()
         self.Psi, self.Omega = ys[:, :n].copy(), ys[:, n:].copy()
 

@@ -14,6 +14,9 @@ from nms_nodes.science.linear import lead_lag, StateSpace
 from nms_nodes.science.params import ArmParams, ControllerParams, PilotParams, RollParams
 from nms_nodes.science.params import StickParams
 
+__all__ = ['ADMITTANCE', 'arm_stick_ss', 'controller_ss', 'pilot_ss', 'POSITION', 'remnant_gain',
+           'roll_ss', 'ServoModel', 'stick_ss']
+
 ADMITTANCE, POSITION = 0, 1
 
 

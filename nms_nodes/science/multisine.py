@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+__all__ = ['Multisine', 'SPEC_A6', 'spec_i1', 'spec_i2', 'WINDOW_S']
+
 #: Measurement window (s): 4096 samples at 50 Hz.
 WINDOW_S = 81.92
 

@@ -9,6 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 import math
 
+__all__ = ['ArmParams', 'check_subject_values', 'ControllerParams', 'HARDWARE', 'LEVER_M',
+           'PilotParams', 'RATE_HZ', 'REMNANT_KEYS', 'RollParams', 'SOFTWARE', 'STICK_NAMES',
+           'StickParams', 'STICKS', 'Subject', 'subject_from_values', 'SUBJECT_KEYS',
+           'UNSTABLE_COLUMNS']
+
 #: Servo and simulation rate (SPEC A1).
 RATE_HZ = 500.0
 

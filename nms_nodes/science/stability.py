@@ -18,6 +18,8 @@ from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, p
                                       roll_ss, ServoModel)
 from nms_nodes.science.params import RollParams, StickParams, Subject
 
+__all__ = ['closed_loop', 'connect', 'pade', 'Stability']
+
 
 def pade(delay: float, order: int) -> StateSpace:
     """Pade approximant of e^{-s delay}: u = [v, v'], y = [v_delayed, d/dt v_delayed]."""
