@@ -6,7 +6,6 @@ console shows progress and, in real time, the loop's quality."""
 
 import json
 import os
-from pathlib import Path
 import pty
 import subprocess
 import sys
