@@ -328,14 +328,16 @@ def pick_domain_id() -> int:
 # ------------------------------------------------------------------- node parameter files
 def node_parameters(exp: Experiment) -> dict[str, dict]:
     """ROS parameters of every node (``node: ros__parameters:`` content), overrides applied."""
+    from nms_nodes import node_params as NP
     v, s, st = exp.values, exp.subject_values, exp.stick
     tab = SPEC_A6
     arm_keys = ('I_a', 'B_m', 'K_pec', 'B_c', 'K_e', 'K_c')
     stick_keys = {'mass_kg': st.mass, 'spring_N_m': st.spring, 'damping_Ns_m': st.damping,
                   'lever_m': st.lever}
+    arm_default, roll = P.ArmParams(0.0, 0.0, 0.0, 0.0), P.RollParams()
     params = {
         'stick_servo': {
-            'rate_hz': v['rate_hz'], 'mode': 'admittance', **stick_keys,
+            **NP.own_defaults('stick_servo'), 'rate_hz': v['rate_hz'], **stick_keys,
             'position_limit_deg': math.degrees(st.position_limit),
             'velocity_limit_deg_s': math.degrees(st.velocity_limit),
             'moment_limit_Nm': st.moment_limit,
@@ -343,17 +345,16 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'moment_rate_limit_Nm_s': st.moment_rate_limit,
             'servo_bandwidth_hz': st.servo_bandwidth / (2 * math.pi),
             'servo_zeta': st.servo_zeta,
-            'watchdog_cycles': 8, 'rate_fault_fraction': 0.25,
-            'lockstep_watchdog_s': 2.0, 'tick_spin_us': 200.0,
             'i1_enabled': v['disturbance_i1'], 'i1_window_s': WINDOW_S,
             'i1_k': [int(r[0]) for r in tab], 'i1_phase_rad': [r[1] for r in tab],
             'i1_amp_N': [r[2] for r in tab],
         },
-        'arm_plant': {'rate_hz': v['rate_hz'], **{k: s[k] for k in arm_keys}, 'm_max': 40.0},
+        'arm_plant': {'rate_hz': v['rate_hz'], **{k: s[k] for k in arm_keys},
+                      'm_max': arm_default.m_max},
         'nms_controller': {
             'rate_hz': v['rate_hz'],
             **{k: s[k] for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL', 'tau_nI', 'dt_n')},
-            **{f'im_{k}': s[k] for k in arm_keys}, 'im_m_max': 40.0,
+            **{f'im_{k}': s[k] for k in arm_keys}, 'im_m_max': arm_default.m_max,
             **{f'im_{k}': val for k, val in stick_keys.items()},
             'motor_noise_std': exp.subject.pilot.motor_noise,
         },
@@ -363,12 +364,12 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'remnant': bool(exp.subject.pilot.remnant),
             'remnant_std': exp.subject.pilot.remnant_std,
             'remnant_corner': exp.subject.pilot.remnant_corner,
-            'K_a': 2.0, 'tau_a': 0.5,
+            'K_a': roll.K_a, 'tau_a': roll.tau_a,
             'i2_enabled': v['disturbance_i2'], 'i2_window_s': WINDOW_S,
             'i2_k': [int(r[3]) for r in tab], 'i2_phase_rad': [r[4] for r in tab],
             'i2_amp_deg': [r[5] for r in tab],
         },
-        'recorder': {'storage': 'mcap'},
+        'recorder': NP.own_defaults('recorder'),
     }
     for node, sec in v['nodes'].items():
         for key, value in sec['ros__parameters'].items():
@@ -376,7 +377,6 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
                 raise ConfigError(f'nodes.{node}: unknown parameter {key!r} (have: '
                                   f'{", ".join(params[node])})')
             params[node][key] = value
-    from nms_nodes import node_params as NP
     for node, values in params.items():
         try:
             params[node] = NP.validate(node, values)

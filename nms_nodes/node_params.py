@@ -24,13 +24,16 @@ __all__ = ['arm_params', 'controller_params', 'delay_error', 'i1_signal', 'i2_si
 
 @dataclass(frozen=True)
 class Spec:
-    """One parameter: type ('double', 'int', 'bool', 'string', 'double[]', 'int[]'), range."""
+    """One parameter: type ('double', 'int', 'bool', 'string', 'double[]', 'int[]'), range,
+    and its default where it is the node's own (not derived from the experiment, the subject
+    or the science layer's parameter classes)."""
 
     type: str
     doc: str
     lo: float | None = None
     hi: float | None = None
     choices: tuple[str, ...] | None = None
+    default: object = None
 
 
 def _sub(key: str, prefix: str = '', doc: str = '') -> tuple[str, Spec]:
@@ -39,6 +42,11 @@ def _sub(key: str, prefix: str = '', doc: str = '') -> tuple[str, Spec]:
 
 
 _RATE = ('rate_hz', Spec('double', 'servo/simulation rate (Hz)', 100.0, 2000.0))
+
+
+def own_defaults(node: str) -> dict:
+    """The node's own parameter defaults (the ones the table above holds)."""
+    return {k: sp.default for k, sp in SPECS[node].items() if sp.default is not None}
 _ARM = ('I_a', 'B_m', 'K_pec', 'B_c', 'K_e', 'K_c')
 _STICK = {
     'mass_kg': Spec('double', 'stick mass at the grip (kg), SPEC A1', 0.05, 50.0),
@@ -61,7 +69,7 @@ def _multisine(name: str, amp_key: str, amp_unit: str):
 SPECS: dict[str, dict[str, Spec]] = {
     'stick_servo': dict([_RATE], **{
         'mode': Spec('string', 'admittance (simulated stick) or position (follow x_cmd)',
-                     choices=('admittance', 'position')),
+                     choices=('admittance', 'position'), default='admittance'),
         **_STICK,
         'position_limit_deg': Spec('double', 'end stops, +- (deg), SPEC A1', 1.0, 22.0),
         'velocity_limit_deg_s': Spec('double', 'rate limit (deg/s)', 1.0, 2000.0),
@@ -71,16 +79,16 @@ SPECS: dict[str, dict[str, Spec]] = {
         'servo_bandwidth_hz': Spec('double', 'position-mode loop bandwidth (Hz)', 1.0, 200.0),
         'servo_zeta': Spec('double', 'position-mode loop damping ratio', 0.1, 5.0),
         'watchdog_cycles': Spec('int', 'realtime: cycles without a pilot moment before the '
-                                'safe state', 1, 100),
+                                'safe state', 1, 100, default=8),
         'rate_fault_fraction': Spec('double', 'realtime: fraction of late cycles in any 1 s '
                                     'that stops the run (the loop misses its rate)', 0.01,
-                                    1.0),
+                                    1.0, default=0.25),
         'lockstep_watchdog_s': Spec('double', 'lockstep: seconds without a pilot moment '
-                                    'before the safe state', 0.1, 600.0),
+                                    'before the safe state', 0.1, 600.0, default=2.0),
         'tick_spin_us': Spec('double', 'realtime: the pace-maker sleeps until this long '
                              'before each tick and polls the clock for the rest (us; 0: '
                              'sleeps to the tick), so that its wake-up latency does not '
-                             'become period jitter', 0.0, 500.0),
+                             'become period jitter', 0.0, 500.0, default=200.0),
         **_multisine('i1', 'amp_N', 'N at the grip'),
     }),
     'arm_plant': dict([_RATE, *(_sub(k) for k in _ARM)], **{
@@ -100,7 +108,8 @@ SPECS: dict[str, dict[str, Spec]] = {
         'tau_a': Spec('double', 'roll lag tau_a (s), SPEC A4', 0.01, 10.0),
         **_multisine('i2', 'amp_deg', 'deg'),
     }),
-    'recorder': {'storage': Spec('string', 'bag storage plugin', choices=('mcap',))},
+    'recorder': {'storage': Spec('string', 'bag storage plugin', choices=('mcap',),
+                                 default='mcap')},
 }
 
 
