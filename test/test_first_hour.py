@@ -102,7 +102,8 @@ def test_progress_lines_and_bar():
 @pytest.mark.ros
 def test_runs_are_numbered_from_one_and_the_manifest_says_what_ran(tmp_path, domain_id):
     """run01 on disk is run 1 in the manifest and the logs; the summary is made from the
-    settings (not the file's description); --quiet prints only the final line."""
+    settings (not the file's description); --quiet prints only the final line and the
+    start-up warnings of what makes the run unidentifiable."""
     res = subprocess.run(NMS + ['experiment', '--out', str(tmp_path), '--quiet',
                                 '--set', f'domain_id={domain_id}', '--set', 'runs=1',
                                 '--set', 'stick=2', '--set', 'subject=subject4',
@@ -110,7 +111,11 @@ def test_runs_are_numbered_from_one_and_the_manifest_says_what_ran(tmp_path, dom
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.splitlines() == [f'1 run(s) recorded in {tmp_path}: run01']
-    assert res.stderr == ''
+    # what makes the run unidentifiable is said at start-up (not by nms identify afterwards)
+    warnings = res.stderr.splitlines()
+    assert warnings and all(w.startswith('warning: ') for w in warnings), res.stderr
+    assert any('measure_s=1 is shorter than one period of the disturbances (81.92 s)' in w
+               for w in warnings), warnings
     m = json.loads((tmp_path / 'run01' / 'manifest.json').read_text())
     assert m['run'] == 1 and m['run_name'] == 'run01' and m['runs'] == 1
     assert m['summary'].startswith('roll_tracking, subject4_stick2, stick 2 (no spring), 1 '

@@ -15,6 +15,7 @@ import json
 import os
 from pathlib import Path
 import signal
+import sys
 import time
 
 from nms_msgs_py import CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC
@@ -66,8 +67,10 @@ class Orchestrator:
 
     ``progress``: 'auto' | 'bar' | 'lines' | 'none' (see :class:`RunProgress`)."""
 
-    def __init__(self, exp: C.Experiment, out: Path, *, echo=print, progress: str = 'none'):
+    def __init__(self, exp: C.Experiment, out: Path, *, echo=print, progress: str = 'none',
+                 warn=None):
         self.exp, self.out, self.echo, self.progress_mode = exp, Path(out), echo, progress
+        self.warn = warn or (lambda text: print(text, file=sys.stderr, flush=True))
         self.params = C.node_parameters(exp)
         self.procs: dict[str, Proc] = {}
         self.node = None
@@ -78,6 +81,9 @@ class Orchestrator:
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
         check_out_dir(self.out)
+        from nms_nodes.design import identifiability_problems
+        for text in identifiability_problems(self.exp):  # say so before, not after, the run
+            self.warn(f'warning: {text}')
         profile = self.out / 'params' / 'fastdds.xml'
         profile.write_text(FASTDDS_PROFILE)
         env = ros_env(self.exp.values['domain_id'], profile)
