@@ -14,15 +14,33 @@ __all__ = ['build_parser', 'entry', 'main']
 
 
 def _experiment(args) -> int:
+    from nms_nodes.config import config_dir, describe_keys
+    from nms_nodes.errors import ConfigError
+    if args.help_config:
+        print(describe_keys())
+        return 0
+    if not args.out:
+        raise ConfigError('experiment: --out DIR is required (the run directory)')
     from nms_nodes.orchestrator import run_experiment
     path = args.file
     if path is None:
-        from nms_nodes.config import config_dir
         path = config_dir() / 'experiments' / 'roll_tracking.yaml'
     progress = 'none' if args.quiet else args.progress
     echo = (lambda *a, **k: None) if args.quiet else print
     bags = run_experiment(path, Path(args.out), args.set, echo=echo, progress=progress)
     print(f'{len(bags)} run(s) recorded in {args.out}: ' + ', '.join(b.name for b in bags))
+    return 0
+
+
+def _config_check(args) -> int:
+    from nms_nodes.config import load_experiment, node_parameters
+    exp = load_experiment(args.file, args.set)  # everything an experiment validates
+    node_parameters(exp)
+    from nms_nodes.orchestrator.manifest import run_summary
+    print(f'{args.file}: valid ({run_summary(exp)})')
+    from nms_nodes.design import identifiability_problems
+    for text in identifiability_problems(exp):
+        print(f'warning: {text}')
     return 0
 
 
@@ -111,7 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser('experiment', help='run an experiment file through the node graph')
     e.add_argument('file', nargs='?', help='experiment YAML (default: the shipped '
                    'roll_tracking.yaml)')
-    e.add_argument('--out', required=True, help='output directory (one bag per run)')
+    e.add_argument('--out', help='output directory (one bag per run); required to run')
+    e.add_argument('--help-config', action='store_true', help='print every key of the '
+                   'experiment file and every node parameter, with type, range and default')
     e.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a key (repeatable), e.g. runs=2, stick=3, clock=realtime, '
                    'nodes.stick_servo.position_limit_deg=20. Keys: ' + _keys())
@@ -120,6 +140,14 @@ def build_parser() -> argparse.ArgumentParser:
                    '(auto)')
     e.add_argument('--quiet', action='store_true', help='print only the final line and errors')
     e.set_defaults(func=_experiment)
+    c = sub.add_parser('config', help='experiment files')
+    csub = c.add_subparsers(dest='config_command', required=True)
+    cc = csub.add_parser('check', help='validate an experiment file (and --set overrides) '
+                         'without running it; say what would make it unidentifiable')
+    cc.add_argument('file', help='experiment YAML')
+    cc.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='override a key as for nms experiment')
+    cc.set_defaults(func=_config_check)
     g = sub.add_parser('design', help='how precise an identification can be, before running '
                        'it (Cramer-Rao bound)')
     gsub = g.add_subparsers(dest='analysis', required=True)

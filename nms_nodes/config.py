@@ -166,7 +166,7 @@ EXPERIMENT_KEYS = {
     'measure_s': (float, WINDOW_S, (0.02, 3600.0), 'measurement window (s)'),
     'rate_hz': (float, P.RATE_HZ, (100.0, 2000.0), 'servo/simulation rate (Hz)'),
     'clock': (str, 'lockstep', ('lockstep', 'realtime'), 'lockstep: deterministic, fast'),
-    'seed': (int, 1, (0, 2 ** 31 - 1), 'base seed; run r uses seed + r'),
+    'seed': (int, 1, (0, 2 ** 31 - 1), 'base seed; run k (run01 is 1) uses seed + k - 1'),
     'remnant': (bool, True, None, 'pilot remnant (and motor noise) on'),
     'disturbance_i1': (bool, True, None, 'multisine moment on the stick (SPEC A6)'),
     'disturbance_i2': (bool, True, None, 'multisine at the controlled-system input'),
@@ -209,6 +209,34 @@ class Experiment:
     @property
     def h(self) -> float:
         return 1.0 / self.values['rate_hz']
+
+
+def describe_keys() -> str:
+    """Every experiment key and node parameter: type, range or choices, default, meaning
+    (``nms experiment --help-config``)."""
+    from nms_nodes import node_params as NP
+    lines = ['Experiment keys (top level of the experiment file, or --set KEY=VALUE):']
+    for key, (typ, default, rng, doc) in EXPERIMENT_KEYS.items():
+        if typ is dict:
+            continue
+        allowed = (f'[{rng[0]}, {rng[1]}]' if typ in (int, float) and rng
+                   else f'one of {", ".join(map(str, rng))}' if rng else 'any')
+        lines.append(f'  {key} ({typ.__name__}, {allowed}, default {default!r}): {doc}')
+    lines.append('')
+    lines.append('Node parameters (nodes: NODE: ros__parameters: KEY, or --set '
+                 'nodes.NODE.KEY=VALUE); defaults of the default experiment:')
+    defaults = default_node_parameters()
+    for node, specs in NP.SPECS.items():
+        lines.append(f'  {node}:')
+        for key, sp in specs.items():
+            allowed = (f'[{sp.lo:g}, {sp.hi:g}]' if sp.lo is not None
+                       else f'one of {", ".join(sp.choices)}' if sp.choices else '')
+            value = defaults[node][key]
+            shown = (f'{len(value)} values' if isinstance(value, list) and len(value) > 4
+                     else repr(value))
+            lines.append(f'    {key} ({sp.type}{", " + allowed if allowed else ""}, default '
+                         f'{shown}): {sp.doc}')
+    return '\n'.join(lines)
 
 
 def parse_override(text: str) -> tuple[str, object]:

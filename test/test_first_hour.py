@@ -144,3 +144,34 @@ def test_realtime_quality_reaches_the_console(tmp_path, domain_id):
         assert set(miss) == {'start_s', 'end_s', 'moment_late'}
     # a real-time run ends braked to rest on the wire
     assert m['safe_state']['source'] == 'end of run' and m['safe_state']['at_rest']
+
+
+def test_help_config_documents_every_key(capsys):
+    """nms experiment --help-config: every experiment key and node parameter with its type,
+    range and default (issue 15)."""
+    from nms_nodes.node_params import SPECS
+    assert cli.main(['experiment', '--help-config']) == 0
+    out = capsys.readouterr().out
+    for key in EXPERIMENT_KEYS:
+        if key != 'nodes':
+            assert f'\n  {key} (' in out, key
+    for node, specs in SPECS.items():
+        assert f'\n  {node}:' in out
+        for key in specs:
+            assert f'\n    {key} (' in out, (node, key)
+    assert 'runs (int, [1, 1000], default 8)' in out
+    assert 'watchdog_cycles (int, [1, 100], default 8)' in out
+
+
+def test_config_check_validates_without_running(tmp_path, capsys):
+    from nms_nodes.config import config_dir
+    path = str(config_dir() / 'experiments' / 'roll_tracking.yaml')
+    assert cli.main(['config', 'check', path]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f'{path}: valid (roll_tracking, subject3_stick1, stick 1')
+    assert cli.main(['config', 'check', path, '--set', 'measure_s=10']) == 0
+    assert 'warning: measure_s=10 is shorter than one period' in capsys.readouterr().out
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('runs: many\n')
+    assert 'bad.yaml: runs must be a number' in one_line_exit_2(capsys, ['config', 'check',
+                                                                         str(bad)])
