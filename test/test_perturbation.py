@@ -112,7 +112,7 @@ def test_van_loan_and_holds_against_closed_form():
 @pytest.fixture(scope='module')
 def quiet():
     """Subject 3, no noise at all, offset +6 N: the deterministic response."""
-    nz = pt.NoiseModel(w_sd=0.0, v_sd=0.0)
+    nz = pt.NoiseModel(qw_sd=0.0, v_sd=0.0)
     sub = pt.ModelSubject(P.ArmParams(**P.HARDWARE[3]), activation_sd=0.0, noise=nz)
     rec = pt.simulate_test(sub, pt.TestSpec(0, 6.0, 1, 0), np.random.default_rng(2),
                            cardiac=False)

@@ -32,12 +32,20 @@ information of the innovations,
 is the scoring matrix, and its inverse the Cramer-Rao covariance of each estimate.
 
 Noise [choice, documented in :class:`~nms_nodes.science.perturbation.NoiseModel`]: SPEC's
-w = 2 Nm and v = 0.1 Nm are sds per 500 Hz sample of m_max w and of v. Read so, the bound
-of one recording of subject 3 (:func:`design_bound`, printed by bench/hardware_id_mc.py)
-lies below SPEC A2's run-to-run sigma for every parameter (B_m, K_pec, B_c, I_a), as it
-must (the run-to-run spread also holds the real change with the offset force), and is of
-its order for B_c and I_a, whose spread is mostly estimation noise. Read as the sd of the
-coloured moment m_max q_w instead (2 Nm), the bound on K_pec and B_m exceeds that spread.
+w = 2 Nm is the sd of the coloured moment m_max q_w (at any rate), v = 0.1 Nm the sd of
+the moment's measurement noise per 500 Hz sample. Read so, the bound of one recording of
+subject 3 (:func:`design_bound`, printed by bench/hardware_id_mc.py --design) is a quarter
+to a third of SPEC A2's run-to-run sigma for B_m and K_pec (which also change with the
+offset force), and tau_q's sd is of the order of its value: the EMG path is hard to pin
+down in one recording. Read as 2 Nm per 500 Hz sample of m_max w, the bound is
+2-5 % of that sigma: the spread of I_a, a rigid body's inertia, would then be 40 times
+what the data allow.
+
+The model has no likelihood where it is unstable: I_a, B_m or tau_q <= 0 (a negative
+tau_q makes q_c grow e^(t/|tau_q|)-fold over the window), so those estimates stay
+positive and SPEC's rule rejects, in practice, a negative K_pec or B_c; it is applied
+to all five as SPEC states it.
+
 statsmodels' state-space MLEModel would serve the filtering (its Cython Kalman filter takes
 a time-varying state intercept for known inputs) but not this estimator: it is discrete
 time only (the discretisation above stays ours), fits by quasi-Newton on the likelihood
@@ -66,6 +74,11 @@ UNITS = {'B_m': 'Nm s/rad', 'I_a': 'kg m^2', 'K_pec': 'Nm/rad', 'B_c': 'Nm s/rad
 #: Generic start (not any subject's values): the fit finds its own way.
 START = {'B_m': 0.4, 'I_a': 0.06, 'K_pec': 7.0, 'B_c': 10.0, 'K_q': 1.0, 'tau_q': 0.08,
          'K_e': 30.0, 'K_c': 300.0}
+#: Coarse grid of starts (its best points; others at START): the likelihood has
+#: local maxima when the muscle's corner K_e / B_m, the skin-limb resonance or the EMG's lag
+#: start far off.
+GRID = {'B_m': (0.15, 0.3, 0.6, 1.2), 'I_a': (0.03, 0.06, 0.12), 'B_c': (5.0, 10.0, 15.0),
+        'tau_q': (0.02, 0.1, 0.4)}
 #: SPEC A5 data window around the test signal (s) and the mean-subtraction span (s).
 BEFORE_S, AFTER_S, MEAN_S = 0.2, 0.1, 0.2
 
@@ -314,9 +327,12 @@ class Config:
     noise: NoiseModel = field(default_factory=NoiseModel)
     free: tuple = FREE
     start: dict = field(default_factory=lambda: dict(START))
-    max_iter: int = 40
+    max_iter: int = 60
     rel_step: float = 1e-5      # central-difference step, relative to the typical value
-    tol: float = 1e-7           # stop when the predicted decrease of -log L is below this
+    tol: float = 1e-4           # stop when the predicted decrease of -log L is below this
+    grid: dict = field(default_factory=lambda: dict(GRID))
+    n_starts: int = 3           # the start and the grid's best points, probed in turn
+    probe_iter: int = 6
 
 
 @dataclass(frozen=True)
@@ -371,29 +387,52 @@ class _Problem:
             out.append(discretize(p, self.cfg.noise, self.win.rate_hz, self.cfg.m_max))
         return out
 
-    def evaluate(self, theta, derivatives: bool):
-        """(nll, e, S, de (p, N), dS (p, N)); nll = inf for an impossible model."""
-        th = np.asarray(theta, float)
-        steps = self.cfg.rel_step * self.scale
-        thetas = [th]
-        if derivatives:
-            for i, s in enumerate(steps):
-                for sg in (1.0, -1.0):
-                    t = th.copy()
-                    t[i] += sg * s
-                    thetas.append(t)
+    def _run(self, thetas):
         try:
-            with np.errstate(all='raise'):
+            with np.errstate(over='raise', invalid='raise', divide='raise'):
                 e, S = innovations(self.models(thetas), self.win)
         except (FloatingPointError, np.linalg.LinAlgError, ValueError):
-            return np.inf, None, None, None, None
+            return None, None
         if not (np.all(np.isfinite(e)) and np.all(S > 0)):
-            return np.inf, None, None, None, None
-        nll = float(neg_log_likelihood(e[0], S[0]))
+            return None, None
+        return e, S
+
+    def evaluate(self, theta, derivatives: bool):
+        """(nll, e, S, de (p, N), dS (p, N)); nll = inf for an impossible model (unstable:
+        e.g. I_a, B_m or tau_q <= 0). Central differences, one-sided next to that edge."""
+        th = np.asarray(theta, float)
+        steps = self.cfg.rel_step * self.scale
         if not derivatives:
-            return nll, e[0], S[0], None, None
-        de = (e[1::2] - e[2::2]) / (2 * steps[:, None])
-        dS = (S[1::2] - S[2::2]) / (2 * steps[:, None])
+            e, S = self._run([th])
+            if e is None:
+                return np.inf, None, None, None, None
+            return float(neg_log_likelihood(e[0], S[0])), e[0], S[0], None, None
+        thetas = [th]
+        for i, s in enumerate(steps):
+            for sg in (1.0, -1.0):
+                t = th.copy()
+                t[i] += sg * s
+                thetas.append(t)
+        e, S = self._run(thetas)
+        if e is None:                       # some neighbour is impossible: one by one
+            e0, S0 = self._run([th])
+            if e0 is None:
+                return np.inf, None, None, None, None
+            runs = [self._run([t]) for t in thetas[1:]]
+            e = np.empty((len(thetas), len(e0[0])))
+            S = np.empty_like(e)
+            e[0], S[0] = e0[0], S0[0]
+            for j, (ej, Sj) in enumerate(runs):
+                e[j + 1], S[j + 1] = (ej[0], Sj[0]) if ej is not None else (e0[0], S0[0])
+            ok = np.array([r[0] is not None for r in runs]).reshape(-1, 2)
+            span = ok.sum(axis=1).astype(float)
+            if np.any(span == 0):
+                return np.inf, None, None, None, None
+        else:
+            span = np.full(len(steps), 2.0)
+        nll = float(neg_log_likelihood(e[0], S[0]))
+        de = (e[1::2] - e[2::2]) / (span * steps)[:, None]
+        dS = (S[1::2] - S[2::2]) / (span * steps)[:, None]
         return nll, e[0], S[0], de, dS
 
 
@@ -404,22 +443,13 @@ def scoring(e, S, de, dS):
     return g, 0.5 * (F + F.T)
 
 
-def identify(win: Window, cfg: Config = Config()) -> Estimate:
-    """SPEC A5 maximum-likelihood estimate of one recording (module text).
-
-    Levenberg-Marquardt on Fisher scoring: step (F + lam diag F) d = -g, accepted if -log L
-    falls (then lam / 3), else lam * 4; stops when the predicted decrease g.d / 2 < tol.
-    The sds are the square roots of diag F^-1 at the optimum.
-    """
-    free = tuple(cfg.free)
-    base = dict(START, **cfg.fixed)
-    prob = _Problem(win, cfg, free, base)
-    th = np.array([cfg.start[n] for n in free], float)
+def _lm(prob: _Problem, th, cfg: Config, max_iter: int):
+    """Levenberg-Marquardt on Fisher scoring from th: (th, nll, e, S, de, dS, it, ok)."""
     nll, e, S, de, dS = prob.evaluate(th, True)
     if not np.isfinite(nll):
-        raise IdentificationError(f'the start {dict(zip(free, th))} gives no likelihood')
+        return th, np.inf, None, None, None, None, 0, False
     lam, it, converged = 1e-3, 0, False
-    for it in range(1, cfg.max_iter + 1):
+    for it in range(1, max_iter + 1):
         g, F = scoring(e, S, de, dS)
         dF = np.diag(F).copy()
         while True:
@@ -428,22 +458,57 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
             except np.linalg.LinAlgError:
                 lam *= 4.0
                 continue
-            nll_t = prob.evaluate(th + d, False)[0]
-            if nll_t < nll:
+            if prob.evaluate(th + d, False)[0] < nll or lam > 1e8:
                 break
             lam *= 4.0
-            if lam > 1e8:
-                break
         pred = -0.5 * float(g @ d)
-        if lam > 1e8:
+        if lam > 1e8:               # no step lowers -log L: at the optimum to rounding
             converged = pred < 1e3 * cfg.tol
             break
-        th = th + d
+        nll_n, e_n, S_n, de_n, dS_n = prob.evaluate(th + d, True)
+        if not np.isfinite(nll_n):  # the step's neighbours leave the model's domain
+            lam *= 4.0
+            continue
+        th, nll, e, S, de, dS = th + d, nll_n, e_n, S_n, de_n, dS_n
         lam = max(lam / 3.0, 1e-9)
-        nll, e, S, de, dS = prob.evaluate(th, True)
         if pred < cfg.tol:
             converged = True
             break
+    return th, nll, e, S, de, dS, it, converged
+
+
+def identify(win: Window, cfg: Config = Config()) -> Estimate:
+    """SPEC A5 maximum-likelihood estimate of one recording (module text).
+
+    Starts: ``cfg.start`` and the ``cfg.n_starts - 1`` best points of the coarse
+    ``cfg.grid`` (by -log L, one batched filter pass; the same grid for every recording).
+    From each, ``cfg.probe_iter`` iterations of Levenberg-Marquardt on Fisher scoring --
+    step (F + lam diag F) d = -g, accepted if -log L falls (then lam / 3), else lam * 4 --
+    and the best goes on until the predicted decrease g.d / 2 < tol. The sds are the square
+    roots of diag F^-1 at the optimum.
+    """
+    free = tuple(cfg.free)
+    prob = _Problem(win, cfg, free, dict(START, **cfg.fixed))
+    th0 = np.array([cfg.start[n] for n in free], float)
+    starts = [th0]
+    grid = {k: v for k, v in cfg.grid.items() if k in free}
+    if grid and cfg.n_starts > 1:
+        keys = list(grid)
+        combos = np.array(np.meshgrid(*grid.values())).reshape(len(keys), -1).T
+        pts = [np.array([dict(zip(keys, c)).get(n, t) for n, t in zip(free, th0)])
+               for c in combos]
+        e, S = prob._run(pts)
+        if e is not None:
+            order = np.argsort(neg_log_likelihood(e, S))
+            starts += [pts[i] for i in order[:cfg.n_starts - 1]]
+    runs = [_lm(prob, s, cfg, cfg.probe_iter) for s in starts]
+    best = min(runs, key=lambda r: r[1])
+    if not np.isfinite(best[1]):
+        raise IdentificationError(f'the start {dict(zip(free, th0))} gives no likelihood')
+    th, nll, e, S, de, dS, it, converged = best
+    if not converged:
+        th, nll, e, S, de, dS, it2, converged = _lm(prob, th, cfg, cfg.max_iter)
+        it += it2
     g, F = scoring(e, S, de, dS)
     cov = np.linalg.pinv(F)
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))

@@ -283,17 +283,20 @@ def van_loan(A: np.ndarray, G: np.ndarray, intensity, h: float) -> np.ndarray:
 class NoiseModel:
     """Noise of SPEC A5's estimation model -- the [choice] SPEC asks to document:
 
-    * ``w_sd`` (Nm): m_max w, the white noise that drives the coloured activation noise
-      q_w, is white with the sd w_sd *per sample at rate_hz* (a continuous intensity of
-      w_sd^2 / rate_hz Nm^2 s). With SPEC's 2 Nm at 500 Hz the coloured moment m_max q_w
-      has sd 2 sqrt(omega_w h / (4 zeta_w)) = 0.13 Nm.
-    * ``v_sd`` (Nm): the white measurement noise on m_s, sd per sample at rate_hz (0.1 Nm).
+    * ``qw_sd`` (Nm): SPEC's "w = 2 Nm" read as the stationary sd of the coloured moment
+      m_max q_w (w, white, drives q_w through the 2nd-order low-pass; its continuous
+      intensity follows, :meth:`w_intensity`). This reading holds at any sample rate;
+      as a per-sample sd of m_max w it is 30.9 Nm at 500 Hz (:meth:`w_sd_per_sample`).
+    * ``v_sd`` (Nm): the white measurement noise on m_s, sd per sample at ``rate_hz``.
 
-    See :mod:`nms_nodes.science.hardware_id` for the check against SPEC A2's run-to-run
-    sigma that fixed this reading.
+    Why this reading (:mod:`nms_nodes.science.hardware_id`, bench/hardware_id_mc.py
+    --design): read instead as 2 Nm per 500 Hz sample of m_max w (q_w of 0.13 Nm sd), the
+    bound of one recording of subject 3 would be 2-5 % of SPEC A2's run-to-run sigma
+    (I_a's spread 40 times what the data allow). Read as here, it is 26 % (B_m) and 35 %
+    (K_pec) of that sigma, whose spread also holds the change with the offset force.
     """
 
-    w_sd: float = 2.0
+    qw_sd: float = 2.0
     v_sd: float = 0.1
     rate_hz: float = RATE_HZ
     omega_w: float = OMEGA_W
@@ -301,12 +304,20 @@ class NoiseModel:
 
     def w_intensity(self, m_max: float) -> float:
         """Intensity (1^2 s) of w in activation units (w = moment / m_max)."""
-        return (self.w_sd / m_max) ** 2 / self.rate_hz
+        return (self.qw_sd / m_max) ** 2 / coloured_variance(1.0, self.omega_w, self.zeta_w)
 
-    def qw_moment_sd(self) -> float:
-        """sd (Nm) of the coloured moment m_max q_w."""
-        return float(np.sqrt(coloured_variance(self.w_sd ** 2 / self.rate_hz, self.omega_w,
-                                               self.zeta_w)))
+    def w_sd_per_sample(self) -> float:
+        """sd (Nm) of m_max w as white noise held over one sample at rate_hz."""
+        return float(self.qw_sd * np.sqrt(self.rate_hz
+                                          / coloured_variance(1.0, self.omega_w,
+                                                              self.zeta_w)))
+
+    @classmethod
+    def per_sample(cls, w_sd: float, **kw) -> 'NoiseModel':
+        """The other reading: w_sd (Nm) the sd per sample of m_max w at rate_hz."""
+        rate = kw.get('rate_hz', RATE_HZ)
+        var1 = coloured_variance(1.0, kw.get('omega_w', OMEGA_W), kw.get('zeta_w', ZETA_W))
+        return cls(qw_sd=float(w_sd * np.sqrt(var1 / rate)), **kw)
 
 
 # --- model subject and reference simulation -------------------------------------------------
