@@ -60,7 +60,8 @@ def test_runs_are_bags_with_manifest(short_runs):
         assert all(n['exit_code'] == 0 for n in m['nodes'].values()), m['nodes']
         assert m['topics']['/nms/stick/state']['count'] == 1501
         assert m['topics']['/nms/arm/state']['count'] == 1500
-        assert abs(m['topics']['/nms/arm/state']['rate_hz'] - 500.0) < 1.0
+        # a topic's rate: its records per simulated second
+        assert m['topics']['/nms/arm/state']['rate_hz'] == pytest.approx(500.0, rel=1e-12)
         assert m['config']['experiment']['subject'] == 'subject3'
         assert m['config']['subject']['K_p'] == 0.52
         assert m['software']['nms']
@@ -75,8 +76,8 @@ def test_runs_are_bags_with_manifest(short_runs):
     # every state transition of every node is in its log, in order
     for node in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display'):
         log = (out / 'logs' / f'{node}.log').read_text()
-        steps = ['connecting -> ready', 'ready -> armed (run 0)', 'armed -> running (run 0)',
-                 'running -> done (run 0)', 'done -> armed (run 1)', 'running -> done (run 1)']
+        steps = ['connecting -> ready', 'ready -> armed (run 1)', 'armed -> running (run 1)',
+                 'running -> done (run 1)', 'done -> armed (run 2)', 'running -> done (run 2)']
         at = [log.find(f'state {t}') for t in steps]
         assert -1 not in at and at == sorted(at), (node, log)
 
@@ -120,7 +121,7 @@ def test_recorder_bags_take_the_fast_reader(short_runs, monkeypatch):
     bag = short_runs[0] / 'run01'
     reader = B._reader(bag)
     try:
-        slow = B._read_generic(bag, reader, reader.connections)
+        slow, _ = B._read_generic(bag, reader, reader.connections)
     finally:
         reader.close()
 
@@ -159,14 +160,15 @@ def test_lockstep_is_deterministic(short_runs, tmp_path, domain_id):
 
 
 def test_export_npz_and_csv(short_runs, tmp_path):
-    """nms bag export writes every export column, one row per tick, as .npz and as .csv;
-    both hold exactly the bag's signals."""
+    """nms bag export writes every export column, one row per tick, as .npz (with the
+    columns' units) and as .csv; both hold exactly the bag's signals."""
     bag = short_runs[0] / 'run01'
     res = nms('bag', 'export', str(bag), '--out', str(tmp_path / 's.npz'))
     assert res.returncode == 0, res.stderr
     z = np.load(tmp_path / 's.npz')
     names = [c for c, _, _ in EXPORT_COLUMNS]
-    assert sorted(z.files) == sorted(names)
+    assert sorted(z.files) == sorted(names + ['units'])
+    assert [c for c, _ in z['units']] == names
     assert all(z[n].shape == (1500,) for n in names)
     np.testing.assert_allclose(np.diff(z['t']), 0.002, atol=1e-12)
     res = nms('bag', 'export', str(bag), '--out', str(tmp_path / 's.csv'))
@@ -180,9 +182,20 @@ def test_export_npz_and_csv(short_runs, tmp_path):
 
 
 def test_bag_info(short_runs):
+    """nms bag info on a run: ran to its end, every planned record of every topic recorded,
+    none lost."""
     res = nms('bag', 'info', str(short_runs[0] / 'run01'))
     assert res.returncode == 0, res.stderr
-    assert '/nms/stick/state' in res.stdout and 'lost:     0 records' in res.stdout
+    lines = res.stdout.splitlines()
+    for line in ('Status:            ran to its end',
+                 'Records:           7502 records recorded of 7502 planned (5 data topics)'):
+        assert line in lines, res.stdout
+    assert any(ln.startswith('Lost:              0 records') for ln in lines), res.stdout
+    for tp in TOPICS:
+        n = tp.records_per_run(1500)
+        row = [ln for ln in lines if f'Topic: {tp.name} |' in ln]
+        assert len(row) == 1, res.stdout
+        assert row[0].endswith(f'Records: {n} recorded, {n} planned, 0 lost, 0 not produced')
 
 
 def test_realtime_holds_rate(tmp_path, domain_id):
@@ -198,10 +211,13 @@ def test_realtime_holds_rate(tmp_path, domain_id):
     assert lt['p50_ms'] == pytest.approx(2.0, abs=0.05)
     # every missed cycle is given with its times, for bench/probe.py to attribute
     assert len(lt['missed_at']) == min(lt['missed_cycles'], 1000)
-    assert all(b - a > 1.5 * 0.002 and isinstance(moment_late, bool)
-               for a, b, moment_late in lt['missed_at'])
-    # paced by the wall clock: 3.5 s of experiment take about 3.5 s
-    assert 0.8 < m['realtime_factor'] < 1.05
+    for miss in lt['missed_at']:
+        assert miss['end_s'] - miss['start_s'] > 1.5 * 0.002, miss
+        assert isinstance(miss['moment_late'], bool), miss
+    # paced by the wall clock: 3.5 s of experiment take about 3.5 s (and the stick's brake
+    # to rest on the wire); realtime_factor is lock-step's figure only
+    assert m['realtime_factor'] is None
+    assert 0.8 < m['n_ticks'] / m['rate_hz'] / m['wall_s'] < 1.05
     # auto layout in real time: the OS places the processes (loop_core trips the rate guard
     # at 1 kHz: the arm cannot run while the stick polls for its tick)
     assert m['cpus']['layout'] == 'free'

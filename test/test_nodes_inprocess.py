@@ -16,6 +16,7 @@ import json
 import os
 import time
 
+import numpy as np
 from numpy.testing import assert_array_equal
 import pytest
 import rclpy
@@ -27,12 +28,14 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
-from nms_msgs_py import CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC, topic_by_name
-from nms_msgs_py.cdr import records
+from nms_msgs_py import (CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC, STICK_STATE,
+                         topic_by_name, TOPICS)
+from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes import node_params as NP
 from nms_nodes.config import default_node_parameters
 from nms_nodes.errors import ParamError
+from nms_nodes.graph import roll_tracking as rt
 
 pytestmark = pytest.mark.ros
 
@@ -298,8 +301,6 @@ def test_stick_servo_publishes_first_state_on_go(ros, name):
     ros.send(cmd='go', run=1)
     ros.send(cmd='go', run=0)
     ros.spin_until(lambda: ros.data[STICK_T], 'the first stick state')
-    running = ros.status_of(name, 'running', 0)
-    assert len(running) >= 1
     n_status = len(ros.statuses)
     ros.spin_until(lambda: len([s for s in ros.statuses[n_status:] if s['node'] == name
                                 and s['state'] == 'running']) >= 2, 'two heartbeats')
@@ -309,3 +310,48 @@ def test_stick_servo_publishes_first_state_on_go(ros, name):
     assert_array_equal(ros.data[STICK_T][0], first[0][1])
     assert ros.data[STICK_T][0][0] == 0.0
     assert all(s['tick'] == 0 for s in ros.status_of(name, 'running', 0))
+
+
+@pytest.mark.parametrize('name', _by_node(['pilot_display']))
+def test_pilot_display_reproduces_reference_and_ignores_the_safe_tail(ros, name):
+    """pilot_display fed the reference run's stick states publishes the reference's pilot
+    commands and display states bit for bit and reports ``done``; stick states past the
+    run's last tick (the stick's safe tail at the end of a real-time run) are dropped: no
+    error, no display state for them. (Taken, they overran the core's history: "index 1751
+    is out of bounds", every real-time run ended in an abort.)"""
+    n, seed = 6, 3
+    node = ros.node(name)
+    stick = topic_by_name(STICK_T)
+    pub = ros.probe.create_publisher(Float64MultiArray, STICK_T, qos(stick.qos))
+    encode = MultiArrayEncoder(stick.layout.label, stick.layout.size)
+    outputs = [tp.name for tp in TOPICS if tp.publisher == name]
+    for topic in outputs:
+        ros.listen(topic)
+    ros.spin_until(lambda: _matched(ros, node) and pub.get_subscription_count() >= 1
+                   and all(s.get_publisher_count() >= 1 for s in ros.data_subs.values()),
+                   'control, status, stick state and outputs to match')
+    ref = G.reference_simulation(default_node_parameters(), n, seed)
+    ros.send(cmd='prepare', run=1, n_ticks=n, seed=seed, clock='lockstep')
+    ros.spin_until(lambda: ros.status_of(name, 'armed', 1), 'armed')
+    ros.send(cmd='go', run=1)
+    ros.spin_until(lambda: ros.status_of(name, 'running', 1), 'running')
+    for rec in ref[STICK_T]:
+        pub.publish(encode(rec))
+    # the status and the data travel on different topics: wait for both
+    ros.spin_until(lambda: ros.status_of(name, 'done', 1) and all(
+        len(ros.data[tp]) >= len(ref[tp]) for tp in outputs), 'done and every record')
+    for topic in outputs:
+        assert_array_equal(np.array(ros.data[topic]), ref[topic], err_msg=topic)
+    tail = ref[STICK_T][-1].copy()
+    tail[STICK_STATE.index['status']] = rt.SAFE_STATE
+    h = ref[STICK_T][1][1]
+    for k in (n + 1, n + 2):
+        tail[0], tail[1] = k, k * h
+        pub.publish(encode(tail))
+    n_status = len(ros.statuses)
+
+    def after():
+        return [s['state'] for s in ros.statuses[n_status:] if s['node'] == name]
+    ros.spin_until(lambda: len(after()) >= 3, 'three reports after the tail')
+    assert set(after()) == {'done'} and not ros.status_of(name, 'error')
+    assert len(ros.data[rt.DISP_T]) == n + 1
