@@ -206,6 +206,9 @@ class Plant:
         self._ext0 = self._l_rest - float(actuator_length(0.0, lb))
         self._tol = params.numerics.newton_tol
         self._hold_substeps = params.numerics.hold_substeps
+        self._acc = self._make_acc()
+        k = m.v_max / m.c_e   # F/F_iso at which lengthening reaches the cap (2.11)
+        self._rcap = (1.0 + k * m.ecc_plateau) / (1.0 + k)
 
     # -- state ---------------------------------------------------------------------------
 
@@ -246,8 +249,8 @@ class Plant:
                 # (friction and passive torque), a non-stiff system
                 nl = self.params.numerics.fg_substeps
                 hl = self.dt / nl
-                for _ in range(nl):
-                    th, om = self._rk4_fg(th, om, 0.0, 0.0, 0.0, hl)
+                for _ in range(nl):   # the SEE force is zero while slack: acc's F = 0
+                    th, om = self._rk4_muscle(th, om, l_ce, 0.0, hl)
                 if self._length(th) + self._ext0 - l_ce <= 0.0:
                     return PlantState(th, om, 0.0, l_ce, 0.0), PlantOutput(0.0, 0.0)
                 th, om = state.theta, state.omega   # the SEE went taut: the full model
@@ -255,7 +258,7 @@ class Plant:
             for _ in range(n):
                 th, om = self._rk4_muscle(th, om, l_ce, v, h)
                 da *= eh
-                l_new = self._implicit_ce(th, l_ce, u + da, h)
+                l_new = self._implicit_ce(th, l_ce, u + da, h, v)
                 v = (l_new - l_ce) / h
                 l_ce = l_new
             new = PlantState(th, om, u + da, l_ce, v)
@@ -281,10 +284,10 @@ class Plant:
         k = self._c1 * u + self._c2
         eh = math.exp(-k * h)
         da = state.activation - u
-        l_ce, v = state.l_ce, 0.0
+        l_ce, v = state.l_ce, state.v_ce
         for _ in range(n):
             da *= eh
-            l_new = self._implicit_ce(th, l_ce, u + da, h)
+            l_new = self._implicit_ce(th, l_ce, u + da, h, v)
             v = (l_new - l_ce) / h
             l_ce = l_new
         new = PlantState(th, 0.0, u + da, l_ce, v)
@@ -295,45 +298,46 @@ class Plant:
     def _length(self, th: float) -> float:
         return math.sqrt(self._rr_dd - 2.0 * self._rd * math.sin(th - self._dir0))
 
-    def _passive(self, th: float) -> float:
-        p = math.exp(self._lnb * (math.degrees(th - self._poff) + self._pc))
-        return self._pa * (p - self._b2c / p)
-
-    def _friction(self, om: float) -> float:
-        aw = abs(om)
-        if aw < self._wth:
-            return -om * self._stick
-        t = self._tc + self._dtb * math.exp(-self._cv * aw)
-        return -(t if om > 0.0 else -t) - self._fv * om
-
     def _see(self, ext: float) -> float:
         return self._alpha * math.expm1(self._kb * ext) if ext > 0.0 else 0.0
 
-    def _fl(self, l_ce: float) -> float:
-        x = (l_ce / self._l0 - 1.0) / self._w
-        return max(0.0, 1.0 - x * x)
+    def _make_acc(self):
+        """Limb acceleration (rad/s^2) as a closure over local constants: the inner loop.
 
-    def _vce(self, F: float, Fi: float) -> float:
-        if Fi <= 0.0:
-            return 0.0
-        r = F / Fi
-        if r <= 1.0:
-            return -self._bl0 * (1.0 - r) / (r + self._ar)
-        if r < self._e:
-            return min(self._cel0 * (r - 1.0) / (self._e - r), self._vml0)
-        return self._vml0
+        ``acc(th, om, x)``: x is the CE length (muscle) or the active force F (N, force
+        generator, with ``muscle=False``)."""
+        dir0, rrdd, rd, rd2 = self._dir0, self._rr_dd, self._rd, 2.0 * self._rd
+        ext0, alpha, kb = self._ext0, self._alpha, self._kb
+        lnbdeg = self._lnb * 180.0 / math.pi
+        pk = self._lnb * (self._pc - math.degrees(self._poff))
+        pa, b2c = self._pa, self._b2c
+        wth, stick, tc, dtb, cv, fv = (self._wth, self._stick, self._tc, self._dtb, self._cv,
+                                       self._fv)
+        inv_i = self._inv_i
+        sin, cos, sqrt, exp = math.sin, math.cos, math.sqrt, math.exp
+        muscle = self.muscle
 
-    def _acc_muscle(self, th: float, om: float, l_ce: float) -> float:
-        s = th - self._dir0
-        L = math.sqrt(self._rr_dd - 2.0 * self._rd * math.sin(s))
-        ext = L + self._ext0 - l_ce
-        F = self._alpha * math.expm1(self._kb * ext) if ext > 0.0 else 0.0
-        return (F * self._rd * math.cos(s) / L + self._passive(th)
-                + self._friction(om)) * self._inv_i
+        def acc(th, om, x):
+            s = th - dir0
+            L = sqrt(rrdd - rd2 * sin(s))
+            if muscle:
+                ext = L + ext0 - x
+                F = alpha * (exp(kb * ext) - 1.0) if ext > 0.0 else 0.0
+            else:
+                F = x
+            p = exp(lnbdeg * th + pk)
+            aw = om if om >= 0.0 else -om
+            if aw < wth:
+                tf = -om * stick
+            else:
+                t = tc + dtb * exp(-cv * aw)
+                tf = (-t if om > 0.0 else t) - fv * om
+            return (F * rd * cos(s) / L + pa * (p - b2c / p) + tf) * inv_i
+        return acc
 
     def _rk4_muscle(self, th, om, l_ce, v, h):
         # the limb, with the CE length extrapolated over the substep at its last velocity v
-        acc = self._acc_muscle
+        acc = self._acc
         k1v = acc(th, om, l_ce)
         o2 = om + 0.5 * h * k1v
         l_mid = l_ce + 0.5 * h * v
@@ -345,71 +349,80 @@ class Plant:
         return (th + h / 6.0 * (om + 2.0 * o2 + 2.0 * o3 + o4),
                 om + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v))
 
-    def _acc_fg(self, th: float, om: float, a: float) -> float:
-        s = th - self._dir0
-        L = math.sqrt(self._rr_dd - 2.0 * self._rd * math.sin(s))
-        return (a * self._f0 * self._rd * math.cos(s) / L + self._passive(th)
-                + self._friction(om)) * self._inv_i
-
     def _rk4_fg(self, th, om, a0, a_mid, a1, h):
-        acc = self._acc_fg
-        k1v = acc(th, om, a0)
+        acc, f0 = self._acc, self._f0
+        k1v = acc(th, om, a0 * f0)
         o2 = om + 0.5 * h * k1v
-        k2v = acc(th + 0.5 * h * om, o2, a_mid)
+        k2v = acc(th + 0.5 * h * om, o2, a_mid * f0)
         o3 = om + 0.5 * h * k2v
-        k3v = acc(th + 0.5 * h * o2, o3, a_mid)
+        k3v = acc(th + 0.5 * h * o2, o3, a_mid * f0)
         o4 = om + h * k3v
-        k4v = acc(th + h * o3, o4, a1)
+        k4v = acc(th + h * o3, o4, a1 * f0)
         return (th + h / 6.0 * (om + 2.0 * o2 + 2.0 * o3 + o4),
                 om + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v))
 
-    def _implicit_ce(self, th: float, l_ce: float, a: float, h: float) -> float:
-        """Backward Euler for the CE length: x = l_ce + h v_CE(F_SEE(x), F_iso(x)).
+    def _implicit_ce(self, th: float, l_ce: float, a: float, h: float, v0: float) -> float:
+        """Backward Euler for the CE length x over a substep h at limb angle th.
 
-        The residual x - l_ce - h v(x) increases with x (v rises with the SEE force, which
-        falls as the CE lengthens), and |v| <= v_max brackets the root; safeguarded Newton.
+        Solved as force balance at the new length, G(x) = F_SEE(x) - F_iso(x) f_V(v) = 0
+        with v = (x - l_ce)/h: G falls with x (the SEE unloads as the CE lengthens, the CE
+        bears more as it lengthens faster), and -v_max <= v <= v_max brackets the root. In
+        this form the equation stays well scaled however small F_iso gets (where the
+        velocity form, v = v_CE(F, F_iso), turns into a step). The two ends of the bracket
+        are the SPEC B3 limits: lengthening capped at v_max once F >= 2.11 F_iso, and
+        shortening at v_max while the SEE stays slack. Safeguarded Newton from the last
+        substep's velocity v0.
         """
-        big = self._length(th) + self._ext0   # SEE extension = big - x
         fa = a * self._f0
         if fa <= 0.0:
             return l_ce                       # v_CE = 0 where F_iso = 0 (SPEC B3)
+        big = self._length(th) + self._ext0   # SEE extension = big - x
+        alpha, kb, l0, w = self._alpha, self._kb, self._l0, self._w
+        ar, b, e, ce, vm = self._ar, self._bl0 / l0, self._e, self._cel0 / l0, self._vml0 / l0
+        hl0 = h * l0
         lo, hi = l_ce - h * self._vml0, l_ce + h * self._vml0
-        x = l_ce
-        alpha, kb = self._alpha, self._kb
-        bl0, ar, e, cel0, vml0 = self._bl0, self._ar, self._e, self._cel0, self._vml0
-        for _ in range(60):
+        y = (hi / l0 - 1.0) / w
+        fi_hi = fa * (1.0 - y * y)
+        if fi_hi <= 0.0:
+            return l_ce
+        ext = big - hi
+        if ext > 0.0 and alpha * math.expm1(kb * ext) >= self._rcap * fi_hi:
+            return hi                         # lengthening at the cap
+        if big - lo <= 0.0:
+            return lo                         # slack while shortening at v_max
+        x = l_ce + h * v0
+        if not lo < x < hi:
+            x = 0.5 * (lo + hi)
+        exp = math.exp
+        for _ in range(100):
             ext = big - x
             if ext > 0.0:
-                ex = math.exp(kb * ext)
+                ex = exp(kb * ext)
                 F, dF = alpha * (ex - 1.0), alpha * kb * ex   # dF/dext
             else:
                 F = dF = 0.0
-            y = (x / self._l0 - 1.0) / self._w
-            Fi = fa * max(0.0, 1.0 - y * y)
-            if Fi <= 0.0:
-                v, dv = 0.0, 0.0
+            y = (x / l0 - 1.0) / w
+            fl = 1.0 - y * y
+            dfl = -2.0 * y / (w * l0)
+            v = (x - l_ce) / hl0              # L0/s
+            if v <= 0.0:
+                q = b - v
+                fv = (1.0 + ar) * b / q - ar
+                dfv = (1.0 + ar) * b / (q * q)
             else:
-                r = F / Fi
-                if r <= 1.0:
-                    v = -bl0 * (1.0 - r) / (r + ar)
-                    dv = bl0 * (1.0 + ar) / ((r + ar) ** 2 * Fi)
-                elif r < e:
-                    v = cel0 * (r - 1.0) / (e - r)
-                    dv = cel0 * (e - 1.0) / ((e - r) ** 2 * Fi)
-                    if v >= vml0:
-                        v, dv = vml0, 0.0
-                else:
-                    v, dv = vml0, 0.0
-            res = x - l_ce - h * v
-            if res > 0.0:
-                hi = x
-            else:
+                q = ce + v
+                fv = e - (e - 1.0) * ce / q
+                dfv = (e - 1.0) * ce / (q * q)
+            g = F - fa * fl * fv
+            if g > 0.0:
                 lo = x
-            step = res / (1.0 + h * dv * dF)
-            x_new = x - step
+            else:
+                hi = x
+            dg = -dF - fa * (fl * dfv / hl0 + dfl * fv)
+            x_new = x - g / dg if dg < 0.0 else 0.5 * (lo + hi)
             if not lo < x_new < hi:
                 x_new = 0.5 * (lo + hi)
-            if abs(x_new - x) <= self._tol:
+            if abs(x_new - x) <= self._tol or hi - lo <= self._tol:
                 return x_new
             x = x_new
         return x
