@@ -179,7 +179,8 @@ DATA_TOPICS = TOPICS
 
 CONTROL_TOPIC = Topic(
     '/nms/control', STRING, None, QosSpec('reliable', 'transient_local', 10), 'orchestrator',
-    ('*',), 'per run', 'JSON commands: {"cmd": "start"|"stop"|"shutdown", "run": ...}')
+    ('*',), 'per run', 'JSON commands: {"cmd": "prepare"|"go"|"stop"|"close"|"shutdown", '
+    '"run": k, ...; "nodes": [...] addresses some nodes only}')
 STATUS_TOPIC = Topic(
     '/nms/status', STRING, None, QosSpec('reliable', 'volatile', 200), '*',
     ('orchestrator',), '10 Hz + events', 'JSON node status: {"node", "state", "run", ...}')

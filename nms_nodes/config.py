@@ -180,8 +180,8 @@ EXPERIMENT_KEYS = {
                     'nodes where the system allows it (0: normal scheduling); the stick runs '
                     '2 and the arm 1 above it'),
     'cpu_layout': (str, 'auto', ('auto', 'loop_core', 'free'), 'loop_core: the stick and '
-                   'the arm share one CPU, every other process the others (lock-step 1.5x '
-                   'faster on 2 cores); free: the OS places them; auto: loop_core in '
+                   'the arm share one CPU, every other process the others (faster '
+                   'lock-step: their hand-off stays on one CPU); free: the OS places them; auto: loop_core in '
                    'lock-step, free in real time'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),

@@ -7,7 +7,7 @@ Two paths, tried in this order:
    milliseconds and gets its acknowledgement back;
 2. ROS: ``/nms/estop`` (JSON request) for a stick servo on another host, acknowledged by
    the stick's status on ``/nms/status``. A new DDS participant needs discovery first
-   (0.25 s or 2.3 s on these machines, ROS2_NOTES), which is why the local port comes first.
+   (0.25 s or 2.3 s measured on these machines), which is why the local port comes first.
 
 A long-lived client (``nms estop --watch``, the experimenter's view) holds both open, so a
 stop costs no start-up and no discovery. Importing this module loads no numpy and no rclpy:

@@ -47,9 +47,13 @@ def strings(bag: Path, topic: str) -> list[tuple[int, str]]:
                 for c, t, raw in reader.messages(connections=conns)]
 
 
-def safe_tail(bag: Path):
+def safe_tail(bag: Path, clock: str = 'realtime'):
     """The safe-state samples: (log times ns, records); checks they are the end of the
-    recording, contiguous, flagged, and braked to rest within the servo's limits."""
+    recording, contiguous, flagged, and braked to rest within the servo's limits, and (the
+    stick's own stamps, in its status in the bag) published at its rate on the wall clock.
+    The log times are the recorder's reception: on a loaded machine they bunch, so they
+    bound the first sample's time but say nothing of the spacing. In lock-step the rest of
+    the graph competes for the CPU while the stick brakes, so its pacing is looser there."""
     t, rec = stick_log(bag)
     S = STICK_STATE.index
     flags = rec[:, S['status']].astype(int)
@@ -61,14 +65,18 @@ def safe_tail(bag: Path):
     assert abs(tail[-1, S['xd_s']]) < 1e-3                       # at rest
     acc = np.diff(tail[:, S['xd_s']]) * 500.0
     assert np.abs(acc).max() <= 1000.0 * 1.001                   # acceleration limit
-    # published at the stick's rate on the wall clock, not in one burst
-    span = (t[safe][-1] - t[safe][0]) / (len(safe) - 1)
-    assert span > 0.5 * PERIOD_NS, f'safe samples {span / 1e6:.3f} ms apart'
+    report = [json.loads(d) for _, d in strings(bag, '/nms/status')]
+    report = [r['safe'] for r in report if r.get('node') == 'stick_servo'
+              and 'at_rest' in r.get('safe', {})][-1]
+    assert report['tail_samples'] == len(safe) and report['at_rest']
+    span = (report['rest_ns'] - report['first_safe_ns']) / (len(safe) - 1)
+    hi = 1.3 if clock == 'realtime' else 2.5
+    assert 0.7 * PERIOD_NS < span < hi * PERIOD_NS, f'safe samples {span / 1e6:.3f} ms apart'
     return t[safe], tail
 
 
 def react_ns(bag: Path, stamp_ns: int) -> int:
-    t, _ = safe_tail(bag)
+    t, _ = safe_tail(bag, B.manifest(bag)['clock'])
     return int(t[0] - stamp_ns)
 
 

@@ -46,11 +46,10 @@ class StageSignal:
     """Values of a signal of time (s) at the RK4 stage times (k + c) h of tick k.
 
     Computed in blocks of ticks on demand: a table for the whole run would cost start-up
-    time and memory in proportion to its length (0.8 s and ~150 MB for a 600 s run),
-    spent inside a callback while supervision waits. The block is short because it is
-    computed inside one tick: 128 ticks take ~0.1 ms (4096 took 6.5 ms, a missed cycle in
-    real time every 4096 ticks); per tick it costs the same ~1 us. ``fn=None`` is a zero
-    signal.
+    time and memory in proportion to its length, spent inside a callback while supervision
+    waits. The block is short because it is computed inside one tick (a long block made a
+    missed real-time cycle once per block; figures in bench/results.md). ``fn=None`` is a
+    zero signal.
     """
 
     BLOCK = 128

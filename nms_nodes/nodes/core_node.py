@@ -25,7 +25,7 @@ from nms_nodes.nodes.diagnostics import GcPauses, page_faults, Stats
 from nms_nodes.nodes.process import exit_deadline, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.ros_params import declare_validated
-from nms_nodes.nodes.sched import realtime_priority, RT_RANK
+from nms_nodes.nodes.sched import run_priority
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 
 __all__ = ['CoreNode', 'for_me']
@@ -82,6 +82,10 @@ class CoreNode(StatusReporter, Node):
     def status_tick(self):
         return getattr(self.core, 'k', None)
 
+    def destroy_node(self):
+        self.gc_pauses.close()
+        super().destroy_node()
+
     # ------------------------------------------------------------------ status
     def _matched(self) -> bool:
         ok = all(self.pubs[tp.name].get_subscription_count() >= len(tp.consumers) + 1
@@ -110,10 +114,7 @@ class CoreNode(StatusReporter, Node):
             self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                     int(cmd['seed']))
             self.stats = Stats()
-            prio = int(cmd.get('rt_priority', 0)) if cmd.get('clock') == 'realtime' else 0
-            prio = prio and prio + RT_RANK.get(self.NODE, 0)
-            if prio or self.sched != 'SCHED_OTHER':
-                self.sched = realtime_priority(prio)
+            self.sched = run_priority(self.NODE, cmd, self.sched)
             self.counts = {tp.name: 0 for tp in self.published}
             self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks'])) for tp in TOPICS}
             self.blocker = Blocker({k: int(b) for k, b in cmd.get('blocks', {}).items()},

@@ -54,3 +54,7 @@ class GcPauses:
 
     def as_dict(self):
         return {'collections': list(self.count), 'max_pause_ms': list(self.max_ms)}
+
+    def close(self):
+        if self._cb in gc.callbacks:
+            gc.callbacks.remove(self._cb)

@@ -71,7 +71,8 @@ def run(node_cls, args=None) -> int:
     executor = EventsExecutor()
     executor.add_node(node)
     try:
-        # EventsExecutor.spin() without timeout ignores SIGINT (ROS2_NOTES): spin_once loop.
+        # EventsExecutor.spin() without a timeout blocks, runs no callbacks and ignores
+        # SIGINT (rclpy 7.1.6): a spin_once loop.
         # a node may pace itself off the executor's own wait (the stick servo in real
         # time): ``wait_s()`` bounds the wait, ``after_wait()`` runs after each return
         wait_s = getattr(node, 'wait_s', lambda: 0.1)

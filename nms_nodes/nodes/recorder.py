@@ -30,12 +30,14 @@ from nms_nodes.nodes.core_node import for_me
 from nms_nodes.nodes.process import exit_deadline, run, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.ros_params import descriptor
+from nms_nodes.nodes.sched import batch_priority, LOCKSTEP_NICE
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 
 __all__ = ['RecorderNode']
 
 FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
 PROGRESS_EVERY = 64  # ticks between progress reports (lock-step pacing)
+CLOSE_WAIT_S = 1.0   # longest wait for the records a close names
 RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
 
 
@@ -105,12 +107,14 @@ class RecorderNode(StatusReporter, Node):
         self.conns = {}
         self.logs: dict[str, _TopicLog] = {}
         self.progress_sent = 0
+        self.sched = 'SCHED_OTHER'
+        self.closing = None  # (reason, {topic: last tick to wait for}, monotonic deadline)
         self.finished = False
         self.exit_code = 0
         self.create_timer(HEARTBEAT_S, self._heartbeat)
         # Close MCAP chunks often (rosbags closes them at 1 MiB, ~2 s here): a recorder
         # killed with SIGKILL then loses at most the last 0.25 s (nms bag repair).
-        self.create_timer(FLUSH_S, self._flush)
+        self.create_timer(FLUSH_S, self._flush_and_close)
         self._last_flush = 0.0
         self.status()  # 'connecting' is reported (and logged) even if the first beat connects
 
@@ -126,6 +130,22 @@ class RecorderNode(StatusReporter, Node):
             if all(n >= 1 for n in pubs) and self.subs[len(TOPICS)].get_publisher_count():
                 self.state = 'ready'
         self.status()
+
+    def _flush_and_close(self):
+        self._flush()
+        self._close_when_complete()
+
+    def _close_when_complete(self):
+        """A requested close waits for the last records named (the stick's braking, which
+        travels on its own topic while the close command travels on another)."""
+        if self.closing is None:
+            return
+        reason, wait_for, deadline = self.closing
+        if time.monotonic() > deadline or all(
+                self.logs[tp].next_tick > int(k) for tp, k in wait_for.items() if tp in self.logs):
+            self.closing = None
+            self._close(aborted=reason)
+            self.state = 'ready'
 
     def _flush(self):
         self._last_flush = time.monotonic()
@@ -193,6 +213,7 @@ class RecorderNode(StatusReporter, Node):
             self.progress_pub.publish(Int64(data=progress))
         if self.state == 'running' and all(lg.complete for lg in self.logs.values()):
             self.status('complete')
+        self._close_when_complete()
 
     def _control(self, raw: bytes):
         from rclpy.serialization import deserialize_message
@@ -206,6 +227,8 @@ class RecorderNode(StatusReporter, Node):
         if op == 'prepare':
             self._close(aborted='superseded by a new run')
             self.run = cmd
+            # never SCHED_FIFO (the loop nodes' only); in lock-step batch work like them
+            self.sched = batch_priority(LOCKSTEP_NICE if cmd.get('clock') == 'lockstep' else 0)
             try:
                 self._open(cmd)
             except Exception as exc:
@@ -215,8 +238,9 @@ class RecorderNode(StatusReporter, Node):
         elif op == 'go':
             self.status('running')
         elif op == 'close':
-            self._close(aborted=cmd.get('reason'))
-            self.state = 'ready'
+            self.closing = (cmd.get('reason'), cmd.get('wait_for') or {},
+                            time.monotonic() + CLOSE_WAIT_S)
+            self._close_when_complete()
         elif op == 'shutdown':
             self._close(aborted='shutdown')
             self.finished = True

@@ -4,13 +4,29 @@ from __future__ import annotations
 
 import os
 
-__all__ = ['realtime_priority', 'RT_RANK']
+__all__ = ['batch_priority', 'LOCKSTEP_NICE', 'realtime_priority', 'RT_RANK', 'run_priority']
 
 #: SCHED_FIFO rank above ``rt_priority``: the pace-maker first, then the other end of the
 #: sample-accurate stick-arm exchange; controller and pilot have ticks of lead to spare. At
 #: one priority a tick waited whenever both cores ran other loop nodes (FIFO peers do not
 #: preempt each other).
 RT_RANK = {'stick_servo': 2, 'arm_plant': 1}
+
+
+#: Lock-step is batch work that takes every CPU it can get: its processes run at this
+#: niceness, so that interactive commands (an e-stop, whose start-up is part of its time to
+#: the safe state) and the orchestrator get the CPU first. Nothing changes on an idle host.
+LOCKSTEP_NICE = 5
+
+
+def batch_priority(nice: int) -> str:
+    """Every thread of this process at niceness ``nice`` (SCHED_OTHER)."""
+    try:
+        for tid in os.listdir('/proc/self/task'):
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+    except OSError as exc:
+        return f'nice not permitted ({exc})'
+    return f'SCHED_OTHER nice {nice}'
 
 
 def realtime_priority(priority: int) -> str:
@@ -24,3 +40,17 @@ def realtime_priority(priority: int) -> str:
     except (OSError, AttributeError) as exc:
         return f'not permitted ({exc.__class__.__name__}: {exc})'
     return f'SCHED_FIFO {priority}' if priority > 0 else 'SCHED_OTHER'
+
+
+def run_priority(node: str, cmd: dict, current: str) -> str:
+    """The scheduling of ``node`` for the run that ``cmd`` (prepare) describes: SCHED_FIFO
+    at ``rt_priority`` + rank in real time (where allowed), LOCKSTEP_NICE in lock-step."""
+    if cmd.get('clock') == 'realtime':
+        prio = int(cmd.get('rt_priority', 0))
+        prio = prio and prio + RT_RANK.get(node, 0)
+        if prio or current.startswith('SCHED_FIFO'):
+            return realtime_priority(prio)
+        return batch_priority(0)
+    if current.startswith('SCHED_FIFO'):
+        realtime_priority(0)
+    return batch_priority(LOCKSTEP_NICE)

@@ -41,6 +41,7 @@ from nms_msgs_py import ESTOP_TOPIC, estop_socket, LOCKSTEP_WINDOW, RECORDER_PRO
 from nms_nodes.nodes.core_node import CoreNode
 from nms_nodes.nodes.process import run
 from nms_nodes.nodes.qos import qos_profile
+from nms_nodes.nodes.sched import batch_priority
 
 __all__ = ['StickServoNode', 'parse_estop']
 
@@ -102,10 +103,17 @@ class StickServoNode(CoreNode):
         self.create_subscription(String, ESTOP_TOPIC.name, self._estop_msg,
                                  qos_profile(ESTOP_TOPIC.qos))
         self.create_service(Trigger, ESTOP_TOPIC.name, self._estop_srv)
-        self.create_subscription(Int64, RECORDER_PROGRESS_TOPIC.name, self._progress,
-                                 qos_profile(RECORDER_PROGRESS_TOPIC.qos))
+        self.progress_sub = self.create_subscription(
+            Int64, RECORDER_PROGRESS_TOPIC.name, self._progress,
+            qos_profile(RECORDER_PROGRESS_TOPIC.qos))
         self.watchdog = self.create_timer(0.05, self._lockstep_watchdog)
         self.estop_port = self._open_estop_port()
+
+    def destroy_node(self):
+        if self.estop_port is not None:  # frees the address at once (in-process tests)
+            self.estop_port.close()
+            self.estop_port = None
+        super().destroy_node()
 
     def _open_estop_port(self):
         try:
@@ -117,6 +125,11 @@ class StickServoNode(CoreNode):
             self.get_logger().warning(f'local e-stop port not available ({exc}); the '
                                       f'/nms/estop topic and service still work')
             return None
+
+    def _matched(self) -> bool:
+        # lock-step pacing needs the recorder's progress: a report lost before discovery
+        # would hold the loop until the next one
+        return super()._matched() and self.progress_sub.get_publisher_count() >= 1
 
     # ----------------------------------------------------------------- run
     def prepare(self, cmd):
@@ -345,6 +358,8 @@ class StickServoNode(CoreNode):
         return True
 
     def _start_tail(self, core, reason, request):
+        if not self.realtime:  # braking on the wall clock: no longer batch work
+            self.sched = batch_priority(0)
         unpublished = bool(self.pending or self.gated)
         self.pending.clear()
         self.gated.clear()

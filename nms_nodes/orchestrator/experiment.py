@@ -307,7 +307,9 @@ class Orchestrator:
 
     def _close_bag(self, r: int, reason: str | None, strict: bool = True):
         rec = self.procs['recorder']
-        self._send(cmd='close', run=r, reason=reason, nodes=['recorder'])
+        last = self.procs['stick_servo'].safe.get('last_safe_tick')
+        self._send(cmd='close', run=r, reason=reason, nodes=['recorder'],
+                   wait_for={'/nms/stick/state': last} if last is not None else {})
 
         def closed():
             return rec.report.get('run') == r and 'topics' in rec.report
