@@ -181,8 +181,8 @@ EXPERIMENT_KEYS = {
                     '2 and the arm 1 above it'),
     'cpu_layout': (str, 'auto', ('auto', 'loop_core', 'free'), 'loop_core: the stick and '
                    'the arm share one CPU, every other process the others (faster '
-                   'lock-step: their hand-off stays on one CPU); free: the OS places them; auto: loop_core in '
-                   'lock-step, free in real time'),
+                   'lock-step: their hand-off stays on one CPU); free: the OS places '
+                   'them; auto: loop_core in lock-step, free in real time'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
