@@ -257,7 +257,8 @@ def test_plant_matches_reference_ode(actuator):
 
 
 @pytest.mark.parametrize('f', [1.5, 10.0])
-@pytest.mark.parametrize('actuator,n', [(MUSCLE, 40), (FORCE_GENERATOR, 4)])
+@pytest.mark.parametrize('actuator,n', [(MUSCLE, Numerics().muscle_substeps),
+                                        (FORCE_GENERATOR, Numerics().fg_substeps)])
 def test_halving_the_internal_step_moves_end_points_less_than_0_1_deg(actuator, n, f):
     limb = replace(LIMB, f=f)
     bursts = ((0.2, 0.15), (0.05, 0.5), (0.4, 0.08)) if f < 5.0 else (

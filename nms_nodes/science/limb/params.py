@@ -189,7 +189,7 @@ class Numerics:
     newton_tol : CE length tolerance of the implicit update (m).
     """
 
-    muscle_substeps: int = 40
+    muscle_substeps: int = 30
     fg_substeps: int = 4
     hold_substeps: int = 4
     newton_tol: float = 1e-12
