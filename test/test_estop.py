@@ -107,9 +107,10 @@ def test_estop_from_another_shell_within_a_second(tmp_path, domain_id, clock):
     assert_no_orphans(tmp_path)
 
 
-def test_estop_watch_within_50_ms(tmp_path, domain_id):
+@pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
+def test_estop_watch_within_50_ms(tmp_path, domain_id, clock):
     """A long-lived client (nms estop --watch): Enter -> first safe sample < 50 ms."""
-    proc = start_running(tmp_path, domain_id, *LONG, 'clock=realtime',
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
                          'nodes.stick_servo.rate_fault_fraction=1.0')
     watch = subprocess.Popen(ESTOP + ['--domain-id', str(domain_id), '--watch'],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -132,13 +133,15 @@ def test_estop_watch_within_50_ms(tmp_path, domain_id):
     assert_no_orphans(tmp_path)
 
 
-def test_estop_inside_the_stick_within_one_tick(tmp_path, domain_id):
-    """Real time, the 500 Hz loop busy: from the stick's reception of a stop to its first
-    safe sample published, less than one tick (the stick's own stamps); from the request's
-    stamp to that sample in the bag, less than two ticks (the port is read once per
-    executor return, at least once per tick) plus the recorder's reception."""
+@pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
+def test_estop_inside_the_stick_within_one_tick(tmp_path, domain_id, clock):
+    """The loop busy (500 Hz in real time; flat out in lock-step): from the stick's
+    reception of a stop to its first safe sample published, less than one tick (the stick's
+    own stamps); from the request's stamp to that sample in the bag, less than two ticks
+    (the port is read once per executor return, at least once per tick) plus the
+    recorder's reception."""
     from nms_nodes.estop import send_estop
-    proc = start_running(tmp_path, domain_id, *LONG, 'clock=realtime',
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
                          'nodes.stick_servo.rate_fault_fraction=1.0')
     res = send_estop(domain_id, 'one tick')
     assert res.path == 'the local e-stop port' and res.acks
@@ -204,4 +207,21 @@ def test_realtime_watchdog_safe_on_the_wire(tmp_path, domain_id):
     assert safe['source'] == 'watchdog'
     assert safe['first_safe_ns'] - safe['request_stamp_ns'] < 9 * PERIOD_NS + 1e6
     assert react_ns(bag, safe['request_stamp_ns']) < 25e6
+    assert_no_orphans(tmp_path)
+
+
+def test_lockstep_watchdog_safe_on_the_wire(tmp_path, domain_id):
+    """Lock-step: the arm stops answering; after lockstep_watchdog_s (0.5 s here) without a
+    moment the stick is safe: from its last moment received to the first safe sample in
+    the bag < 0.5 s + 0.1 s (the watchdog is checked every 50 ms), braked to rest."""
+    proc = start_running(tmp_path, domain_id, *LONG, 'nodes.stick_servo.lockstep_watchdog_s=0.5',
+                         'hang_timeout_s=5.0')
+    from test_safety import node_pids
+    os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
+    rc, err = finish(proc)
+    assert rc == 1 and 'stick_servo: watchdog: no pilot moment for' in err, err
+    bag = tmp_path / 'run01'
+    safe = B.manifest(bag)['safe_state']
+    assert safe['source'] == 'watchdog'
+    assert react_ns(bag, safe['request_stamp_ns']) < 0.6e9
     assert_no_orphans(tmp_path)
