@@ -214,7 +214,7 @@ def hold_values(win: Window) -> np.ndarray:
     return np.column_stack([x[:-1], v[:-1], x[1:], v[1:], q[:-1], q[1:]])
 
 
-def innovations(models: list[Discrete], win: Window, *, tol: float = 1e-12,
+def innovations(models: list[Discrete], win: Window, *, tol: float = 1e-10,
                 offset: bool = True):
     """Kalman-filter innovations of one window under several models at once.
 
@@ -261,36 +261,42 @@ def _filter(Phi, d, drive, x0, C, Q, R, P, tol):
     nb, n = Phi.shape[0], Phi.shape[1]
     nd, N = d.shape
     PhiT = np.transpose(Phi, (0, 2, 1))
+    rep = nd // nb
+    PhiR, CR = np.concatenate([Phi] * rep), np.concatenate([C] * rep)
     S = np.empty((nb, N))
     K = np.empty((nb, N, n))
+    e = np.empty((nd, N))
+    x = x0.copy()
     k_ss = N
-    for k in range(N):
+    thr = tol * np.max(np.abs(P), axis=(1, 2))
+    for k in range(N):     # covariance and state together until the covariance is steady
         PC = (P @ C[:, :, None])[:, :, 0]
-        S[:, k] = np.sum(C * PC, axis=1) + R
+        S[:, k] = (C * PC).sum(axis=1) + R
         K[:, k] = (Phi @ PC[:, :, None])[:, :, 0] / S[:, k, None]
+        Kk = np.concatenate([K[:, k]] * rep)
+        e[:, k] = d[:, k] - (CR * x).sum(axis=1)
+        x = (PhiR @ x[:, :, None])[:, :, 0] + drive[:, k] + Kk * e[:, k, None]
         Pn = Phi @ P @ PhiT + Q - S[:, k, None, None] * K[:, k, :, None] * K[:, k, None, :]
-        if np.max(np.abs(Pn - P)) <= tol * np.max(np.abs(P)):
+        if np.all(np.abs(Pn - P).max(axis=(1, 2)) <= thr):
             k_ss = k + 1
             break
         P = Pn
     S[:, k_ss:] = S[:, k_ss - 1:k_ss]
     K[:, k_ss:] = K[:, k_ss - 1:k_ss]
-    rep = nd // nb
-    PhiR, CR, KR = (np.concatenate([a] * rep) for a in (Phi, C, K))
-    e = np.empty((nd, N))
-    x = x0.copy()
-    for k in range(min(k_ss, N)):
-        e[:, k] = d[:, k] - np.sum(CR * x, axis=1)
-        x = (PhiR @ x[:, :, None])[:, :, 0] + drive[:, k] + KR[:, k] * e[:, k, None]
+    KR = np.concatenate([K] * rep)
     S = np.concatenate([S] * rep)
     if k_ss >= N:
         return e, S
+    modes = {}
     for b in range(nd):    # time-invariant from k_ss: x+ = F x + drive + K d, e = d - C x
         Kb = KR[b, k_ss]
         F = PhiR[b] - np.outer(Kb, CR[b])
         u = drive[b, k_ss:] + np.outer(d[b, k_ss:], Kb)       # (M, n): input at step k
-        lam, V = np.linalg.eig(F)
-        if np.linalg.cond(V) < 1e6:
+        if b % nb not in modes:
+            lam, V = np.linalg.eig(F)
+            modes[b % nb] = lam, V, np.linalg.cond(V)
+        lam, V, cond = modes[b % nb]
+        if cond < 1e6:
             z0 = np.linalg.solve(V, x[b].astype(complex))
             w = np.linalg.solve(V, u.T.astype(complex))         # (n, M)
             z = np.empty_like(w)
@@ -331,8 +337,8 @@ class Config:
     rel_step: float = 1e-5      # central-difference step, relative to the typical value
     tol: float = 1e-4           # stop when the predicted decrease of -log L is below this
     grid: dict = field(default_factory=lambda: dict(GRID))
-    n_starts: int = 3           # the start and the grid's best points, probed in turn
-    probe_iter: int = 6
+    n_starts: int = 2           # the start and the grid's best points, probed in turn
+    probe_iter: int = 3
 
 
 @dataclass(frozen=True)

@@ -461,7 +461,7 @@ def simulate_test(subject: ModelSubject, spec: TestSpec, rng: np.random.Generato
     fs = timeline.rate_hz
     h = 1.0 / fs
     n, i0, i1 = timeline.n, timeline.start, timeline.stop
-    if calibration is None:
+    if calibration is None and not ideal_q_e:
         calibration = simulate_calibration(subject, rng, rate_hz=fs)
     M = spec.offset_moment(stick.lever)
     # static activation that holds x_s = 0 against the servo's -M (isometric equilibrium)
