@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS, TOPICS
-from nms_msgs_py.cdr import multiarray_data, multiarray_header
+from nms_msgs_py.cdr import multiarray_header
 from nms_msgs_py.contract import topic_by_name
 from nms_msgs_py.convert import signals_from_records
 from nms_nodes.errors import BagError, CdrError, RecordsError
@@ -113,9 +113,10 @@ def read_records(path: Path, topics=None) -> dict[str, np.ndarray]:
     return _read(Path(path), topics)[0]
 
 
-def _read(path: Path, topics=None) -> tuple[dict[str, np.ndarray], dict[str, list[int]]]:
-    """(records as :func:`read_records`, {topic: [messages, bytes]} of the topics read)."""
-    reader = _reader(path)
+def _read(path: Path, topics=None, reader=None):
+    """(records as :func:`read_records`, {topic: [messages, bytes]} of the topics read);
+    ``reader``: the bag opened already (it is closed here)."""
+    reader = reader or _reader(path)
     try:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
         wanted = {c.topic for c in conns if c.msgtype == MULTIARRAY}
@@ -169,13 +170,26 @@ def _records(path, topic: str, label: str, data: np.ndarray) -> np.ndarray:
     return data.reshape(-1, size)
 
 
+def _encapsulation(path, topic: str, raw):
+    """The CDR encapsulation must be little-endian CDR, 0x0001 (nms_msgs_py.cdr checks
+    its second byte only)."""
+    if bytes(raw[:2]) != b'\x00\x01':
+        raise BagError(f'{path}: {topic}: corrupt message: encapsulation '
+                       f'{bytes(raw[:2]).hex()} is not little-endian CDR (0001)')
+
+
 def _message_records(path, topic: str, raw) -> np.ndarray:
-    """The records of one serialised message, parsed on its own."""
+    """The records of one serialised message, parsed on its own; bytes after its doubles
+    beyond CDR's padding (3) are corruption, as for rosbags' deserialiser."""
+    _encapsulation(path, topic, raw)
     try:
-        label, data = multiarray_data(raw)
+        label, count, pos = multiarray_header(raw)
     except CdrError as exc:
         raise BagError(f'{path}: {topic}: corrupt message: {exc}')
-    return _records(path, topic, label, data)
+    if len(raw) - (pos + 8 * count) > 3:
+        raise BagError(f'{path}: {topic}: corrupt message: {len(raw) - pos - 8 * count} '
+                       f'bytes after its data')
+    return _records(path, topic, label, np.frombuffer(raw, '<f8', count, pos))
 
 
 def _read_generic(path, reader, conns) -> tuple[dict[str, list], dict[str, list[int]]]:
@@ -211,7 +225,12 @@ def _read_mcap(path, files, wanted: set[str]):
             st = stats.setdefault(topic, [0, 0])
             st[0] += len(offs)
             st[1] += int(lens.sum())
-            if topic in wanted and msgtype == MULTIARRAY and len(offs):
+            if topic not in wanted:
+                continue
+            if msgtype != MULTIARRAY:
+                raise BagError(f'{file}: {topic}: channel of type {msgtype or "?"!r}, '
+                               f'metadata.yaml says {MULTIARRAY} (damaged file)')
+            if len(offs):
                 rows.setdefault(topic, []).extend(_gather(path, topic, buf, u8, offs, lens))
     return rows, stats
 
@@ -289,6 +308,7 @@ def _gather(path, topic, buf, u8, offs, lens) -> list[np.ndarray]:
         sel = offs[lens == n]
         if np.any(sel + n > len(buf)) or n < 12:
             raise BagError(f'{path}: {topic}: corrupt message')
+        _encapsulation(path, topic, buf[sel[0]:sel[0] + 2])  # a group shares its header
         try:
             label, count, head = multiarray_header(memoryview(buf)[sel[0]:sel[0] + n])
         except CdrError as exc:
@@ -464,13 +484,10 @@ def _bag_metadata(path: Path) -> dict:
 def _summary(path: Path) -> dict:
     """What :func:`info` reports of one bag, as data."""
     reader = _reader(path)
-    try:
-        conns = [(c.topic, c.msgtype) for c in reader.connections]
-        meta = {'start_ns': reader.start_time, 'end_ns': reader.end_time,
-                'duration_ns': reader.duration, 'messages': reader.message_count}
-    finally:
-        reader.close()
-    recs, stats = _read(path)
+    conns = [(c.topic, c.msgtype) for c in reader.connections]
+    meta = {'start_ns': reader.start_time, 'end_ns': reader.end_time,
+            'duration_ns': reader.duration, 'messages': reader.message_count}
+    recs, stats = _read(path, reader=reader)
     bm = _bag_metadata(path)
     files = bm.get('relative_file_paths')
     m = manifest(path) or {}

@@ -37,9 +37,18 @@ def make_records(n_ticks: int, recorded: int | None = None, seed: int = 1) -> di
     return out
 
 
-def _string(text: str) -> bytes:
+def _typestore():
     from rosbags.typesys import get_typestore, Stores
-    ts = get_typestore(Stores.ROS2_JAZZY)
+    global _TS
+    _TS = _TS or get_typestore(Stores.ROS2_JAZZY)
+    return _TS
+
+
+_TS = None
+
+
+def _string(text: str) -> bytes:
+    ts = _typestore()
     return bytes(ts.serialize_cdr(ts.types['std_msgs/msg/String'](data=text),
                                   'std_msgs/msg/String'))
 
@@ -67,8 +76,7 @@ def write_bag(bag: Path, msgs, chunk_every: int = 10) -> list[int]:
     MCAP chunk every ``chunk_every`` messages as the recorder's flush does; returns the
     number of data messages written when each chunk closed (the last one too)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import get_typestore, Stores
-    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts = _typestore()
     closed = []
     with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         conns = {tp.name: w.add_connection(tp.name, tp.msg_type, typestore=ts)
