@@ -14,7 +14,7 @@ shortening.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 import math
 
 import numpy as np
@@ -378,7 +378,7 @@ class Plant:
             return l_ce                       # v_CE = 0 where F_iso = 0 (SPEC B3)
         big = self._length(th) + self._ext0   # SEE extension = big - x
         alpha, kb, l0, w = self._alpha, self._kb, self._l0, self._w
-        ar, b, e, ce, vm = self._ar, self._bl0 / l0, self._e, self._cel0 / l0, self._vml0 / l0
+        ar, b, e, ce = self._ar, self._bl0 / l0, self._e, self._cel0 / l0
         hl0 = h * l0
         lo, hi = l_ce - h * self._vml0, l_ce + h * self._vml0
         y = (hi / l0 - 1.0) / w
@@ -428,13 +428,8 @@ class Plant:
         return x
 
 
-def plant_for(actuator: str, base: PlantParams = PlantParams()) -> Plant:
-    """A :class:`Plant` for ``actuator`` with ``base``'s other parameters."""
-    return Plant(replace(base, actuator=actuator))
-
-
 __all__ = ['FORCE_GENERATOR', 'MUSCLE', 'Plant', 'PlantOutput', 'PlantState',
            'activation_after', 'activation_rate', 'actuator_length', 'ce_velocity',
            'force_length', 'force_velocity', 'friction_torque', 'limb_direction',
-           'moment_arm', 'mt_offset', 'passive_torque', 'plant_for', 'see_extension',
+           'moment_arm', 'mt_offset', 'passive_torque', 'see_extension',
            'see_force']

@@ -46,7 +46,7 @@ class Session:
     results, records : the task's :class:`.task.TrialResult` and the subject's
         :class:`.subject.Record` per attempt.
     calibration : the B2 calibration of this subject.
-    elapsed_s : wall time of the simulation.
+    elapsed_s, cpu_s : wall and process CPU time of the simulation (s).
     """
 
     samples: dict
@@ -55,6 +55,7 @@ class Session:
     records: list
     calibration: Calibration
     elapsed_s: float
+    cpu_s: float
 
 
 def calibrate_subject(subject: S.SubjectParams, rng: np.random.Generator,
@@ -85,7 +86,7 @@ def simulate_session(group: str, subject: S.SubjectParams = S.SubjectParams(), s
     emg_chunk : frames of EMG processed per block (default: as many as the subject's
         earliest new burst onset allows, 11; 1 is frame by frame; the result is the same).
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     # separate streams: the EMG's noise does not depend on how it is blocked
     rng_cal, rng_emg, rng_sub = (np.random.default_rng(s)
                                  for s in np.random.SeedSequence(seed).spawn(3))
@@ -165,7 +166,8 @@ def simulate_session(group: str, subject: S.SubjectParams = S.SubjectParams(), s
             i += 1
     samples = {c: np.asarray(v) for c, v in cols.items()}
     trials = _trial_table(results, records, samples)
-    return Session(samples, trials, results, records, calib, time.perf_counter() - t0)
+    return Session(samples, trials, results, records, calib, time.perf_counter() - t0,
+                   time.process_time() - c0)
 
 
 def _trial_table(results, records, samples) -> dict:
