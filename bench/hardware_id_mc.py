@@ -59,9 +59,9 @@ def _one(args):
     key, force, seed, emg = args
     sub = subject(key)
     win = window(sub, force, seed, emg)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     est = hi.identify(win, hi.Config(noise=sub.noise))
-    return est, time.perf_counter() - t
+    return est, time.perf_counter() - t, time.process_time() - c
 
 
 def monte_carlo(a):
@@ -72,8 +72,9 @@ def monte_carlo(a):
     with ProcessPoolExecutor(a.jobs) as ex:
         out = list(ex.map(_one, jobs))
     wall = time.perf_counter() - t0
-    ests = [e for e, _ in out]
-    times = np.array([t for _, t in out])
+    ests = [e for e, _, _ in out]
+    times = np.array([t for _, t, _ in out])
+    cpu = np.array([c for _, _, c in out])
     V = np.array([e.values for e in ests])
     SD = np.array([e.sd for e in ests])
     n = len(ests)
@@ -91,10 +92,11 @@ def monte_carlo(a):
         print(f'  {name:6s} {truth[name]:9.4g} {V[:, i].mean():9.4g} {bias:8.2f} '
               f'{spread:9.3g} {cr:9.3g} {spread / cr:6.2f}')
     print(f'  mean normalised innovation e^2/S: {np.mean([e.nis for e in ests]):.3f}')
-    print(f'identify: {times.mean():.2f} s per recording (min {times.min():.2f}, max '
-          f'{times.max():.2f}), wall {wall:.1f} s for {n} on {a.jobs} processes '
-          f'(with simulation); 130 recordings: ~{130 * times.mean() / a.jobs:.0f} s on '
-          f'{a.jobs} cores')
+    print(f'identify: {cpu.mean():.2f} s CPU per recording (min {cpu.min():.2f}, max '
+          f'{cpu.max():.2f}; wall {times.mean():.2f}, with the load of the machine), '
+          f'{np.mean([e.iterations for e in ests]):.1f} iterations; wall {wall:.1f} s for '
+          f'{n} on {a.jobs} processes with simulation; 130 recordings: '
+          f'~{130 * cpu.mean() / a.jobs:.0f} s of CPU per core on {a.jobs} cores')
 
 
 def design(a):
@@ -115,7 +117,7 @@ def design(a):
         print(f'{label}: m_max w {nz.w_sd_per_sample():.3g} Nm per sample, m_max q_w sd '
               f'{nz.qw_sd:.3g} Nm, v {nz.v_sd:g} Nm per sample')
         print(b.text())
-        print('  against subject 3\'s run-to-run sigma (SPEC A2): ' + ', '.join(
+        print("  against subject 3's run-to-run sigma (SPEC A2): " + ', '.join(
             f'{k} {b.sd[b.names.index(k)]:.3g} / {v:g} = {b.sd[b.names.index(k)] / v:.2f}'
             for k, v in S3_SIGMA.items()))
 

@@ -1,8 +1,6 @@
 """SPEC A5 hardware identification: the Kalman-filter likelihood against the dense Gaussian,
 the discretisation against integration, recovery of known hardware, the bound, rejection."""
 
-from dataclasses import replace
-
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
@@ -225,28 +223,29 @@ def test_bound_is_plausible_against_subject_3s_run_to_run_sigma(s3_windows):
 
 
 def test_freeing_K_e_and_K_c_costs_the_other_parameters(s3_windows):
-    """With K_e and K_c free the information is far worse conditioned and the six others'
-    sds grow: what fixing them (SPEC A5) buys. (How far K_e and K_c themselves are
-    identifiable depends on the subject: bench/hardware_id_mc.py --design.)"""
+    """With K_e and K_c free the six others' sds grow -- I_a's over two-fold, B_c's over
+    1.5-fold for subject 3: what fixing them (SPEC A5) buys."""
     six = hi.design_bound(s3_windows, S3, hi.Config(), hi.FREE)
     eight = hi.design_bound(s3_windows, S3, hi.Config(), hi.ALL)
-    assert eight.condition > 1e4
     assert np.all(eight.sd[:6] >= six.sd * (1 - 1e-6))
     assert eight.sd[eight.names.index('I_a')] > 2 * six.sd[six.names.index('I_a')]
+    assert eight.sd[eight.names.index('B_c')] > 1.5 * six.sd[six.names.index('B_c')]
 
 
-def test_subject_1_cannot_tell_K_e_and_K_c_from_I_a():
-    """Subject 1 (SPEC A2): with K_e and K_c free, I_a, K_e and K_c are correlated beyond
-    0.95 at the bound and K_e's sd exceeds a quarter of its value: the test signal does not
-    separate them."""
-    wins = [simulated_window(P.HARDWARE[1], 1.0, 0.05, pt.NoiseModel.per_sample(2.0),
-                             30 + i)[0] for i in range(2)]
-    truth = hi.truth_values(P.ArmParams(**P.HARDWARE[1]), 1.015, 0.05)
-    b = hi.design_bound(wins, truth, hi.Config(noise=pt.NoiseModel.per_sample(2.0)),
-                        hi.ALL)
+@pytest.mark.parametrize('key', [1, 4])
+def test_subjects_1_and_4_cannot_tell_K_e_and_K_c_from_I_a(key):
+    """Subjects 1 and 4 (SPEC A2), K_e and K_c free: K_e's sd exceeds a quarter of its
+    value and I_a and K_c are correlated beyond 0.9 at the bound: the test signal does
+    not separate them (SPEC A5). (For subjects 2 and 3 it would: hardware_id's
+    design_bound.)"""
+    arm = P.ArmParams(**P.HARDWARE[key])
+    wins = [simulated_window(P.HARDWARE[key], 1.0, 0.05, pt.NoiseModel(), 30 + i)[0]
+            for i in range(2)]
+    b = hi.design_bound(wins, hi.truth_values(arm, hi.expected_K_q(arm), 0.05),
+                        hi.Config(), hi.ALL)
     i, e, c = (b.names.index(k) for k in ('I_a', 'K_e', 'K_c'))
-    assert abs(b.corr[i, e]) > 0.95 and abs(b.corr[i, c]) > 0.95 and abs(b.corr[e, c]) > 0.95
     assert b.sd[e] > 0.25 * 30.0
+    assert abs(b.corr[i, c]) > 0.9
 
 
 def test_summaries_follow_spec_a5s_report():

@@ -1,6 +1,6 @@
 """Hardware identification of SPEC A5: maximum likelihood with a Kalman filter per recording
 (the filter-error method), its Cramer-Rao bound, the rejection rule, and the design check
-that K_e and K_c are not identifiable with the test signal.
+of the test signal: the bound per recording, and with K_e and K_c freed as well.
 
 Estimation model (SPEC A2, A5), continuous time, states
 ``[x_m, x_l, xd_l, q_c, q_w, qd_w]``, known inputs ``[x_s, xd_s, q_e]``:
@@ -15,17 +15,21 @@ Discretised exactly at the record's rate: x_s on each step is the cubic Hermite
 interpolant of the samples and their derivative (5-point central differences of the
 measured x_s), xd_s is its derivative (so the two inputs are one consistent trajectory),
 q_e is linear over the step (first-order hold); w's covariance over a step by Van Loan.
-The Kalman filter starts from the deviation state 0 with the stationary covariance (the
-data are deviations: each signal less its mean over the window's first 0.2 s) and gives
-the exact Gaussian likelihood from its innovations e_k and their variances S_k:
+The data are deviations (each signal less its mean over the window's first 0.2 s, SPEC
+A5); the Kalman filter starts from the equilibrium with the first inputs, with the noise's
+stationary covariance plus :data:`PRIOR_SD` (the run-in leaves the arm off that
+equilibrium), and a constant offset of m_s is profiled out (the mean subtraction leaves
+one that no state can hold; :func:`innovations`). The innovations e_k and their variances
+S_k give the exact Gaussian likelihood
 
-    -log L = 1/2 sum_k (log 2 pi S_k + e_k^2 / S_k).
+    -log L = 1/2 sum_k (log 2 pi S_k + e_k^2 / S_k)
 
-The predicted covariance is propagated until it is stationary to 1e-12 (relative), then the
-steady gain is used. Fisher scoring with Levenberg-Marquardt step control maximises L over
-B_m, I_a, K_pec, B_c, K_q, tau_q (K_e, K_c fixed); the sensitivities of e_k and S_k are
-central differences, computed for all parameters in one batched filter pass. The Fisher
-information of the innovations,
+(tested against the dense Gaussian). The predicted covariance is propagated until it is
+stationary to 1e-10 (relative), then the steady gain is used, the filter running mode by
+mode. Fisher scoring with Levenberg-Marquardt step control maximises L over B_m, I_a,
+K_pec, B_c, K_q, tau_q (K_e, K_c fixed) from the generic start and the best point of a
+coarse grid (:func:`identify`); the sensitivities of e_k and S_k are central differences,
+for all parameters in one batched filter pass. The Fisher information of the innovations,
 
     F_ij = sum_k de_k/dth_i de_k/dth_j / S_k + 1/2 dS_k/dth_i dS_k/dth_j / S_k^2,
 
@@ -337,7 +341,7 @@ class Config:
     rel_step: float = 1e-5      # central-difference step, relative to the typical value
     tol: float = 1e-4           # stop when the predicted decrease of -log L is below this
     grid: dict = field(default_factory=lambda: dict(GRID))
-    n_starts: int = 2           # the start and the grid's best points, probed in turn
+    n_starts: int = 3           # the start and the grid's best points, probed in turn
     probe_iter: int = 3
 
 
@@ -524,7 +528,7 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
 
 def fisher_at(win: Window, values: dict, cfg: Config = Config(), free=FREE) -> np.ndarray:
     """Fisher information (scoring matrix) of one window at the given parameter values."""
-    prob = _Problem(win, cfg, tuple(free), dict(START, **cfg.fixed, **values))
+    prob = _Problem(win, cfg, tuple(free), {**START, **cfg.fixed, **values})
     th = np.array([values[n] for n in free], float)
     nll, e, S, de, dS = prob.evaluate(th, True)
     if not np.isfinite(nll):
@@ -573,7 +577,16 @@ def design_bound(windows: list[Window], values: dict, cfg: Config = Config(),
                  free=ALL) -> Bound:
     """Cramer-Rao bound per recording from the Fisher information averaged over
     ``windows`` (simulated recordings of one model subject at ``values``) -- with
-    ``free = ALL`` it shows whether K_e and K_c could be estimated too."""
+    ``free = ALL`` it shows whether K_e and K_c could be estimated too.
+
+    What it shows for SPEC A2's four subjects at the chosen noise (offset 4.5 N):
+    freeing K_e and K_c inflates I_a's sd 1.5- to 6-fold and B_c's 1.4- to 2.3-fold; for
+    subjects 1 and 4 K_e's sd is over a third of its value and I_a and K_c are correlated
+    beyond 0.94 (not identifiable), but for subjects 2 and 3 this model and test signal
+    would pin K_e to about 10 % and K_c to 1-9 %: SPEC's "not identifiable" holds for
+    some subjects, not all. (The information is ill-conditioned, 1e5, in any case: K_q and
+    tau_q are barely determined per recording.)
+    """
     free = tuple(free)
     F = np.mean([fisher_at(w, values, replace(cfg, fixed={}), free) for w in windows],
                 axis=0)
