@@ -1,0 +1,406 @@
+"""``nms node|topic|param|service`` (nms_nodes.ros_cli): the YAML-to-message setter and the
+record formats directly, then every command against one real-time nms experiment and a
+foreign rclpy node (std_msgs/String publisher and subscription, std_srvs/SetBool service)
+that share a ROS domain for the whole module."""
+
+import argparse
+import os
+from pathlib import Path
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from nms_msgs_py import DISPLAY_STATE, STICK_STATE
+from nms_msgs_py.cdr import MultiArrayEncoder
+from nms_nodes import ros_cli as R
+from nms_nodes.errors import ConfigError, NmsError, ParamError
+
+
+def nms(*argv) -> int:
+    """Run ``nms <argv>`` through the parsers add_commands builds (as nms_nodes.cli will)."""
+    p = argparse.ArgumentParser(prog='nms')
+    R.add_commands(p.add_subparsers(dest='command', required=True))
+    args = p.parse_args([str(a) for a in argv])
+    return args.func(args)
+
+
+# Listings look at the graph this long (s): more than the default, as the shared test host
+# under load has taken 3 s to discover a participant.
+SPIN = ('--spin-time', 5)
+
+
+def wait_for(cond, timeout, what):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f'timed out waiting for {what}')
+
+
+# --- without a graph --------------------------------------------------------------------------
+
+def test_set_message_fields_sets_nested_arrays_and_sequences():
+    from geometry_msgs.msg import PoseArray
+    from std_msgs.msg import Float64MultiArray
+    msg = PoseArray()
+    R.set_message_fields(msg, {'header': {'frame_id': 'map', 'stamp': {'sec': 3}},
+                               'poses': [{'position': {'x': 1, 'y': 2.5}},
+                                         {'orientation': {'w': 1}}]})
+    assert msg.header.frame_id == 'map' and msg.header.stamp.sec == 3
+    assert [(p.position.x, p.position.y) for p in msg.poses] == [(1.0, 2.5), (0.0, 0.0)]
+    assert msg.poses[1].orientation.w == 1.0
+    arr = Float64MultiArray()
+    R.set_message_fields(arr, {'layout': {'dim': [{'label': 'a', 'size': 2, 'stride': 2}]},
+                               'data': [1, 2.5]})
+    assert arr.layout.dim[0].label == 'a' and list(arr.data) == [1.0, 2.5]
+    back = R.message_to_dict(arr)
+    assert back == {'layout': {'dim': [{'label': 'a', 'size': 2, 'stride': 2}],
+                               'data_offset': 0}, 'data': [1.0, 2.5]}
+    from sensor_msgs.msg import Imu
+    imu = Imu()  # fixed-size array double[9]
+    R.set_message_fields(imu, {'orientation_covariance': list(range(9))})
+    assert list(imu.orientation_covariance) == [float(i) for i in range(9)]
+
+
+@pytest.mark.parametrize('values, match', [
+    ({'dta': 'x'}, r"std_msgs/msg/String has no field 'dta' \(fields: data\)"),
+    ('hello', 'expected a mapping'),
+])
+def test_set_message_fields_names_what_is_wrong(values, match):
+    from std_msgs.msg import String
+    with pytest.raises(ConfigError, match=match):
+        R.set_message_fields(String(), values)
+
+
+@pytest.mark.parametrize('type_, values, match', [
+    ('std_msgs/msg/Int8', {'data': 300}, r'Int8.data: 300 is out of range for int8 \[-128, 127'),
+    ('std_msgs/msg/UInt64', {'data': -1}, r'out of range for uint64 \[0, 18446744073709551615'),
+    ('sensor_msgs/msg/Imu', {'orientation_covariance': [0.0]}, r'expected 9 values, got 1'),
+    ('std_msgs/msg/Int32', {'data': 1.5}, r'1.5 is not a valid int32'),
+    ('std_msgs/msg/Bool', {'data': 'yes'}, r"'yes' is not a valid boolean"),
+    ('geometry_msgs/msg/Point', {'x': [1]}, r'\[1\] is not a valid double'),
+    ('std_msgs/msg/Float64MultiArray', {'data': 3}, r'data: expected a list'),
+])
+def test_wrong_values_are_one_line_config_errors(type_, values, match):
+    with pytest.raises(ConfigError, match=match) as exc:
+        R.set_message_fields(R.message_type(type_)(), values)
+    assert '\n' not in str(exc.value)
+
+
+def test_unknown_types_are_config_errors():
+    with pytest.raises(ConfigError, match="'std_msgs/msg/Nope' is not installed"):
+        R.message_type('std_msgs/msg/Nope')
+    with pytest.raises(ConfigError, match='expected pkg/srv/Name'):
+        R.service_type('std_srvs/msg/SetBool')
+    assert R.service_type('std_srvs/SetBool').__name__ == 'SetBool'
+
+
+def test_record_formats_name_fields_with_units():
+    rec = np.arange(STICK_STATE.size, dtype=float)
+    raw = MultiArrayEncoder(STICK_STATE.label, STICK_STATE.size)(rec)
+    assert R.record_layout(raw) is STICK_STATE
+    text = R._record_yaml(STICK_STATE, rec, 0, 1).splitlines()
+    assert text[:4] == ['# nms/stick_state/1', 'tick: 0', 't: 1.0  # s', 'x_s: 2.0  # rad']
+    assert text[-1] == '---'
+    header = R._record_csv_header(STICK_STATE).split(',')
+    assert header[:3] == ['tick [1]', 't [s]', 'x_s [rad]'] and len(header) == STICK_STATE.size
+    assert R._record_csv_row(STICK_STATE, rec).split(',')[:3] == ['0', '1.0', '2.0']
+    block = MultiArrayEncoder(DISPLAY_STATE.label, DISPLAY_STATE.size)(
+        np.zeros((3, DISPLAY_STATE.size)))
+    assert R.record_layout(block) is DISPLAY_STATE
+    assert R._record_yaml(DISPLAY_STATE, np.zeros(6), 1, 3).startswith(
+        '# nms/display_state/1 record 2/3\n')
+    from std_msgs.msg import Float64MultiArray
+    from rclpy.serialization import serialize_message
+    assert R.record_layout(serialize_message(Float64MultiArray(data=[1.0]))) is None
+
+
+def test_hz_and_bw_lines_are_ros2s():
+    assert R._hz_line([0.002] * 500) == ('average rate: 500.000\n\tmin: 0.002s max: 0.002s '
+                                         'std dev: 0.00000s window: 500')
+    assert R._bw_line([0, 10**9], [208, 208], 2 * 10**9) == (
+        '208 B/s from 2 messages\n\tMessage size mean: 208 B min: 208 B max: 208 B')
+
+
+# --- against a running graph ------------------------------------------------------------------
+
+def _node_pids(out: Path) -> list[int]:
+    """Processes of the experiment in ``out`` (the orchestrator's --out, the nodes'
+    --params-file lie under it)."""
+    pids = []
+    for d in Path('/proc').iterdir():
+        try:
+            cmd = (d / 'cmdline').read_bytes() if d.name.isdigit() else b''
+        except OSError:
+            continue
+        if str(out).encode() in cmd and b'nms_nodes' in cmd:
+            pids.append(int(d.name))
+    return pids
+
+
+class Experiment:
+    """A real-time experiment of 600 s in the background, started again if the loaded
+    machine makes it abort (its safety guards are widened, but a host stall can still trip
+    them)."""
+
+    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime', 'hang_timeout_s=30',
+            'nodes.stick_servo.rate_fault_fraction=1.0', 'nodes.stick_servo.watchdog_cycles=100')
+
+    def __init__(self, root: Path, domain_id: int):
+        self.root, self.domain_id, self.starts, self.proc = root, domain_id, 0, None
+
+    def ensure(self):
+        """Wait until a run is under way (started again, at most 3 times, if it ended)."""
+        while self.proc is None or self.proc.poll() is not None:
+            if self.starts == 3:
+                raise AssertionError('the experiment ended 3 times: '
+                                     + (self.proc.communicate()[1] if self.proc else ''))
+            self.starts += 1
+            self.out = self.root / f'exp{self.starts}'
+            args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(self.out),
+                    '--progress', 'none', '--set', f'domain_id={self.domain_id}']
+            for s in self.SETS:
+                args += ['--set', s]
+            self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.PIPE, text=True)
+            try:
+                wait_for(lambda: self.proc.poll() is not None or sum(
+                    f.stat().st_size for f in (self.out / 'run01').glob('*.mcap')) > 100_000,
+                    60, 'the run to start')
+            except AssertionError:
+                self.stop()
+                raise
+        return self
+
+    def stop(self):
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # the orchestrator stops its nodes in order
+            try:
+                self.proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.communicate()
+        for out in self.root.glob('exp*'):
+            for pid in _node_pids(out):
+                os.kill(pid, signal.SIGKILL)
+            wait_for(lambda: not _node_pids(out), 10, 'the node processes to exit')
+
+
+class Foreign:
+    """An rclpy node that is not nms': String publisher, String subscription, SetBool."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import String
+        from std_srvs.srv import SetBool
+        self.rclpy, self.received, self.flag = rclpy, [], None
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node('foreign_talker', namespace='/lab', context=self.ctx)
+        self.pub = self.node.create_publisher(String, '/chatter', 10)
+        self.node.create_subscription(String, '/lab/input',
+                                      lambda m: self.received.append(m.data), 10)
+        self.node.create_service(SetBool, '/lab/set_flag', self._set_flag)
+        self.n = 0
+        self.node.create_timer(0.05, self._talk)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.running = True
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _talk(self):
+        self.n += 1
+        self.pub.publish(self.pub.msg_type(data=f'hello {self.n}'))
+
+    def _set_flag(self, req, res):
+        self.flag = req.data
+        res.success, res.message = True, f'flag is {req.data}'
+        return res
+
+    def _spin(self):
+        while self.running:
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def close(self):
+        self.running = False
+        self.thread.join(5)
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.ctx)
+
+
+@pytest.fixture(scope='module')
+def graph(tmp_path_factory):
+    """(domain, Experiment, Foreign) on a domain of this module's own."""
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    domain = 1 + (os.getpid() * 7 + 61) % 100
+    root = tmp_path_factory.mktemp('ros_cli')
+    exp = Experiment(root, domain)
+    foreign = Foreign(domain)
+    try:
+        exp.ensure()
+        yield domain, exp, foreign
+    finally:
+        foreign.close()
+        exp.stop()
+        shutil.rmtree(root, ignore_errors=True)
+
+
+
+@pytest.mark.ros
+def test_node_list_shows_the_nms_nodes_and_a_foreign_one(graph, capsys):
+    domain, exp, _ = graph
+    exp.ensure()
+    assert nms('node', 'list', '--domain-id', domain, *SPIN) == 0
+    names = capsys.readouterr().out.split()
+    for n in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder'):
+        assert f'/{n}' in names, names
+    assert '/lab/foreign_talker' in names
+    assert not any(n.startswith('/_') for n in names)  # the CLI's own node is hidden
+    assert nms('node', 'info', '/lab/foreign_talker', '--domain-id', domain) == 0
+    info = capsys.readouterr().out
+    assert info.startswith('/lab/foreign_talker\n  Subscribers:\n    /lab/input: '
+                           'std_msgs/msg/String\n'), info
+    assert '  Publishers:\n    /chatter: std_msgs/msg/String\n' in info
+    assert '    /lab/set_flag: std_srvs/srv/SetBool\n' in info
+
+
+@pytest.mark.ros
+def test_topic_list_and_info_show_types_and_endpoints(graph, capsys):
+    domain, exp, _ = graph
+    exp.ensure()
+    assert nms('topic', 'list', '-t', '--domain-id', domain, *SPIN) == 0
+    lines = capsys.readouterr().out.splitlines()
+    from nms_msgs_py import DATA_TOPICS
+    for tp in DATA_TOPICS:
+        assert f'{tp.name} [{tp.msg_type}]' in lines, lines
+    assert '/chatter [std_msgs/msg/String]' in lines
+    assert nms('topic', 'info', '/nms/stick/state', '--verbose', '--domain-id', domain,
+               *SPIN) == 0
+    out = capsys.readouterr().out
+    assert out.startswith('Type: std_msgs/msg/Float64MultiArray\n\nPublisher count: 1\n\n')
+    # arm_plant, pilot_display and the recorder read the stick state
+    assert 'Subscription count: 3\n' in out
+    assert 'Node name: stick_servo' in out and 'Reliability: RELIABLE' in out
+
+
+@pytest.mark.ros
+def test_hz_of_the_stick_state_is_500_hz(graph, capsys):
+    domain, exp, _ = graph
+    for attempt in range(2):  # measured again if the run ended meanwhile (a host stall)
+        exp.ensure()
+        assert nms('topic', 'hz', '/nms/stick/state', '--duration', 3, '--domain-id',
+                   domain) == 0
+        out = capsys.readouterr().out
+        if exp.proc.poll() is None:  # measured on a running graph
+            break
+    assert exp.proc.poll() is None
+    assert out.startswith('Subscribed to [/nms/stick/state]\n')
+    rates = [float(r) for r in re.findall(r'^average rate: ([0-9.]+)$', out, re.M)]
+    last = out.strip().splitlines()[-1]
+    assert re.fullmatch(r'\tmin: \d\.\d{3}s max: \d\.\d{3}s std dev: \d\.\d{5}s window: \d+',
+                        last)
+    assert int(last.rsplit(' ', 1)[1]) > 1000, out  # about 3 s of messages
+    assert rates[-1] == pytest.approx(500.0, rel=0.01), out
+
+
+@pytest.mark.ros
+def test_echo_once_shows_named_fields_with_units(graph, capsys):
+    domain, exp, _ = graph
+    exp.ensure()
+    assert nms('topic', 'echo', '/nms/stick/state', '--once', '--domain-id', domain) == 0
+    out = capsys.readouterr().out
+    assert out.startswith('# nms/stick_state/1\ntick: ')
+    assert re.search(r'^x_s: -?\d\S*  # rad$', out, re.M), out
+    assert out.count('---') == 1
+    import yaml
+    rec = yaml.safe_load(out.split('---')[0])
+    assert list(rec) == list(STICK_STATE.names) and rec['t'] == pytest.approx(rec['tick'] / 500)
+    assert nms('topic', 'echo', '/nms/stick/state', '--once', '--raw', '--domain-id',
+               domain) == 0
+    raw = yaml.safe_load(capsys.readouterr().out.split('---')[0])
+    assert raw['layout']['dim'][0]['label'] == STICK_STATE.label
+    assert len(raw['data']) == STICK_STATE.size
+
+
+@pytest.mark.ros
+def test_echo_csv_writes_a_header_and_rows(graph, capsys):
+    domain, exp, _ = graph
+    exp.ensure()
+    assert nms('topic', 'echo', '/nms/stick/state', '--csv', '--times', 5, '--domain-id',
+               domain) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == R._record_csv_header(STICK_STATE) and lines[0].startswith(
+        'tick [1],t [s],x_s [rad],xd_s [rad/s],')
+    rows = np.array([[float(v) for v in ln.split(',')] for ln in lines[1:]])
+    assert rows.shape == (5, STICK_STATE.size)
+    assert (np.diff(rows[:, 0]) == 1).all()  # consecutive ticks: none lost
+    np.testing.assert_allclose(rows[:, 1], rows[:, 0] / 500.0)
+
+
+@pytest.mark.ros
+def test_param_get_set_list_dump(graph, capsys):
+    domain, exp, _ = graph
+    exp.ensure()
+    assert nms('param', 'get', 'stick_servo', 'rate_hz', '--domain-id', domain) == 0
+    assert capsys.readouterr().out == 'Double value is: 500.0\n'
+    with pytest.raises(ParamError) as exc:
+        nms('param', 'set', '/stick_servo', 'rate_hz', '400', '--domain-id', domain)
+    assert str(exc.value) == ("/stick_servo: setting parameter 'rate_hz' to 400 failed: "
+                              'Trying to set a read-only parameter: rate_hz.')
+    assert nms('param', 'get', 'stick_servo', 'rate_hz', '--hide-type',
+               '--domain-id', domain) == 0
+    assert capsys.readouterr().out == '500.0\n'  # unchanged
+    assert nms('param', 'list', 'stick_servo', '--domain-id', domain) == 0
+    assert '  rate_hz\n' in capsys.readouterr().out
+    assert nms('param', 'dump', 'stick_servo', '--domain-id', domain) == 0
+    import yaml
+    dump = yaml.safe_load(capsys.readouterr().out)
+    assert dump['/stick_servo']['ros__parameters']['rate_hz'] == 500.0
+
+
+@pytest.mark.ros
+def test_foreign_node_is_echoed_called_and_published_to(graph, capsys):
+    domain, _, foreign = graph
+    assert nms('topic', 'echo', '/chatter', '--once', '--domain-id', domain) == 0
+    out = capsys.readouterr().out
+    assert re.fullmatch(r'data: hello \d+\n---\n', out), out
+    assert nms('service', 'call', '/lab/set_flag', 'std_srvs/srv/SetBool', '{data: true}',
+               '--domain-id', domain) == 0
+    out = capsys.readouterr().out
+    assert out == ('requester: making request: std_srvs.srv.SetBool_Request(data=True)\n\n'
+                   "response:\nstd_srvs.srv.SetBool_Response(success=True, message='flag is "
+                   "True')\n\n")
+    assert foreign.flag is True
+    assert nms('topic', 'pub', '/lab/input', 'std_msgs/msg/String', '{data: ping}', '--once',
+               '--domain-id', domain) == 0
+    assert "publishing #1: std_msgs.msg.String(data='ping')" in capsys.readouterr().out
+    wait_for(lambda: 'ping' in foreign.received, 5, 'the published message to arrive')
+    assert nms('service', 'list', '-t', '--domain-id', domain, *SPIN) == 0
+    assert '/lab/set_flag [std_srvs/srv/SetBool]' in capsys.readouterr().out.splitlines()
+
+
+@pytest.mark.ros
+def test_what_is_not_there_is_said_in_one_line(graph):
+    domain, exp, _ = graph
+    exp.ensure()
+    cases = [(('node', 'info', 'nobody'), 'node /nobody not found on ROS domain'),
+             (('topic', 'echo', '/nothing', '--once'), 'topic /nothing: no publisher on ROS'),
+             (('param', 'get', 'nobody', 'x'), 'node /nobody not found'),
+             (('service', 'call', '/nothing', 'std_srvs/srv/Trigger'),
+              'service /nothing not found')]
+    for argv, want in cases:
+        with pytest.raises(NmsError, match=want) as exc:
+            nms(*argv, '--timeout', '0.3', '--domain-id', domain)
+        assert '\n' not in str(exc.value)
+    with pytest.raises(ParamError, match=r"/stick_servo: parameter 'nope' is not set"):
+        nms('param', 'get', 'stick_servo', 'nope', '--domain-id', domain)
