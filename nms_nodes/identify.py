@@ -184,7 +184,11 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
         mans.append(m)
     if len(bags) > 1:
         from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(min(len(bags), os.cpu_count() or 1)) as ex:
+        import multiprocessing
+        # forking a process with threads (the rclpy node's DDS threads) can deadlock the
+        # child: there, a fork server starts the workers
+        ctx = multiprocessing.get_context('fork' if _single_threaded() else 'forkserver')
+        with ProcessPoolExecutor(min(len(bags), os.cpu_count() or 1), mp_context=ctx) as ex:
             windows = list(ex.map(_window, bags, mans))
     else:
         windows = [_window(bags[0], mans[0])] if bags else []
@@ -192,6 +196,14 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
     for bag, m, win in zip(bags, mans, windows):
         groups.setdefault(_config_key(bag, m), []).append((bag, m, win))
     return groups
+
+
+def _single_threaded() -> bool:
+    """This process has one thread (native ones counted: /proc/self/task)."""
+    try:
+        return len(os.listdir('/proc/self/task')) == 1
+    except OSError:
+        return False
 
 
 def _plan(bag, m: dict) -> dict:
@@ -263,9 +275,12 @@ def _window(bag: Path, m: dict) -> dict:
         what = (f'the stick was at its limits ({which}) in {int(hit.sum())} of {hit.size} '
                 f'samples of the measurement')
         if hit.mean() > LIMIT_FRACTION:
-            raise IdentificationError(f'{bag}: {what}: the loop left its linear range '
-                                      f'(unstable, or limits too tight) and the linear '
-                                      f'analysis does not apply')
+            st = closed_loop(plan['model'].subject, plan['model'].stick, plan['model'].roll)
+            why = (f'the closed loop recorded is unstable (largest real part '
+                   f'{st.max_real:+.3f} 1/s)' if not st.stable
+                   else 'the limits are too tight for this run')
+            raise IdentificationError(f'{bag}: {what}: the loop left its linear range and '
+                                      f'the linear analysis does not apply ({why})')
         notes.append(f'{bag.name}: {what}')
     return {**out, 'periods': periods, 'unused_s': unused, 'notes': notes}
 
@@ -558,14 +573,14 @@ def _writable(path: Path, what: str) -> Path:
     return path
 
 
-def _clean(obj):
+def clean_json(obj):
     """JSON-ready: NaN and infinities (an undefined correlation) become null."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
+        return {k: clean_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
+        return [clean_json(v) for v in obj]
     return obj
 
 
@@ -595,7 +610,7 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         with open(out, 'w') as f:
-            json.dump(_clean(results[0] if len(results) == 1 else results), f, indent=1)
+            json.dump(clean_json(results[0] if len(results) == 1 else results), f, indent=1)
         if table:
             table.parent.mkdir(parents=True, exist_ok=True)
             write_table(results, table)

@@ -4,8 +4,9 @@ The records come from the in-process reference simulation
 (:func:`nms_nodes.graph.reference_simulation`, which the graph reproduces bit for bit, see
 test_graph.py); the bag is written as the recorder writes it (rosbags ``Writer``, MCAP,
 the topics and types of ``nms_msgs_py.TOPICS`` plus control and status, raw CDR in the
-graph's message blocks) and the manifest with the fields of the orchestrator's
-``_write_manifest``. A 97 s run takes ~5 s here against ~30 s through the graph.
+graph's message blocks) and the manifest by the orchestrator's own writer, given the
+reports the processes would have made. A 97 s run takes ~5 s here against ~30 s through
+the graph.
 
 Simulations are cached per process: one configuration and seed is simulated once, to the
 longest length asked for, and shorter runs are its first ticks (the cores are causal and
@@ -17,14 +18,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-import platform
 import time
 
 import numpy as np
 
 from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC, TOPICS
 from nms_msgs_py.cdr import MultiArrayEncoder
-from nms_nodes import __version__
 from nms_nodes import config as C
 from nms_nodes import graph as G
 from nms_nodes.science.multisine import SPEC_A6
@@ -94,12 +93,13 @@ def _blocks(rows: np.ndarray, size: int) -> list[np.ndarray]:
 
 
 def write_run(bag: Path, exp: C.Experiment, r: int, *, at_least: int = 0) -> Path:
-    """Run ``r`` (seed ``seed + r``) of ``exp`` as bag directory ``bag`` with its manifest."""
+    """Run ``r`` (1, 2, ...; seed ``seed + r - 1``) of ``exp`` as bag directory ``bag`` with
+    its manifest, as the orchestrator numbers and seeds them."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import get_typestore, Stores
     v = exp.values
     params = C.node_parameters(exp)
-    n, seed, h = exp.n_ticks, v['seed'] + r, exp.h
+    n, seed, h = exp.n_ticks, v['seed'] + r - 1, exp.h
     recs, wall = records(params, n, seed, at_least)
     sizes = G.message_blocks(params, v['block_ticks'])
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -123,8 +123,7 @@ def write_run(bag: Path, exp: C.Experiment, r: int, *, at_least: int = 0) -> Pat
         count = len(rows)
         stats[tp.name] = {'count': count, 'expected': tp.records_per_run(n), 'lost': 0,
                           'gaps': 0, 'reordered': 0, 'bytes': nbytes,
-                          'wall_rate_hz': count / wall if wall else None,
-                          'rate_hz': count / (n * h)}
+                          'wall_rate_hz': count / wall if wall else None}
     cmds = [{'cmd': 'prepare', 'run': r, 'n_ticks': n, 'seed': seed, 'clock': v['clock'],
              'bag': str(bag), 'blocks': sizes, 'rt_priority': v['rt_priority']},
             {'cmd': 'go', 'run': r}]
@@ -140,41 +139,25 @@ def write_run(bag: Path, exp: C.Experiment, r: int, *, at_least: int = 0) -> Pat
                  for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC)}
         for t, topic, raw in sorted(msgs, key=lambda m: m[0]):
             w.write(conns[topic], t, raw)
-    _write_manifest(bag, exp, params, r, seed, wall, stats)
+    write_manifest(bag, exp, params, r, seed, wall, stats)
     return bag
 
 
-def _write_manifest(bag: Path, exp: C.Experiment, params: dict, r: int, seed: int,
-                    wall: float, topics: dict) -> None:
-    """The fields of ``Orchestrator._write_manifest`` (nodes without processes)."""
-    v = exp.values
-    sim_s = exp.n_ticks / v['rate_hz']
-    nodes = {n: {'name': n, 'pid': None, 'exit_code': 0, 'stats': None} for n in params}
-    manifest = {
-        'format': 'nms-run-manifest/1',
-        'software': {'nms': __version__, 'python': platform.python_version(),
-                     'rmw': 'rmw_fastrtps_cpp', 'ros_distro': 'jazzy'},
-        'experiment': v['experiment'],
-        'run': r, 'run_name': bag.name, 'seed': seed,
-        'clock': v['clock'],
-        'n_ticks': exp.n_ticks, 'rate_hz': v['rate_hz'],
-        'measurement': {'start_s': v['run_in_s'], 'duration_s': v['measure_s']},
-        'wall_s': wall, 'realtime_factor': sim_s / wall if wall else None,
-        'nodes': nodes,
-        'topics': topics,
-        'lost_messages': 0,
-        'loop_timing': None,
-        'cpus': {'layout': 'free', 'note': 'in-process reference simulation (tests)'},
-        'aborted': None,
-        'aborted_at': None,
-        'faults': {},
-        'config': {'experiment': v, 'subject': exp.subject_values,
-                   'subject_file': str(exp.subject_path),
-                   'experiment_file': str(exp.source) if exp.source else None,
-                   'node_parameters': params},
-    }
-    with open(bag / 'manifest.json', 'w') as f:
-        json.dump(manifest, f, indent=1, default=str)
+def write_manifest(bag: Path, exp: C.Experiment, params: dict, r: int, seed: int,
+                   wall: float, topics: dict) -> dict:
+    """The orchestrator's own manifest writer, given the processes' reports a graph run
+    would have made (the recorder's topic counts; no pids, clean exits)."""
+    from types import SimpleNamespace
+    from nms_nodes.orchestrator.manifest import write_manifest as orchestrator_manifest
+
+    def proc(report):
+        return SimpleNamespace(popen=SimpleNamespace(pid=None, poll=lambda: 0),
+                               report=report, fault={}, safe={}, status={})
+    procs = {n: proc({'run': r, 'stats': None}) for n in params}
+    procs['recorder'] = proc({'run': r, 'topics': topics})
+    cpus = {'layout': 'free', 'note': 'in-process reference simulation (tests)'}
+    return orchestrator_manifest(Path(bag), exp=exp, params=params, procs=procs, run=r,
+                                 seed=seed, wall=wall, cpus=cpus)
 
 
 def write_runs(out: Path, overrides=(), *, at_least: int = 0) -> list[Path]:
@@ -183,5 +166,5 @@ def write_runs(out: Path, overrides=(), *, at_least: int = 0) -> list[Path]:
     exp = load(overrides)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return [write_run(out / f'run{r + 1:02d}', exp, r, at_least=at_least)
-            for r in range(exp.values['runs'])]
+    return [write_run(out / f'run{r:02d}', exp, r, at_least=at_least)
+            for r in range(1, exp.values['runs'] + 1)]

@@ -140,3 +140,29 @@ def test_nms_design_prints_the_bound_and_the_runs_needed():
         res = _nms('design', 'roll-tracking', *bad)
         assert res.returncode == 2 and why in res.stderr, res.stderr
         assert res.stderr.strip().count('\n') == 0
+
+
+def test_remnant_held_over_the_step_is_shaped_by_sinc_squared():
+    """White noise held over each step of h has the spectrum h sinc^2(w h / 2): the bound's
+    remnant spectrum carries that factor for the run's rate (none when h is not given), and
+    the bound moves with it (slightly: at 100 Hz the top excited frequency keeps 98.5 %)."""
+    subj, stick = subject((4, 1)), P.StickParams.from_table(1)
+    w = np.linspace(0.1, 60.0, 50)
+    for h in (0.002, 0.01):
+        assert_allclose(remnant_psd(w, subj, h) / remnant_psd(w, subj),
+                        (np.sin(w * h / 2) / (w * h / 2)) ** 2, rtol=1e-12)
+    i1, i2 = spec_i1(stick.lever), spec_i2()
+    b0, b500, b100 = (bound(subj, stick, i1, i2, 8, h=h).cr for h in (None, 0.002, 0.01))
+    assert np.all(b100 < b500) and np.all(b500 < b0) and np.all(b100 > 0.99 * b0)
+
+
+def test_design_with_one_free_parameter_or_a_zero_value():
+    """One free parameter has no correlation to report, and a parameter whose value is 0
+    has no relative precision: both print (were an argmax of nothing, a division by 0)."""
+    res = _nms('design', 'roll-tracking', '--free', 'K_p')
+    assert res.returncode == 0, res.stderr
+    assert 'strongest correlation' not in res.stdout and 'K_p' in res.stdout
+    res = _nms('design', 'roll-tracking', '--free', 'tau_pL,K_p', '--set', 'subject=subject4')
+    assert res.returncode == 0, res.stderr
+    row = [ln for ln in res.stdout.splitlines() if ln.split()[:1] == ['tau_pL']][0]
+    assert row.split()[1] == '0.0000' and row.split()[3:] == ['n/a', 'n/a', 'n/a']

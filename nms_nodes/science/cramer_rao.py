@@ -121,11 +121,13 @@ class Bound:
     df_var: np.ndarray
 
 
-def _jac(f, theta, rel=1e-6):
+def _jac(f, theta, rel=1e-6, floor=1e-3):
+    """Central differences, a step of ``rel`` of each value (of ``floor`` where the value is
+    0, e.g. a lead time constant that SPEC leaves at zero)."""
     cols = []
     for i in range(len(theta)):
         d = np.zeros(len(theta))
-        d[i] = rel * abs(theta[i])
+        d[i] = rel * (abs(theta[i]) or floor)
         cols.append((f(theta + d) - f(theta - d)) / (2 * d[i]))
     return np.array(cols).T
 
@@ -209,8 +211,11 @@ def runs_needed(b: Bound, n_runs: int, target: float, confidence: float = 0.95) 
     probability ``confidence`` at the bound (sd scales as 1/sqrt(runs))."""
     from scipy.stats import norm
     z = norm.ppf(0.5 + confidence / 2)
-    rel = b.cr / np.abs(b.values)
-    return np.ceil(n_runs * (rel * z / target) ** 2).astype(int)
+    with np.errstate(divide='ignore'):
+        rel = b.cr / np.abs(b.values)
+    need = np.ceil(n_runs * (rel * z / target) ** 2)
+    # a relative precision of a true value 0 is never reached: -1 says 'never'
+    return np.where(np.isfinite(need), need, -1).astype(np.int64)
 
 
 def p_within(b: Bound, target: float) -> np.ndarray:
@@ -230,10 +235,15 @@ def design_text(b: Bound, n_runs: int, target: float = 0.15, periods: int = 1) -
              f'  {"param":8s} {"value":>9s} {"CR sd":>9s} {"sd %":>7s} '
              f'{f"P(within {100 * target:g} %)":>18s} {"runs for 95 %":>14s}']
     for n, v, sd, p, k in zip(b.names, b.values, b.cr, p_within(b, target), need):
+        if v == 0:  # no relative precision of a value that is zero
+            lines.append(f'  {n:8s} {v:9.4f} {sd:9.4f} {"n/a":>7s} {"n/a":>18s} '
+                         f'{"n/a":>14s}')
+            continue
         lines.append(f'  {n:8s} {v:9.4f} {sd:9.4f} {100 * sd / abs(v):6.1f}% {p:18.2f} '
                      f'{k:14d}')
-    i, j = np.triu_indices(len(b.names), 1)
-    big = int(np.argmax(b.corr[i, j] ** 2))
-    lines.append(f'  strongest correlation: {b.names[i[big]]}-{b.names[j[big]]} '
-                 f'{b.corr[i[big], j[big]]:+.3f}')
+    if len(b.names) > 1:
+        i, j = np.triu_indices(len(b.names), 1)
+        big = int(np.argmax(b.corr[i, j] ** 2))
+        lines.append(f'  strongest correlation: {b.names[i[big]]}-{b.names[j[big]]} '
+                     f'{b.corr[i[big], j[big]]:+.3f}')
     return '\n'.join(lines)

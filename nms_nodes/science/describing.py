@@ -162,24 +162,17 @@ def _noise_variance(avg: dict, k1, k2, window, n_mc: int, seed: int, halfwidth: 
         return v @ v.conj().T / len(nb), len(nb)
 
     rng = np.random.default_rng(seed)
-    I1, I2 = spectra(avg['i_1'], k1), spectra(avg['i_2'], k2)
-    base1 = {n: F[i, k1] for i, n in enumerate(names)}
-    base2 = {n: F[i, k2] for i, n in enumerate(names)}
-    draws1, draws2 = [], []
-    for kk, base, draws in ((k1, base1, draws1), (k2, base2, draws2)):
+    R = []
+    for kk, name in ((k1, 'i_1'), (k2, 'i_2')):
         L = np.array([psd_sqrt(cov_at(int(k))[0]) for k in kk])  # (n, 3, 3)
-        for _ in range(n_mc):
-            z = (rng.standard_normal((len(kk), 3)) + 1j * rng.standard_normal((len(kk), 3)))
-            d = np.einsum('nij,nj->ni', L, z / np.sqrt(2))
-            draws.append({n: base[n] + d[:, i] for i, n in enumerate(names)})
+        z = rng.standard_normal((n_mc, len(kk), 3)) + 1j * rng.standard_normal(
+            (n_mc, len(kk), 3))
+        d = np.einsum('nij,mnj->mni', L, z / np.sqrt(2))           # (n_mc, n, 3)
+        inp = spectra(avg[name], kk)
+        R.append({n: (F[i, kk][None, :] + d[:, :, i]) / inp for i, n in enumerate(names)})
     w1, w2 = 2 * np.pi * k1 / window, 2 * np.pi * k2 / window
-    est = []
-    for d1, d2 in zip(draws1, draws2):
-        R1 = {n: d1[n] / I1 for n in names}
-        R2 = {n: d2[n] / I2 for n in names}
-        est.append(from_responses(w1, w2, R1, R2))
-    est = np.array(est)                                          # (n_mc, 4, n)
-    return [np.var(est[:, i], axis=0) for i in range(4)], 2 * (2 * halfwidth - 1)
+    est = from_responses(w1, w2, *R)                              # 4 x (n_mc, n)
+    return [np.var(e, axis=0) for e in est], 2 * (2 * halfwidth - 1)
 
 
 def estimate(runs: list[dict], k1, k2, window: float = WINDOW_S, *, variance: str = 'runs',

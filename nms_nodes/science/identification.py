@@ -144,6 +144,9 @@ def check_free(free) -> tuple:
     if bad or not free:
         raise IdentificationError(f'cannot fit {bad or "nothing"}; fittable: '
                                   f'{", ".join(FITTABLE)}')
+    twice = sorted({n for n in free if free.count(n) > 1})
+    if twice:
+        raise IdentificationError(f'free parameters given twice: {", ".join(twice)}')
     return free
 
 
