@@ -78,6 +78,13 @@ def _not_a_bag(path: Path) -> BagError:
         return BagError(f'{path}: an experiment directory ({len(runs)} runs: '
                         f'{", ".join(q.name for q in runs[:3])}{", ..." * (len(runs) > 3)}), '
                         f'not a bag: name one of its runs, e.g. {runs[0]}')
+    if (path / 'manifest.json').is_file():
+        try:
+            why = _get(manifest(path), 'aborted')
+        except BagError:
+            why = None
+        return BagError(f'{path}: a run with no bag: nothing was recorded'
+                        + (f' (aborted: {why})' if why else ''))
     return BagError(f'{path}: not a bag (no metadata.yaml)')
 
 
@@ -90,7 +97,10 @@ def _reader(path: Path):
         reader = Reader(path)
         reader.open()
     except Exception as exc:  # rosbags and its storages fail in many ways on a damaged bag
-        raise BagError(f'{path}: cannot open bag: {_first_line(exc)}')
+        unclosed = any(not _footer_ok(f) for f in path.glob('*.mcap'))
+        raise BagError(f'{path}: cannot open bag: {_first_line(exc)}'
+                       + (f' (an MCAP file has no footer: nms bag repair {path} may recover '
+                          f'it)' if unclosed else ''))
     return reader
 
 
@@ -492,7 +502,9 @@ def _summary(path: Path) -> dict:
     files = bm.get('relative_file_paths')
     m = manifest(path) or {}
     topics = []
-    for topic, msgtype in sorted(set(conns), key=lambda c: (c[0] not in _CONTRACT, c)):
+    order = list(_CONTRACT)  # the contract's order, then the others by name
+    for topic, msgtype in sorted(set(conns), key=lambda c: (
+            order.index(c[0]) if c[0] in _CONTRACT else len(order), c)):
         row = {'topic': topic, 'type': msgtype, 'messages': stats.get(topic, [0, 0])[0],
                'bytes': stats.get(topic, [0, 0])[1], 'records': None}
         if msgtype == MULTIARRAY:
@@ -511,9 +523,10 @@ def _summary(path: Path) -> dict:
 
 
 def _when(ns: int) -> str:
-    s = ns * 1e-9
-    return (time.strftime('%b %e %Y %H:%M:%S', time.localtime(int(s)))
-            + f'.{int(ns % 10 ** 9) // 10 ** 6:03d} ({s:.3f} s since the epoch)')
+    """A time (ns since the epoch) as ros2 bag info gives it, to the ms."""
+    sec, ms = divmod(int(ns) // 10 ** 6, 1000)
+    return (time.strftime('%b %e %Y %H:%M:%S', time.localtime(sec))
+            + f'.{ms:03d} ({sec}.{ms:03d} s since the epoch)')
 
 
 def _size(n: int) -> str:
@@ -605,13 +618,15 @@ def info(path: Path) -> str:
     t = s['totals']
     if s['n_data_topics']:
         planned = f' of {t["planned"]} planned' if t['planned'] is not None else ''
+        stopped = bool(_get(m, 'aborted') or _get(m, 'repaired'))
         lines += [f'Records:           {t["recorded"]} records recorded{planned} '
                   f'({s["n_data_topics"]} data topics)',
                   f'Lost:              {t["lost"]} records (gaps in the ticks received'
-                  + (', and the end of a run that was not aborted)' if m else ')')]
+                  + (', and missing at the end)' if m and not stopped else ')')]
         if t['planned'] is not None:
-            why = ('the recorder died and was repaired, or the run stopped early'
-                   if _get(m, 'repaired') else 'the run stopped early')
+            why = ('after the last tick received: the run stopped early, or the recorder '
+                   'died' if _get(m, 'repaired') else 'after the last tick received: the '
+                   'run stopped early' if stopped else 'the run ran to its end')
             lines.append(f'Not produced:      {t["not_produced"]} records ({why})')
         for k, what in (('duplicated', 'records with a tick received twice'),
                         ('invalid', 'records whose tick is not a count')):
@@ -643,24 +658,33 @@ def _status_lines(m: dict) -> list[str]:
 
 
 def _run_line(run: Path, width: int = 6) -> str:
-    """One line of an experiment directory's listing."""
+    """One line of an experiment directory's listing: the run's records and status."""
     name = f'  {run.name:{width}s}  '
-    if _is_dead(run):
-        fixed = _repaired_copy(run)
-        if (fixed / 'metadata.yaml').is_file():
-            return f'{name}bag not closed (recorder died); repaired copy {fixed}'
-        return f'{name}bag not closed (recorder died): nms bag repair {run}'
-    if not (run / 'metadata.yaml').is_file():
-        m = manifest(run) or {}
-        why = f'ABORTED: {m["aborted"]}' if _get(m, 'aborted') else 'no bag'
-        return f'{name}no records (nothing recorded); {why}'
     try:
-        s = _summary(run)
+        bag = _run_bag(run)
+    except BagError:
+        if _is_dead(run):
+            return f'{name}bag not closed (recorder died): nms bag repair {run}'
+        try:
+            m = manifest(run) or {}
+        except BagError as exc:
+            return f'{name}unreadable: {exc}'
+        why = f'; ABORTED: {m["aborted"]}' if _get(m, 'aborted') else ''
+        return f'{name}no bag (nothing recorded){why}'
+    if bag != run:
+        what = 'not closed (recorder died)' if _is_dead(run) else 'damaged'
+        return f'{name}bag {what}; repaired copy {bag}: {_bag_line(bag)}'
+    return name + _bag_line(run)
+
+
+def _bag_line(bag: Path) -> str:
+    try:
+        s = _summary(bag)
     except BagError as exc:
-        return f'{name}unreadable: {exc}'
+        return f'unreadable: {exc}'
     t, m = s['totals'], s['manifest']
     planned = f' of {t["planned"]} planned' if t['planned'] is not None else ''
-    text = f'{name}{t["recorded"]}{planned} records, {t["lost"]} lost'
+    text = f'{t["recorded"]}{planned} records, {t["lost"]} lost'
     if t['not_produced']:
         text += f', {t["not_produced"]} not produced'
     if _get(m, 'aborted'):
@@ -671,15 +695,23 @@ def _run_line(run: Path, width: int = 6) -> str:
 
 
 def _experiment_info(path: Path) -> str:
+    """An experiment directory: its runs, one line each (records, status), and the repaired
+    copies in DIR/repaired that no run is read from."""
     runs = _runs_in(path)
     rep = path / REPAIRED
-    copies = [q for q in sorted(rep.iterdir()) if (q / 'metadata.yaml').is_file()] \
-        if rep.is_dir() else []
-    width = max(len(q.name) for q in runs + copies)
+    taken = set()
+    for q in runs:
+        try:
+            taken.add(_run_bag(q))
+        except BagError:
+            pass
+    spare = [q for q in sorted(rep.iterdir()) if (q / 'metadata.yaml').is_file()
+             and q not in taken] if rep.is_dir() else []
+    width = max(len(q.name) for q in runs + spare)
     lines = [f'Experiment directory: {path} ({len(runs)} runs; nms bag info {runs[0]} for '
              f'the details of one)']
     first: dict = {}
-    for q in runs + copies:
+    for q in runs + spare:
         line = _run_line(q, width)
         try:
             ident = run_identity(q) if (q / 'metadata.yaml').is_file() else None
@@ -689,9 +721,9 @@ def _experiment_info(path: Path) -> str:
             line += f' (the same run as {first[ident].name}: a copy)'
         if ident is not None:
             first.setdefault(ident, q)
-        if q is (copies[0] if copies else None):
-            lines.append(f'Repaired copies in {rep} (taken in place of a run whose bag was '
-                         f'not closed):')
+        if spare and q == spare[0]:
+            lines.append(f'Repaired copies in {rep} that no run is read from (the runs\' '
+                         f'own bags are healthy):')
         lines.append(line)
     return '\n'.join(lines)
 
@@ -764,6 +796,7 @@ def repair(path: Path, out: Path | None = None) -> tuple[Path, int, str]:
     a copy would only be a second bag of the same run. Returns (new bag, messages
     recovered, note).
     """
+    from mcap.exceptions import EndOfFile
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -812,7 +845,9 @@ def repair(path: Path, out: Path | None = None) -> tuple[Path, int, str]:
                             skipped += 1
         except OSError as exc:
             raise BagError(f'{file}: cannot read: {exc.strerror or exc}')
-        except Exception as exc:  # the truncated tail: stop at the last complete record
+        except EndOfFile:  # what a killed recorder leaves: the complete records are read
+            stopped = 'ends before its footer (the recorder died?)'
+        except Exception as exc:  # damage inside: stop at the last complete record
             stopped = f'stopped at a damaged record ({type(exc).__name__})'
         notes.append(f'{file.name}: {stopped}, {len(msgs) - n0} messages')
     if not channels:
@@ -871,15 +906,33 @@ def _describe(bag: Path) -> str:
             f'time')
 
 
+def _run_bag(run: Path) -> Path | None:
+    """The bag that stands for a run of an experiment directory: the run's own, unless a
+    repaired copy exists (``DIR/repaired/NAME``) and the run's own bag was never closed
+    or cannot be opened. A run not closed and not repaired is refused (one line naming
+    ``nms bag repair``), and so is a run with nothing recorded (its manifest only)."""
+    fixed = _repaired_copy(run)
+    has_fix = (fixed / 'metadata.yaml').is_file()
+    if (run / 'metadata.yaml').is_file() and not (has_fix and not _healthy(run)):
+        return run
+    if has_fix:
+        return fixed
+    if _is_dead(run):
+        raise BagError(f'{run}: the recorder did not close this bag: nms bag repair {run} '
+                       f'writes {fixed}, which is then read in its place')
+    raise _not_a_bag(run)
+
+
 def find_bags(paths) -> list[Path]:
     """Bag directories from arguments that are bags or experiment directories.
 
     An experiment directory gives its runs: its direct subdirectories that are bags
     (metadata.yaml), in name order. Nothing under its ``repaired/`` is taken, except a
     repaired copy ``DIR/repaired/NAME`` in place of a run ``DIR/NAME`` whose bag was never
-    closed (MCAP files, no metadata.yaml: its recorder died); such a run without a repaired
-    copy is refused (one line naming it and ``nms bag repair``), never left out silently.
-    A bag given itself is taken as it is; a bag that was never closed is refused.
+    closed (MCAP files, no metadata.yaml: its recorder died) or cannot be opened; such a
+    run without a repaired copy is refused (one line naming ``nms bag repair``), and so is
+    a run with nothing recorded: a run is never left out silently. A bag given itself is
+    taken as it is; one never closed is refused.
 
     Two bags of one run (the same :func:`run_identity`: a copy, a repaired copy beside its
     original, one directory given twice) are refused with one line naming both: a copy
@@ -896,20 +949,13 @@ def find_bags(paths) -> list[Path]:
                               if (fixed / 'metadata.yaml').is_file()
                               else f'nms bag repair {p} recovers it'))
         elif p.is_dir():
-            found = []
-            for q in _runs_in(p):
-                if (q / 'metadata.yaml').is_file():
-                    found.append(q)
-                elif _is_dead(q):
-                    fixed = _repaired_copy(q)
-                    if not (fixed / 'metadata.yaml').is_file():
-                        raise BagError(f'{q}: the recorder did not close this bag: nms bag '
-                                       f'repair {q} writes {fixed}, which is then read in '
-                                       f'its place')
-                    found.append(fixed)
+            found = [_run_bag(q) for q in _runs_in(p)]
             if not found:
-                raise BagError(f'{p}: no bags in this directory')
+                raise _not_a_bag(p) if (p / 'manifest.json').is_file() else \
+                    BagError(f'{p}: no bags in this directory')
             bags += found
+        elif p.exists():
+            raise BagError(f'{p}: not a bag (a bag is a directory with a metadata.yaml)')
         else:
             raise BagError(f'{p}: no such bag or directory')
     seen: dict = {}

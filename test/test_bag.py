@@ -257,7 +257,7 @@ def test_a_repaired_copy_takes_the_place_of_its_dead_run(tmp_path, capsys):
     assert closed[-2] < len(msgs)  # the last chunk is the one cut
     assert_records_equal(B.read_records(fixed), records_of(msgs[:closed[-2]]))
     mf = B.manifest(fixed)
-    assert mf['repaired']['from'] == str(run) and 'stopped at a damaged record' in \
+    assert mf['repaired']['from'] == str(run) and 'ends before its footer' in \
         mf['repaired']['note']
     assert {k: v for k, v in mf.items() if k != 'repaired'} == m  # the same run
     assert B.run_identity(fixed) == B.run_identity(run)
@@ -270,7 +270,37 @@ def test_a_repaired_copy_takes_the_place_of_its_dead_run(tmp_path, capsys):
     with pytest.raises(B.BagError, match='exists already'):
         B.repair(run)
     listing = B.info(d)
-    assert f'repaired copy {fixed}' in listing
+    assert f'run02  bag not closed (recorder died); repaired copy {fixed}: ' in listing
+
+
+def test_a_run_that_cannot_be_opened_is_read_from_its_repaired_copy(tmp_path):
+    """metadata.yaml written but the MCAP file cut (no footer): the bag does not open, and
+    the error says repair may recover it; repaired, the copy is read in the run's place."""
+    d = experiment_dir(tmp_path / 'exp', runs=2)
+    file = d / 'run02' / 'run02.mcap'
+    chunks = [(a, b) for op, a, b in top_level_records(file) if op == 0x06]
+    with open(file, 'r+b') as f:
+        f.truncate(chunks[-1][1])  # after the last chunk: no summary, no footer
+    with pytest.raises(B.BagError, match=f'nms bag repair {d / "run02"} may recover it'):
+        B.read_records(d / 'run02')
+    out, n, note = B.repair(d / 'run02')
+    assert note.startswith('run02.mcap: ends before its footer')
+    # cut after its last chunk: every record is recovered
+    assert_records_equal(B.read_records(out), records_of(messages(make_records(40, seed=2))))
+    assert B.find_bags([d]) == [d / 'run01', out]
+    assert 'run02  bag damaged; repaired copy' in B.info(d)
+
+
+def test_a_repaired_copy_of_a_healthy_run_is_not_taken(tmp_path):
+    """A copy in DIR/repaired of a run whose own bag is healthy (made with --out, or by
+    hand) is not read in its place; the listing shows it as a copy."""
+    d = experiment_dir(tmp_path / 'exp', runs=2)
+    shutil.copytree(d / 'run01', d / 'repaired' / 'run01')
+    assert B.find_bags([d]) == [d / 'run01', d / 'run02']
+    lines = B.info(d).splitlines()
+    assert lines[3].startswith(f'Repaired copies in {d / "repaired"} that no run is read')
+    assert lines[4].startswith('  run01') and lines[4].endswith('(the same run as run01: '
+                                                                 'a copy)')
 
 
 def test_repair_out_elsewhere_and_not_inside_the_bag(tmp_path):
@@ -337,7 +367,7 @@ def test_repair_reads_every_file_of_a_split_bag(tmp_path):
     kept = closed[1][-2]  # of the second file's messages
     assert_records_equal(B.read_records(out), records_of(msgs[:half + kept]))
     assert f'run01_9.mcap: read to the end, {half + strings(half)} messages' in note
-    assert f'run01_10.mcap: stopped at a damaged record' in note
+    assert 'run01_10.mcap: ends before its footer' in note
     assert n == half + strings(half) + kept + strings(kept)
 
 
@@ -415,7 +445,8 @@ def test_info_of_an_aborted_run_separates_lost_from_not_produced(tmp_path):
     planned = sum(tp.records_per_run(100) for tp in TOPICS)
     assert f'Records:           150 records recorded of {planned} planned' in text
     assert 'Lost:              0 records' in text
-    assert f'Not produced:      {planned - 150} records (the run stopped early)' in text
+    assert f'Not produced:      {planned - 150} records (after the last tick received: ' \
+        'the run stopped early)' in text
     assert ('Topic: /nms/stick/state | Type: std_msgs/msg/Float64MultiArray | Count: 30 '
             'messages | Size: ') in text
     assert 'Records: 30 recorded, 101 planned, 0 lost, 71 not produced' in text
@@ -455,6 +486,7 @@ def test_info_of_a_lockstep_run_gives_its_speed(tmp_path):
     assert 'Speed:             2.00x real time (0.080 s simulated in 0.040 s wall clock)' \
         in text
     assert 'Loop quality' not in text
+    assert 'Not produced:      0 records (the run ran to its end)' in text
     for label, unit in (('Bag size', 'bytes'), ('Duration', ' s '), ('Messages', 'messages'),
                         ('Records', 'records'), ('Lost', 'records'),
                         ('Not produced', 'records')):
@@ -470,18 +502,24 @@ def test_info_on_an_experiment_directory_lists_its_runs(tmp_path):
     write_run(d / 'run02', n_ticks=40, recorded=10, run=1, seed=2, aborted='e-stop')
     write_run(d / 'run03', n_ticks=40, run=2, seed=3)
     kill(d / 'run03')
+    (d / 'run04').mkdir()  # aborted before anything was recorded: its manifest only
+    write_manifest(d / 'run04', 40, make_records(40, 0), run=3, seed=4, aborted='timed out')
     for sub in ('params', 'logs'):
         (d / sub).mkdir()
     text = B.info(d)
     lines = text.splitlines()
-    assert lines[0].startswith(f'Experiment directory: {d} (3 runs')
+    assert lines[0].startswith(f'Experiment directory: {d} (4 runs')
     assert 'repair' not in lines[0]
     assert lines[1].startswith('  run01') and '202 of 202 planned records, 0 lost; ran to ' \
         'its end' in lines[1]
     assert lines[2].startswith('  run02') and '50 of 202 planned records, 0 lost, 152 not ' \
         'produced; ABORTED: e-stop' in lines[2]
     assert lines[3].startswith('  run03') and f'nms bag repair {d / "run03"}' in lines[3]
-    assert len(lines) == 4
+    assert lines[4] == '  run04  no bag (nothing recorded); ABORTED: timed out'
+    assert len(lines) == 5
+    with pytest.raises(B.BagError, match='run04: a run with no bag: nothing was recorded '
+                       r'\(aborted: timed out\)'):
+        B.find_bags([d / 'run01', d / 'run02', d / 'run04'])
     # a bag command that needs one bag says what the directory is
     with pytest.raises(B.BagError, match='an experiment directory') as exc:
         B.signals(d)
