@@ -26,6 +26,9 @@ from nms_msgs_py.contract import topic_by_name
 from nms_msgs_py.convert import signals_from_records
 from nms_nodes.errors import BagError, CdrError, RecordsError
 
+__all__ = ['BagError', 'by_tick', 'column_units', 'export', 'find_bags', 'info', 'manifest',
+           'MULTIARRAY', 'read_records', 'repair', 'REPAIRED', 'run_identity', 'signals']
+
 MULTIARRAY = 'std_msgs/msg/Float64MultiArray'
 REPAIRED = 'repaired'  # the subdirectory of an experiment directory for repaired copies
 _MAGIC = b'\x89MCAP0\r\n'
@@ -722,8 +725,8 @@ def _experiment_info(path: Path) -> str:
         if ident is not None:
             first.setdefault(ident, q)
         if spare and q == spare[0]:
-            lines.append(f'Repaired copies in {rep} that no run is read from (the runs\' '
-                         f'own bags are healthy):')
+            lines.append(f'Repaired copies in {rep} that no run is read from (their runs '
+                         f'have healthy bags):')
         lines.append(line)
     return '\n'.join(lines)
 

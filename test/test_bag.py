@@ -377,7 +377,6 @@ def _unwritable(tmp_path) -> Path:
     d = tmp_path / 'ro'
     d.mkdir()
     d.chmod(0o555)
-    import os
     import tempfile
     for cand in (d, Path('/sys')):
         try:
