@@ -879,17 +879,18 @@ def repair(path: Path, out: Path | None = None) -> tuple[Path, int, str]:
 # ---------------------------------------------------------------------- finding the runs
 def run_identity(bag: Path) -> tuple | None:
     """What makes a recording one run, however often its bag is copied: from the manifest,
-    the experiment, run index, seed, clock and ticks with the processes' ids and the wall
-    time measured for it (no two recordings share these); without a manifest, the bag's
-    first message time (ns). None for an empty bag without a manifest."""
+    the experiment, run index, seed, clock, ticks and configuration with the processes' ids
+    and the wall time measured for it (no two recordings share these); without a manifest,
+    the bag's first message time (ns). None for an empty bag without a manifest."""
     m = manifest(bag)
     if m is not None:
         pids = _get(m, 'nodes')
         pids = sorted((str(k), _get(v, 'pid')) for k, v in pids.items()) \
             if isinstance(pids, dict) else None
+        config = {k: _get(m, 'config', k) for k in ('subject', 'node_parameters')}
         return ('run', json.dumps([_get(m, k) for k in ('experiment', 'run', 'seed', 'clock',
                                                           'n_ticks', 'wall_s', 'aborted_at')]
-                                  + [pids], default=str))
+                                  + [pids, config], sort_keys=True, default=str))
     import yaml
     try:
         info_ = yaml.safe_load((bag / 'metadata.yaml').read_text())

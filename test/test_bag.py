@@ -222,6 +222,18 @@ def test_two_bags_of_one_run_are_refused(tmp_path, capsys, copy):
     assert not out.exists()
 
 
+def test_runs_of_other_configurations_are_not_copies(tmp_path):
+    """Recordings that share run index, seed, processes and wall time (as runs written by
+    a test helper may) but not their configuration are different runs."""
+    d = experiment_dir(tmp_path / 'exp', runs=1)
+    other = tmp_path / 'other' / 'run01'
+    shutil.copytree(d / 'run01', other)
+    m = B.manifest(other)
+    m['config']['subject'] = {'K_p': 0.3}
+    (other / 'manifest.json').write_text(json.dumps(m))
+    assert B.find_bags([d, other.parent]) == [d / 'run01', other]
+
+
 def test_same_bag_given_twice_is_refused(tmp_path):
     d = experiment_dir(tmp_path / 'exp')
     with pytest.raises(B.BagError, match='given twice'):
