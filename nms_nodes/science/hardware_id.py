@@ -59,6 +59,7 @@ without Fisher scoring, and brings pandas and patsy; it is not a dependency.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+import warnings
 
 import numpy as np
 from scipy import linalg, signal
@@ -71,6 +72,12 @@ from nms_nodes.science.perturbation import (coloured_ss, NoiseModel, poly_hold, 
 FREE = ('B_m', 'I_a', 'K_pec', 'B_c', 'K_q', 'tau_q')
 #: All model parameters (for the identifiability check).
 ALL = FREE + ('K_e', 'K_c')
+#: Fitted as logarithms: tau_q spans decades, and a step in it must not reach 0 (where the
+#: likelihood is degenerate: a fit that runs into tau_q -> 0 stays there, with B_m and K_pec
+#: off).
+LOG_PARAMS = ('tau_q',)
+#: The hardware parameters proper (fitted alone first from each start, :func:`identify`).
+HARDWARE_FIRST = ('B_m', 'I_a', 'K_pec', 'B_c')
 #: SPEC A5: a recording is rejected if any of these is negative.
 MUST_BE_POSITIVE = ('B_m', 'I_a', 'K_pec', 'B_c', 'tau_q')
 UNITS = {'B_m': 'Nm s/rad', 'I_a': 'kg m^2', 'K_pec': 'Nm/rad', 'B_c': 'Nm s/rad',
@@ -207,7 +214,11 @@ def discretize(p: dict, noise: NoiseModel, rate_hz: float, m_max: float = 40.0, 
     Q = van_loan(A, G, noise.w_intensity(m_max), h)
     if not np.all(np.isfinite(Phi)) or np.max(np.abs(np.linalg.eigvals(Phi))) >= 1.0:
         raise FloatingPointError('unstable model')
-    P0 = linalg.solve_discrete_lyapunov(Phi, Q)
+    with warnings.catch_warnings():    # near tau_q -> 0 the Kronecker solve is warned of
+        warnings.simplefilter('ignore', linalg.LinAlgWarning)
+        P0 = linalg.solve_discrete_lyapunov(Phi, Q)
+    if not np.all(np.isfinite(P0)):
+        raise FloatingPointError('no stationary covariance')
     P0 = 0.5 * (P0 + P0.T) + np.diag(np.square(prior_sd))
     return Discrete(Phi, Gamma, Q, C, D, noise.v_sd ** 2, P0, -np.linalg.solve(A, B))
 
@@ -343,6 +354,7 @@ class Config:
     grid: dict = field(default_factory=lambda: dict(GRID))
     n_starts: int = 3           # the start and the grid's best points, probed in turn
     probe_iter: int = 3
+    hardware_first: bool = True  # from each start, fit B_m, I_a, K_pec, B_c alone first
 
 
 @dataclass(frozen=True)
@@ -383,17 +395,27 @@ def rejection(values: dict) -> str | None:
 
 
 class _Problem:
-    """Likelihood of one window as a function of the free parameters (batched)."""
+    """Likelihood of one window as a function of the free parameters (batched), in the
+    optimiser's coordinates: the natural values, but log tau_q (:data:`LOG_PARAMS`)."""
 
     def __init__(self, win: Window, cfg: Config, free: tuple, base: dict):
         self.win, self.cfg, self.free = win, cfg, tuple(free)
         self.base = dict(base)
-        self.scale = np.array([abs(cfg.start.get(n, 1.0)) or 1.0 for n in self.free])
+        self.log = np.array([n in LOG_PARAMS for n in self.free])
+        self.scale = np.array([1.0 if lg else (abs(cfg.start.get(n, 1.0)) or 1.0)
+                               for n, lg in zip(self.free, self.log)])
+
+    def natural(self, phi) -> np.ndarray:
+        return np.where(self.log, np.exp(np.where(self.log, phi, 0.0)), phi)
+
+    def coords(self, theta) -> np.ndarray:
+        th = np.asarray(theta, float)
+        return np.where(self.log, np.log(np.where(self.log, np.abs(th), 1.0)), th)
 
     def models(self, thetas):
         out = []
         for th in thetas:
-            p = dict(self.base, **dict(zip(self.free, th)))
+            p = dict(self.base, **dict(zip(self.free, self.natural(th))))
             out.append(discretize(p, self.cfg.noise, self.win.rate_hz, self.cfg.m_max))
         return out
 
@@ -464,14 +486,15 @@ def _lm(prob: _Problem, th, cfg: Config, max_iter: int):
         dF = np.diag(F).copy()
         while True:
             try:
-                d = -np.linalg.solve(F + lam * np.diag(dF), g)
+                with np.errstate(all='ignore'):
+                    d = -np.linalg.solve(F + lam * np.diag(dF), g)
             except np.linalg.LinAlgError:
-                lam *= 4.0
-                continue
-            if prob.evaluate(th + d, False)[0] < nll or lam > 1e8:
+                d = np.full_like(th, np.nan)
+            if (np.all(np.isfinite(d)) and prob.evaluate(th + d, False)[0] < nll) \
+                    or lam > 1e8:
                 break
             lam *= 4.0
-        pred = -0.5 * float(g @ d)
+        pred = -0.5 * float(g @ d) if np.all(np.isfinite(d)) else 0.0
         if lam > 1e8:               # no step lowers -log L: at the optimum to rounding
             converged = pred < 1e3 * cfg.tol
             break
@@ -500,12 +523,15 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
     free = tuple(cfg.free)
     prob = _Problem(win, cfg, free, dict(START, **cfg.fixed))
     th0 = np.array([cfg.start[n] for n in free], float)
-    starts = [th0]
+    if np.any(th0[prob.log] <= 0):
+        raise IdentificationError(f'the start {dict(zip(free, th0))} gives no likelihood '
+                                  f'(tau_q must be > 0)')
+    starts = [prob.coords(th0)]
     grid = {k: v for k, v in cfg.grid.items() if k in free}
     if grid and cfg.n_starts > 1:
         keys = list(grid)
         combos = np.array(np.meshgrid(*grid.values())).reshape(len(keys), -1).T
-        pts = [np.array([dict(zip(keys, c)).get(n, t) for n, t in zip(free, th0)])
+        pts = [prob.coords([dict(zip(keys, c)).get(n, t) for n, t in zip(free, th0)])
                for c in combos]
         e, S = prob._run(pts)
         if e is not None:
@@ -520,20 +546,23 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
         th, nll, e, S, de, dS, it2, converged = _lm(prob, th, cfg, cfg.max_iter)
         it += it2
     g, F = scoring(e, S, de, dS)
-    cov = np.linalg.pinv(F)
+    values = prob.natural(th)
+    J = np.where(prob.log, values, 1.0)        # d natural / d coordinate
+    cov = J[:, None] * np.linalg.pinv(F) * J[None, :]
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     corr = cov / np.outer(sd, sd)
-    return Estimate(free, th, sd, corr, nll, float(np.mean(e * e / S)), it, converged)
+    return Estimate(free, values, sd, corr, nll, float(np.mean(e * e / S)), it, converged)
 
 
 def fisher_at(win: Window, values: dict, cfg: Config = Config(), free=FREE) -> np.ndarray:
     """Fisher information (scoring matrix) of one window at the given parameter values."""
     prob = _Problem(win, cfg, tuple(free), {**START, **cfg.fixed, **values})
     th = np.array([values[n] for n in free], float)
-    nll, e, S, de, dS = prob.evaluate(th, True)
+    nll, e, S, de, dS = prob.evaluate(prob.coords(th), True)
     if not np.isfinite(nll):
         raise IdentificationError(f'no likelihood at {values}')
-    return scoring(e, S, de, dS)[1]
+    J = np.where(prob.log, th, 1.0)            # to natural units: F_nat = J^-1 F J^-1
+    return scoring(e, S, de, dS)[1] / np.outer(J, J)
 
 
 # --- design: what the test signal can identify ---------------------------------------------

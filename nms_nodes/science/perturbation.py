@@ -22,7 +22,7 @@ Test signal (SPEC A5) -- choices where SPEC is silent:
 * c1, c2 solved so that max |x_s| = x_max and max |x_s''| = a_max exactly.
   The velocity limit holds but cannot be reached: for any signal that starts and ends at
   rest, ``max|x'| <= sqrt(2 max|x| max|x''|)`` (Landau-Kolmogorov on the line) = 5.79 rad/s
-  < 6 rad/s with SPEC's other two limits; a sum of sines reaches about 4.4.
+  < 6 rad/s with SPEC's other two limits; the designed signal reaches 3.47 rad/s.
 * mirror image: ``-x_s(t)`` (the same test with the stick pushed the other way first).
 """
 
