@@ -27,9 +27,10 @@ S_k give the exact Gaussian likelihood
 (tested against the dense Gaussian). The predicted covariance is propagated until it is
 stationary to 1e-10 (relative), then the steady gain is used, the filter running mode by
 mode. Fisher scoring with Levenberg-Marquardt step control maximises L over B_m, I_a,
-K_pec, B_c, K_q, tau_q (K_e, K_c fixed) from the generic start and the best point of a
-coarse grid (:func:`identify`); the sensitivities of e_k and S_k are central differences,
-for all parameters in one batched filter pass. The Fisher information of the innovations,
+K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as its logarithm) from the generic start
+and the two best points of a coarse grid, each fitted over the hardware alone first
+(:func:`identify`); the sensitivities of e_k and S_k are central differences, for all
+parameters in one batched filter pass. The Fisher information of the innovations,
 
     F_ij = sum_k de_k/dth_i de_k/dth_j / S_k + 1/2 dS_k/dth_i dS_k/dth_j / S_k^2,
 
