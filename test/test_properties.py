@@ -595,6 +595,32 @@ def test_bag_reader_on_mutated_mcap_files(bag_variants, reached):
     assert stats['read'] >= 0.05 * stats['cases'], stats
 
 
+def _expected(ts, bad: bytes, raw: bytes, ndim: int, muts, lay):
+    """The records of a mutated message as rosbags' deserialiser reads it, if it carries
+    the topic's layout; else None. nms reads the first dimension's label only: where bytes
+    were flipped in place and rosbags refuses another label (not UTF-8), that label is
+    overwritten with valid bytes first (the data nms reads is unchanged by it)."""
+    def read(b):
+        msg = ts.deserialize_cdr(b, B.MULTIARRAY)
+        if msg.layout.dim and msg.layout.dim[0].label == lay.label and msg.data.size \
+                and msg.data.size % lay.size == 0:
+            return np.asarray(msg.data, '<f8').reshape(-1, lay.size)
+        return None
+    try:
+        return read(bad)
+    except Exception as exc:  # rosbags cannot read it
+        if 'utf-8' not in str(exc) or any(m[0] != 'flip' for m in muts):
+            return None
+    fixed = bytearray(bad)
+    for at, _ in _cdr_fields(raw, ndim)[4:1 + 3 * ndim:3]:  # each label after the first
+        (n,) = struct.unpack_from('<I', raw, at)
+        fixed[at + 4:at + 3 + n] = b'x' * (n - 1)
+    try:
+        return read(bytes(fixed))
+    except Exception:
+        return None
+
+
 def test_bag_reader_on_mutated_messages(bag_variants, reached):
     """Valid bags (as the recorder writes them, or rewritten) in which one message's CDR is
     mutated (bytes flipped, inserted, deleted, cut, a length field changed): read_records
@@ -616,14 +642,7 @@ def test_bag_reader_on_mutated_messages(bag_variants, reached):
         muts = data.draw(mutations(len(raw), _cdr_fields(raw, ndim), doubles))
         bad = apply(raw, muts)
         stats['cases'] += 1
-        try:  # the oracle: rosbags' deserialiser, and the topic's layout
-            msg = ts.deserialize_cdr(bad, B.MULTIARRAY)
-            lay = B._CONTRACT[topic].layout
-            expect = np.asarray(msg.data, '<f8').reshape(-1, lay.size) \
-                if msg.layout.dim and msg.layout.dim[0].label == lay.label and \
-                msg.data.size and msg.data.size % lay.size == 0 else None
-        except Exception:  # rosbags cannot read it either
-            expect = None
+        expect = _expected(ts, bad, raw, ndim, muts, B._CONTRACT[topic].layout)
         with tempfile.TemporaryDirectory() as d:
             bag = Path(d) / 'run01'
             _variant_bag(bag, msgs[:i] + [(t, topic, bad, None)] + msgs[i + 1:], variant)
