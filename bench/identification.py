@@ -6,7 +6,9 @@ describing functions and the fit of ``nms identify roll-tracking`` are applied, 
 A6's J and with the ML criterion. Prints, per parameter, (estimate - true) / sd and the
 relative error, the fraction within 2 sd and within 15 %, and the closed-form Cramer-Rao
 sd with the probability it gives of landing within 15 % (what any unbiased estimator can do
-with these runs). Usage: python bench/identification.py [--runs 8] [--jobs 2]
+with these runs), and how many of the fit's starts (SPEC A4's population means and a Latin
+hypercube around them, never a subject's values) reached the best minimum.
+Usage: python bench/identification.py [--runs 8] [--jobs 2] [--configs 2,1 4,3 ...]
 """
 
 import argparse
@@ -42,8 +44,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument('--runs', type=int, default=8)
     ap.add_argument('--jobs', type=int, default=2)
+    ap.add_argument('--configs', nargs='+', default=None, metavar='S,ST',
+                    help='only these stable configurations (subject,stick)')
     a = ap.parse_args()
     keys = [k for k in sorted(P.SOFTWARE) if k not in P.UNSTABLE_COLUMNS]
+    if a.configs:
+        keys = [k for k in keys if f'{k[0]},{k[1]}' in a.configs]
     t0 = time.time()
     with ProcessPoolExecutor(a.jobs) as ex:
         done = list(ex.map(_run, [(k, s) for k in keys for s in range(1, a.runs + 1)]))
@@ -66,7 +72,8 @@ def main():
     for criterion in ('spec', 'ml'):
         within2 = within15 = total = 0
         print(f'\ncriterion {criterion}')
-        print(f'{"config":8s} ' + ' '.join(f'{n:>16s}' for n in FREE_DEFAULT) + '   J')
+        print(f'{"config":8s} ' + ' '.join(f'{n:>16s}' for n in FREE_DEFAULT)
+              + '       J  starts at best')
         for key in keys:
             runs = [r for k, r in done if k == key]
             subj = P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key]))
@@ -87,7 +94,8 @@ def main():
                 total += 1
                 cells.append(f'{z:+5.1f}sd {100 * rel:+5.0f}%')
             print(f'S{key[0]} st{key[1]}  ' + ' '.join(f'{c:>16s}' for c in cells)
-                  + f'  {res.J:5.1f}  ({time.time() - t1:.1f} s)')
+                  + f'  {res.J:6.1f}  {res.n_best}/{len(res.starts)}'
+                  + f'  ({time.time() - t1:.1f} s)')
         print(f'within 2 sd: {within2}/{total} = {within2 / total:.2f}; '
               f'within 15 %: {within15}/{total} = {within15 / total:.2f}')
     for key in P.UNSTABLE_COLUMNS:

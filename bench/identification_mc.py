@@ -75,7 +75,7 @@ def main():
     cases += [('ideal', None, 0)] * a.ideal
     rng = np.random.default_rng(a.seed)
     for criterion, variance, skip in cases:
-        est, sds = [], []
+        est, sds, best = [], [], []
         for r in range(a.reps):
             group = runs[r * a.runs:(r + 1) * a.runs]
             if criterion == 'ideal':
@@ -92,6 +92,7 @@ def main():
                 res = fit(df, subj, stick)
             est.append(res.values)
             sds.append(res.sd)
+            best.append(res.n_best / len(res.starts))
         est, sds = np.array(est), np.array(sds)
         true = np.array([P.SOFTWARE[key][n] for n in res.names])
         what = {'ml': 'maximum likelihood on the stick responses',
@@ -116,7 +117,8 @@ def main():
                   f'{100 * np.mean(np.abs(est[:, i] / true[i] - 1)):14.1f}%')
         z = (est - true) / sds
         print(f'within 2 sd: {np.mean(np.abs(z) <= 2):.2f}, within 15 %: '
-              f'{np.mean(np.abs(est / true - 1) <= 0.15):.2f}')
+              f'{np.mean(np.abs(est / true - 1) <= 0.15):.2f}; starts reaching the best '
+              f'minimum: {100 * np.mean(best):.0f} % on average')
 
 
 if __name__ == '__main__':

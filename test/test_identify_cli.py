@@ -192,3 +192,115 @@ def test_every_whole_period_is_used(tmp_path, capsys):
     # the first period of the two-period run is the one-period run (same seed, a prefix)
     assert_allclose(segs[0]['x_s'], load_runs([res['one'][2] / 'run01'])
                     .popitem()[1][0][2]['x_s'][0])
+
+
+@pytest.mark.slow
+def test_a_made_up_subject_identifies_in_the_time_domain(tmp_path, capsys):
+    """A subject unlike SPEC's (its software values outside the table's range, see
+    test_identification.MADE_UP), simulated noise-free in the time domain: from the
+    population means the fit returns its values."""
+    import yaml
+    from test_identification import MADE_UP, MADE_UP_HW
+    values = dict(MADE_UP_HW, **MADE_UP['high gains'], remnant=False, remnant_std=0.025,
+                  remnant_corner=10.0, motor_noise_std=0.0)
+    path = tmp_path / 'made_up.yaml'
+    path.write_text(yaml.safe_dump(values))
+    runs = H.write_runs(tmp_path / 'runs', [f'subject={path}', 'stick=1', 'remnant=false',
+                                            'runs=1', 'measure_s=40.96', *HALF])[0].parent
+    out = tmp_path / 'r.json'
+    code, stdout, stderr = nms(capsys, 'identify', 'roll-tracking', runs, '--out', out)
+    assert code == 0, stderr
+    r = json.loads(out.read_text())
+    for n in FREE_DEFAULT:
+        assert_allclose(r['parameters'][n]['value'], values[n], rtol=1e-3, err_msg=n)
+    assert r['method']['starts']['reached_best'] >= 1
+
+
+# ------------------------------------------------------------------ inputs that fail
+@pytest.fixture(scope='module')
+def tiny_run(tmp_path_factory):
+    """One short remnant-on run (quarter-length window, 1 s run-in)."""
+    root = tmp_path_factory.mktemp('tiny')
+    return H.write_runs(root / 'runs', ['subject=subject4', 'runs=1', 'run_in_s=1.0',
+                                        f'measure_s={H.QUARTER_WINDOW_S!r}',
+                                        *H.quarter_window()])[0]
+
+
+def _edited(tmp_path, bag, edit):
+    import shutil
+    copy = tmp_path / 'edited' / 'run01'
+    shutil.copytree(bag, copy)
+    m = json.loads((copy / 'manifest.json').read_text())
+    edit(m)
+    (copy / 'manifest.json').write_text(json.dumps(m))
+    return copy
+
+
+def _drop(*keys):
+    def edit(m):
+        for k in keys[:-1]:
+            m = m[k]
+        del m[keys[-1]]
+    return edit
+
+
+def _set(value, *keys):
+    def edit(m):
+        for k in keys[:-1]:
+            m = m[k]
+        m[keys[-1]] = value
+    return edit
+
+
+def test_the_tiny_run_identifies(tiny_run, tmp_path, capsys):
+    """The run the failure cases below are made from is itself identified; where its
+    recording ends before the manifest's measurement does (a repaired bag), the whole
+    periods that are there are used, and the printout says so."""
+    code, stdout, stderr = nms(capsys, 'identify', 'roll-tracking', tiny_run, '--out',
+                               tmp_path / 'r.json')
+    assert code == 0, stderr
+    cut = _edited(tmp_path, tiny_run, _set(4 * H.QUARTER_WINDOW_S, 'measurement',
+                                           'duration_s'))
+    code, stdout, stderr = nms(capsys, 'identify', 'roll-tracking', cut, '--out',
+                               tmp_path / 'cut.json')
+    assert code == 0, stderr
+    assert 'note: run01: the recording ends 3 period(s) early (a repaired bag?): 1 used' \
+        in stdout
+    assert json.loads((tmp_path / 'cut.json').read_text())['measurement'][
+        'periods_per_run'] == [1]
+
+
+@pytest.mark.parametrize('edit, args, words', [
+    (_drop('config'), (), 'manifest.json has no config'),
+    (_drop('config', 'node_parameters', 'stick_servo', 'i1_k'), (), 'i1_k'),
+    (_set('long', 'measurement', 'duration_s'), (), "duration_s='long' is not a number"),
+    (_set(5.0, 'measurement', 'start_s'), (), 'recording ends before'),
+    (_set('killed', 'aborted'), (), 'run was aborted (killed)'),
+    (_set(False, 'config', 'node_parameters', 'pilot_display', 'i2_enabled'), (),
+     'i_2 is off'),
+    (_set(H.QUARTER_K1, 'config', 'node_parameters', 'pilot_display', 'i2_k'), (),
+     'i_1 and i_2 both excite'),
+    (_set(10.0, 'config', 'node_parameters', 'pilot_display', 'i2_window_s'), (),
+     'different windows'),
+    (None, ('--free', 'K_p,K_p'), 'given twice'),
+    (None, ('--free', 'I_a'), 'cannot fit'),
+    (None, ('--subject', 'nobody.yaml'), 'no such file'),
+    (None, ('--variance', 'runs'), 'need at least 2 runs or periods'),
+    (None, ('--out', '.'), 'is a directory'),
+    (None, ('--table', '.'), 'is a directory'),
+], ids=lambda v: v if isinstance(v, str) else '')
+def test_what_cannot_be_identified_is_one_line(tiny_run, tmp_path, capsys, edit, args,
+                                               words):
+    """Edited manifests and bad options: exit 2, one line naming the problem, nothing
+    written -- never a traceback."""
+    bag = _edited(tmp_path, tiny_run, edit) if edit else tiny_run
+    out = tmp_path / 'r.json'
+    if '--out' in args:
+        cmd = ['identify', 'roll-tracking', bag, *args]
+    else:
+        cmd = ['identify', 'roll-tracking', bag, '--out', out, *args]
+    code, stdout, stderr = nms(capsys, *cmd)
+    assert code == 2 and stdout == '', (stdout, stderr)
+    assert stderr.startswith('nms: error: ') and stderr.count('\n') == 1, stderr
+    assert words in stderr, stderr
+    assert not out.exists()
