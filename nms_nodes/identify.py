@@ -412,6 +412,7 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
                    'criterion': criterion, 'criterion_text': CRITERIA[criterion],
                    'starts': {
                        'n': len(res.starts), 'reached_best': res.n_best,
+                       'unstable_ends_set_aside': res.unstable_ends,
                        'how': how,
                        'tolerance': {'J': f'{SAME_J:g} (1 + J_best)',
                                      'values_relative': SAME_VALUE},
@@ -638,8 +639,10 @@ def _starts_text(res: dict) -> str:
     st = res['method'].get('starts')
     if not st:
         return 'fit: one start'
+    aside = st.get('unstable_ends_set_aside', 0)
     return (f'fit: {st["reached_best"]} of {st["n"]} starts reached the best minimum '
-            f'({st["how"]})')
+            f'({st["how"]})' + (f'; {aside} ended where the closed loop is unstable and were '
+                                f'set aside' if aside else ''))
 
 
 def summary_text(res: dict) -> str:

@@ -277,3 +277,29 @@ def test_noise_bins_when_the_neighbours_are_all_excited():
     assert _noise_bins(20, 2, excited) == [18, 19, 20, 21, 22]
     with pytest.raises(IdentificationError, match='not excited'):
         _noise_bins(1, 2, _excited_mask(4, np.array([1]), np.array([2, 3])))
+
+
+def test_multi_start_sets_aside_ends_with_an_unstable_closed_loop():
+    """A criterion whose lowest minimum lies where the closed loop is unstable (K_f = 20
+    for subject 3 on stick 1; the recorded loop ran stable, so that end cannot have made
+    the data) and a higher one where it is stable (K_f = 3): the fit takes the stable one
+    and counts the unstable ends it set aside. (Seen on the default 8 runs with the ML
+    criterion: a lower minimum at K_f = 59, dt_p = 0.42.)"""
+    from nms_nodes.science.identification import _minimise, with_values
+    from nms_nodes.science.stability import closed_loop
+    subj = P.subject_from_values('s3', dict(P.HARDWARE[3], **P.SOFTWARE[(3, 1)]))
+    stick = P.StickParams.from_table(1)
+    a, b = np.log(20.0), np.log(3.0)
+    assert not closed_loop(with_values(subj, {'K_f': 20.0}), stick).stable
+    assert closed_loop(with_values(subj, {'K_f': 3.0}), stick).stable
+
+    def model(theta):  # J = ((x - a)(x - b))^2 + 0.01 (x - a)^2: 0 at a, 0.01 (a-b)^2 at b
+        x = np.log(theta[0])
+        return np.array([(x - a) * (x - b), 0.1 * (x - a)], dtype=complex)
+    res = _minimise(np.zeros(2, complex), np.ones(2), model, 1, ('K_f',), None, 400,
+                    subj, stick, P.RollParams())
+    assert res.values[0] == pytest.approx(3.0, rel=0.05)
+    assert res.stability.stable
+    assert res.unstable_ends >= 1  # some starts did reach the unstable, lower minimum
+    ends = [s[1][0] for s in res.starts if s[1] is not None]
+    assert any(abs(np.log(e) - a) < 0.05 for e in ends)

@@ -91,6 +91,7 @@ class Fit:
     stability: Stability
     model: tuple  # (H_e1, H_x1, H_e2, H_x2) at the optimum, as compared with the data
     starts: tuple = ()  # (start values, end values, J, reached the best minimum) per start
+    unstable_ends: int = 0  # starts that ended where the closed loop is unstable (set aside)
 
     @property
     def n_best(self) -> int:
@@ -185,7 +186,15 @@ def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, ro
     done = [s for s in sols if s is not None and np.isfinite(s.cost)]
     if not done:
         raise IdentificationError('fit failed: the model is not finite at any start')
-    sol = min(done, key=lambda s: s.cost)
+    # The data are responses of a loop that ran stable for minutes: an end whose closed
+    # loop is unstable cannot have made them (its frequency responses describe no steady
+    # state), however low its J. Seen: a lower ML minimum at K_f = 59, dt_p = 0.42.
+    def stable(s):
+        return closed_loop(with_values(subject, dict(zip(free, np.exp(s.x)))), stick,
+                           roll).stable
+    ok = [s for s in done if stable(s)]
+    sol = min(ok or done, key=lambda s: s.cost)
+    unstable_ends = len(done) - len(ok)
     theta = np.exp(sol.x)
 
     def same(s):
@@ -209,7 +218,7 @@ def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, ro
     J = float(np.sum(sol.fun ** 2) / 2.0)  # |.|^2 / var, both parts
     return Fit(free, theta, sd, corr, J, sol.fun.size, int(sol.nfev), bool(sol.success),
                str(sol.message), subj, closed_loop(subj, stick, roll),
-               tuple(np.split(model(theta), parts)), runs)
+               tuple(np.split(model(theta), parts)), runs, unstable_ends)
 
 
 def fit(df: DescribingFunctions, subject: Subject, stick: StickParams, *,
