@@ -34,7 +34,7 @@ from nms_nodes.science.stability import closed_loop
 
 SIGNALS = ('e', 'x_s', 'm_s', 'i_1', 'i_2')
 CRITERIA = {
-    'spec': "SPEC A6 J over the describing functions (each weighted by its variance)",
+    'spec': 'SPEC A6 J over the describing functions (each weighted by its variance)',
     'ml': 'maximum likelihood: the x_s responses to i_1 and i_2, each weighted by its '
           'variance (run scatter pooled with the neighbouring non-excited bins)',
 }
@@ -216,7 +216,7 @@ def _plan(bag, m: dict) -> dict:
         raise IdentificationError(f'{bag}: {why[0]}')
     rate = _number(bag, m, 'rate_hz')
     if rate != model.rate_hz:
-        raise BagError(f'{bag}: manifest.json: rate_hz {rate:g} differs from the nodes\' '
+        raise BagError(f"{bag}: manifest.json: rate_hz {rate:g} differs from the nodes' "
                        f'{model.rate_hz:g}')
     win = model.i_1.window
     start, dur = (_number(bag, m, 'measurement', k) for k in ('start_s', 'duration_s'))
@@ -532,7 +532,7 @@ def write_report(result: dict, out: Path) -> list[Path]:
         true = p.get('true')
         rows.append((n, f'{p["value"]:.4g}', f'{p["sd"]:.2g}',
                      '' if true is None else f'{true:.4g}',
-                     '' if true is None else _z(p["value"], true, p["sd"], '{:+.2f}'),
+                     '' if true is None else _z(p['value'], true, p['sd'], '{:+.2f}'),
                      f'{p["cramer_rao_sd"]:.2g}' if 'cramer_rao_sd' in p else ''))
     st = result['stability']
     md = [f'# Roll-tracking identification: {label(result)}', '',
