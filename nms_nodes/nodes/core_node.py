@@ -72,6 +72,7 @@ class CoreNode(StatusReporter, Node):
         self.counts: dict[str, int] = {}
         self.blocker = Blocker({}, 0)
         self.sched = 'SCHED_OTHER'
+        self.owns_process = False  # set by process.run: then the scheduling is the node's
         self.t_go = 0.0
         self.t_done = 0.0
         self.cpu_go = 0.0
@@ -114,7 +115,8 @@ class CoreNode(StatusReporter, Node):
             self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                     int(cmd['seed']))
             self.stats = Stats()
-            self.sched = run_priority(self.NODE, cmd, self.sched)
+            if self.owns_process:
+                self.sched = run_priority(self.NODE, cmd, self.sched)
             self.counts = {tp.name: 0 for tp in self.published}
             self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks'])) for tp in TOPICS}
             self.blocker = Blocker({k: int(b) for k, b in cmd.get('blocks', {}).items()},

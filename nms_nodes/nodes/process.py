@@ -67,6 +67,7 @@ def run(node_cls, args=None) -> int:
         print(f'{node_cls.NODE}: {exc}'.splitlines()[0], file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    node.owns_process = True  # its scheduling may be set (a node in a test's process: not)
     from rclpy.experimental import EventsExecutor
     executor = EventsExecutor()
     executor.add_node(node)

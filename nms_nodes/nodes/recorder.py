@@ -108,6 +108,7 @@ class RecorderNode(StatusReporter, Node):
         self.logs: dict[str, _TopicLog] = {}
         self.progress_sent = 0
         self.sched = 'SCHED_OTHER'
+        self.owns_process = False
         self.closing = None  # (reason, {topic: last tick to wait for}, monotonic deadline)
         self.finished = False
         self.exit_code = 0
@@ -228,7 +229,9 @@ class RecorderNode(StatusReporter, Node):
             self._close(aborted='superseded by a new run')
             self.run = cmd
             # never SCHED_FIFO (the loop nodes' only); in lock-step batch work like them
-            self.sched = batch_priority(LOCKSTEP_NICE if cmd.get('clock') == 'lockstep' else 0)
+            if self.owns_process:
+                self.sched = batch_priority(LOCKSTEP_NICE if cmd.get('clock') == 'lockstep'
+                                            else 0)
             try:
                 self._open(cmd)
             except Exception as exc:

@@ -358,7 +358,7 @@ class StickServoNode(CoreNode):
         return True
 
     def _start_tail(self, core, reason, request):
-        if not self.realtime:  # braking on the wall clock: no longer batch work
+        if not self.realtime and self.owns_process:  # braking on the wall clock: not batch
             self.sched = batch_priority(0)
         unpublished = bool(self.pending or self.gated)
         self.pending.clear()
