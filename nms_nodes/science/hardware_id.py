@@ -28,7 +28,7 @@ S_k give the exact Gaussian likelihood
 stationary to 1e-10 (relative), then the steady gain is used, the filter running mode by
 mode. Fisher scoring with Levenberg-Marquardt step control maximises L over B_m, I_a,
 K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as its logarithm) from the generic start
-and the two best points of a coarse grid, each fitted over the hardware alone first
+and the best point of a coarse grid, each fitted over the hardware alone first
 (:func:`identify`); the sensitivities of e_k and S_k are central differences, for all
 parameters in one batched filter pass. The Fisher information of the innovations,
 
@@ -353,9 +353,10 @@ class Config:
     rel_step: float = 1e-5      # central-difference step, relative to the typical value
     tol: float = 1e-4           # stop when the predicted decrease of -log L is below this
     grid: dict = field(default_factory=lambda: dict(GRID))
-    n_starts: int = 3           # the start and the grid's best points, probed in turn
+    n_starts: int = 2           # the start and the grid's best point, probed in turn
     probe_iter: int = 3
     hardware_first: bool = True  # from each start, fit B_m, I_a, K_pec, B_c alone first
+    hardware_iter: int = 6      # ... for at most this many iterations
 
 
 @dataclass(frozen=True)
@@ -516,7 +517,8 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
 
     Starts: ``cfg.start`` and the ``cfg.n_starts - 1`` best points of the coarse
     ``cfg.grid`` (by -log L, one batched filter pass; the same grid for every recording).
-    From each, ``cfg.probe_iter`` iterations of Levenberg-Marquardt on Fisher scoring --
+    From each, ``cfg.hardware_iter`` iterations over B_m, I_a, K_pec, B_c alone (the EMG
+    path held), then ``cfg.probe_iter`` over all, of Levenberg-Marquardt on Fisher scoring --
     step (F + lam diag F) d = -g, accepted if -log L falls (then lam / 3), else lam * 4 --
     and the best goes on until the predicted decrease g.d / 2 < tol. The sds are the square
     roots of diag F^-1 at the optimum.
@@ -538,7 +540,20 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
         if e is not None:
             order = np.argsort(neg_log_likelihood(e, S))
             starts += [pts[i] for i in order[:cfg.n_starts - 1]]
-    runs = [_lm(prob, s, cfg, cfg.probe_iter) for s in starts]
+    hw = tuple(n for n in free if n in HARDWARE_FIRST)
+    runs = []
+    for st in starts:
+        if cfg.hardware_first and 0 < len(hw) < len(free):
+            # the hardware alone first, the EMG path held at the start's: from a far start
+            # the full fit can run off along K_q, tau_q with B_m and K_pec off (a local
+            # maximum of the likelihood)
+            sub = _Problem(win, cfg, hw, {**prob.base, **dict(zip(free, prob.natural(st)))})
+            r = _lm(sub, np.array([st[free.index(n)] for n in hw]), cfg, cfg.hardware_iter)
+            if np.isfinite(r[1]):
+                st = st.copy()
+                for n, v in zip(hw, r[0]):
+                    st[free.index(n)] = v
+        runs.append(_lm(prob, st, cfg, cfg.probe_iter))
     best = min(runs, key=lambda r: r[1])
     if not np.isfinite(best[1]):
         raise IdentificationError(f'the start {dict(zip(free, th0))} gives no likelihood')
