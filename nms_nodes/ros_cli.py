@@ -56,9 +56,14 @@ class GraphSession:
         ROS domain (0..232).
     """
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int | None = None):
+        if domain_id is None:
+            text = os.environ.get('ROS_DOMAIN_ID', '').strip() or '0'
+            if not text.isdigit() or not 0 <= int(text) <= 232:
+                raise ConfigError(f'ROS_DOMAIN_ID={text!r}: not a ROS domain (0..232)')
+            domain_id = int(text)
         if not 0 <= domain_id <= 232:
-            raise ConfigError(f'--domain-id {domain_id}: must be 0..232')
+            raise ConfigError(f'--domain-id {domain_id}: not a ROS domain (0..232)')
         os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
@@ -124,6 +129,17 @@ class GraphSession:
     def services(self, hidden: bool = False) -> dict[str, list[str]]:
         return {n: t for n, t in sorted(self.node.get_service_names_and_types())
                 if hidden or not _hidden(n)}
+
+    def server_types(self, service: str) -> list[str]:
+        """Types of the servers of ``service`` (clients, ours too, have theirs)."""
+        types: set[str] = set()
+        for n, ns in self.node.get_node_names_and_namespaces():
+            try:
+                servers = self.node.get_service_names_and_types_by_node(n, ns)
+            except Exception:  # the node left in between (rclpy raises NodeNameNonExistentError)
+                continue
+            types.update(t for s, ts in servers if s == service for t in ts)
+        return sorted(types)
 
     def find_node(self, name: str, timeout: float) -> tuple[str, str]:
         """(name, namespace) of the node ``name`` ('/ns/name' or 'name'), once discovered."""
@@ -377,16 +393,8 @@ def _record_csv_row(layout, rec) -> str:
 
 # --- shared options ---------------------------------------------------------------------------
 
-def _default_domain() -> int:
-    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
-    try:
-        return int(text) if text else 0
-    except ValueError:
-        return -1  # reported by GraphSession as out of range, not at parser build time
-
-
 def _common(p: argparse.ArgumentParser, spin: bool = False, hidden: bool = False) -> None:
-    p.add_argument('--domain-id', type=int, default=_default_domain(),
+    p.add_argument('--domain-id', type=int, default=None,
                    help='ROS domain (default: ROS_DOMAIN_ID or 0)')
     p.add_argument('--timeout', type=float, default=DEFAULT_TIMEOUT,
                    help='longest wait for discovery of the node, topic or service named '
@@ -565,16 +573,30 @@ class _Stream:
 
 
 def _run_stream(g: GraphSession, stream: _Stream, every: float | None = None,
-                tick: Callable[[], None] | None = None) -> int:
-    """Spin until ``stream`` is done or Ctrl-C, calling ``tick`` every ``every`` s."""
+                tick: Callable[[], None] | None = None, watch: tuple[str, float] | None = None
+                ) -> int:
+    """Spin until ``stream`` is done or Ctrl-C, calling ``tick`` every ``every`` s.
+
+    ``watch = (topic, timeout)``: give up (NmsError) once the topic has had no publisher for
+    ``timeout`` s, so that ``echo --once`` of a graph that ended does not wait forever.
+    """
     from rclpy.executors import ExternalShutdownException
     next_tick = time.monotonic() + (every or 0.0)
+    last_publisher = time.monotonic()
     try:
         while not stream.done():
             g.ex.spin_once(timeout_sec=0.05)
-            if tick is not None and time.monotonic() >= next_tick:
+            now = time.monotonic()
+            if tick is not None and now >= next_tick:
                 tick()
                 next_tick += every
+            if watch is not None:
+                if g.node.count_publishers(watch[0]):
+                    last_publisher = now
+                elif now - last_publisher > watch[1]:
+                    raise NmsError(f'topic {watch[0]}: no publisher left on ROS domain '
+                                   f'{g.domain_id} for {watch[1]:g} s, after {stream.n} '
+                                   'message(s)')
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     return 0
@@ -621,7 +643,8 @@ def _topic_echo(args) -> int:
             stream.n += 1
             show(raw)
         g.node.create_subscription(cls, name, callback, _qos(args, pubs), raw=True)
-        return _run_stream(g, stream)
+        return _run_stream(g, stream, watch=None if args.times is None else
+                           (name, args.timeout))
 
 
 def _hz_line(deltas: list[float]) -> str | None:
@@ -898,7 +921,20 @@ def _service_call(args) -> int:
     with GraphSession(args.domain_id) as g:
         name = _absolute(args.service)
         client = g.node.create_client(cls, name)
-        if not g.wait(client.service_is_ready, args.timeout):
+        want, other, looked = _type_name(cls), [], [0.0]
+
+        def ready_or_other():
+            # a client of another type never matches: look for the servers' types too
+            if client.service_is_ready():
+                return True
+            if time.monotonic() - looked[0] > 0.2:
+                looked[0] = time.monotonic()
+                other[:] = [t for t in g.server_types(name) if t != want]
+            return bool(other)
+        g.wait(ready_or_other, args.timeout)
+        if not client.service_is_ready():
+            if other:
+                raise ConfigError(f'service {name} is a {", ".join(other)}, not a {want}')
             raise NmsError(f'service {name} not found on ROS domain {g.domain_id} '
                            f'(waited {args.timeout:g} s)')
         _out(f'requester: making request: {req!r}\n')

@@ -180,6 +180,17 @@ class Experiment:
                 raise
         return self
 
+    def check(self, check, attempts: int = 3):
+        """Run ``check()`` on a running graph; again (at most ``attempts`` times) if it failed
+        because the experiment ended meanwhile."""
+        for attempt in range(attempts):
+            self.ensure()
+            try:
+                return check()
+            except (AssertionError, NmsError):
+                if self.proc.poll() is None or attempt == attempts - 1:
+                    raise
+
     def stop(self):
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)  # the orchestrator stops its nodes in order
@@ -259,113 +270,150 @@ def graph(tmp_path_factory):
 @pytest.mark.ros
 def test_node_list_shows_the_nms_nodes_and_a_foreign_one(graph, capsys):
     domain, exp, _ = graph
-    exp.ensure()
-    assert nms('node', 'list', '--domain-id', domain, *SPIN) == 0
-    names = capsys.readouterr().out.split()
-    for n in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder'):
-        assert f'/{n}' in names, names
-    assert '/lab/foreign_talker' in names
-    assert not any(n.startswith('/_') for n in names)  # the CLI's own node is hidden
-    assert nms('node', 'info', '/lab/foreign_talker', '--domain-id', domain) == 0
-    info = capsys.readouterr().out
-    assert info.startswith('/lab/foreign_talker\n  Subscribers:\n    /lab/input: '
-                           'std_msgs/msg/String\n'), info
-    assert '  Publishers:\n    /chatter: std_msgs/msg/String\n' in info
-    assert '    /lab/set_flag: std_srvs/srv/SetBool\n' in info
+
+    def check():
+        assert nms('node', 'list', '--domain-id', domain, *SPIN) == 0
+        names = capsys.readouterr().out.split()
+        for n in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder'):
+            assert f'/{n}' in names, names
+        assert '/lab/foreign_talker' in names
+        assert not any(n.startswith('/_') for n in names)  # the CLI's own node is hidden
+        assert nms('node', 'info', '/lab/foreign_talker', '--domain-id', domain) == 0
+        info = capsys.readouterr().out
+        assert info.startswith('/lab/foreign_talker\n  Subscribers:\n    /lab/input: '
+                               'std_msgs/msg/String\n'), info
+        assert '  Publishers:\n    /chatter: std_msgs/msg/String\n' in info
+        assert '    /lab/set_flag: std_srvs/srv/SetBool\n' in info
+    exp.check(check)
 
 
 @pytest.mark.ros
 def test_topic_list_and_info_show_types_and_endpoints(graph, capsys):
     domain, exp, _ = graph
-    exp.ensure()
-    assert nms('topic', 'list', '-t', '--domain-id', domain, *SPIN) == 0
-    lines = capsys.readouterr().out.splitlines()
-    from nms_msgs_py import DATA_TOPICS
-    for tp in DATA_TOPICS:
-        assert f'{tp.name} [{tp.msg_type}]' in lines, lines
-    assert '/chatter [std_msgs/msg/String]' in lines
-    assert nms('topic', 'info', '/nms/stick/state', '--verbose', '--domain-id', domain,
-               *SPIN) == 0
-    out = capsys.readouterr().out
-    assert out.startswith('Type: std_msgs/msg/Float64MultiArray\n\nPublisher count: 1\n\n')
-    # arm_plant, pilot_display and the recorder read the stick state
-    assert 'Subscription count: 3\n' in out
-    assert 'Node name: stick_servo' in out and 'Reliability: RELIABLE' in out
+
+    def check():
+        assert nms('topic', 'list', '-t', '--domain-id', domain, *SPIN) == 0
+        lines = capsys.readouterr().out.splitlines()
+        from nms_msgs_py import DATA_TOPICS
+        for tp in DATA_TOPICS:
+            assert f'{tp.name} [{tp.msg_type}]' in lines, lines
+        assert '/chatter [std_msgs/msg/String]' in lines
+        assert nms('topic', 'info', '/nms/stick/state', '--verbose', '--domain-id', domain,
+                   *SPIN) == 0
+        out = capsys.readouterr().out
+        assert out.startswith('Type: std_msgs/msg/Float64MultiArray\n\nPublisher count: 1\n\n')
+        # arm_plant, pilot_display and the recorder read the stick state
+        assert 'Subscription count: 3\n' in out
+        assert 'Node name: stick_servo' in out and 'Reliability: RELIABLE' in out
+    exp.check(check)
 
 
 @pytest.mark.ros
 def test_hz_of_the_stick_state_is_500_hz(graph, capsys):
+    """3 s of arrivals. A real-time graph on a loaded shared host runs slow now and then
+    (its pace-maker waits for the loop's records): measured again, at most 3 times."""
     domain, exp, _ = graph
-    for attempt in range(2):  # measured again if the run ended meanwhile (a host stall)
+    outs = []
+    for attempt in range(3):
         exp.ensure()
         assert nms('topic', 'hz', '/nms/stick/state', '--duration', 3, '--domain-id',
                    domain) == 0
         out = capsys.readouterr().out
-        if exp.proc.poll() is None:  # measured on a running graph
-            break
-    assert exp.proc.poll() is None
-    assert out.startswith('Subscribed to [/nms/stick/state]\n')
-    rates = [float(r) for r in re.findall(r'^average rate: ([0-9.]+)$', out, re.M)]
-    last = out.strip().splitlines()[-1]
-    assert re.fullmatch(r'\tmin: \d\.\d{3}s max: \d\.\d{3}s std dev: \d\.\d{5}s window: \d+',
-                        last)
-    assert int(last.rsplit(' ', 1)[1]) > 1000, out  # about 3 s of messages
-    assert rates[-1] == pytest.approx(500.0, rel=0.01), out
+        outs.append(out)
+        assert out.startswith('Subscribed to [/nms/stick/state]\n')
+        last = out.strip().splitlines()[-1]
+        assert re.fullmatch(r'\tmin: \d\.\d{3}s max: \d\.\d{3}s std dev: \d\.\d{5}s '
+                            r'window: \d+', last), out
+        rate = float(re.findall(r'^average rate: ([0-9.]+)$', out, re.M)[-1])
+        window = int(last.rsplit(' ', 1)[1])
+        if exp.proc.poll() is None and abs(rate - 500.0) <= 5.0 and window > 1000:
+            return  # 500 Hz within 1 % over about 3 s of messages of a running graph
+    raise AssertionError('no 500 Hz within 1 %:\n' + '\n'.join(outs))
+
+
+@pytest.mark.ros
+def test_bw_of_the_stick_state(graph, capsys):
+    """Message sizes exactly, the bandwidth within 10 % (measured again, at most 3 times, if
+    the loaded host slows the real-time graph: see the hz test)."""
+    domain, exp, _ = graph
+    size = len(MultiArrayEncoder(STICK_STATE.label, STICK_STATE.size)(
+        np.zeros(STICK_STATE.size)))  # every stick state message has this size
+    kb = f'{size / 1000:.2f} KB'
+    outs = []
+    for attempt in range(3):
+        exp.ensure()
+        assert nms('topic', 'bw', '/nms/stick/state', '--duration', 2.5, '--domain-id',
+                   domain) == 0
+        out = capsys.readouterr().out
+        outs.append(out)
+        last = re.findall(r'^([0-9.]+) KB/s from (\d+) messages\n\tMessage size mean: (.*)$',
+                          out, re.M)[-1]
+        assert last[1] == '100' and last[2] == f'{kb} min: {kb} max: {kb}', out
+        if float(last[0]) == pytest.approx(500 * size / 1000, rel=0.1):
+            return
+    raise AssertionError(f'not 500 x {size} B/s within 10 %:\n' + '\n'.join(outs))
 
 
 @pytest.mark.ros
 def test_echo_once_shows_named_fields_with_units(graph, capsys):
     domain, exp, _ = graph
-    exp.ensure()
-    assert nms('topic', 'echo', '/nms/stick/state', '--once', '--domain-id', domain) == 0
-    out = capsys.readouterr().out
-    assert out.startswith('# nms/stick_state/1\ntick: ')
-    assert re.search(r'^x_s: -?\d\S*  # rad$', out, re.M), out
-    assert out.count('---') == 1
-    import yaml
-    rec = yaml.safe_load(out.split('---')[0])
-    assert list(rec) == list(STICK_STATE.names) and rec['t'] == pytest.approx(rec['tick'] / 500)
-    assert nms('topic', 'echo', '/nms/stick/state', '--once', '--raw', '--domain-id',
-               domain) == 0
-    raw = yaml.safe_load(capsys.readouterr().out.split('---')[0])
-    assert raw['layout']['dim'][0]['label'] == STICK_STATE.label
-    assert len(raw['data']) == STICK_STATE.size
+
+    def check():
+        assert nms('topic', 'echo', '/nms/stick/state', '--once', '--domain-id', domain) == 0
+        out = capsys.readouterr().out
+        assert out.startswith('# nms/stick_state/1\ntick: ')
+        assert re.search(r'^x_s: -?\d\S*  # rad$', out, re.M), out
+        assert out.count('---') == 1
+        import yaml
+        rec = yaml.safe_load(out.split('---')[0])
+        assert list(rec) == list(STICK_STATE.names)
+        assert rec['t'] == pytest.approx(rec['tick'] / 500)
+        assert nms('topic', 'echo', '/nms/stick/state', '--once', '--raw', '--domain-id',
+                   domain) == 0
+        raw = yaml.safe_load(capsys.readouterr().out.split('---')[0])
+        assert raw['layout']['dim'][0]['label'] == STICK_STATE.label
+        assert len(raw['data']) == STICK_STATE.size
+    exp.check(check)
 
 
 @pytest.mark.ros
 def test_echo_csv_writes_a_header_and_rows(graph, capsys):
     domain, exp, _ = graph
-    exp.ensure()
-    assert nms('topic', 'echo', '/nms/stick/state', '--csv', '--times', 5, '--domain-id',
-               domain) == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[0] == R._record_csv_header(STICK_STATE) and lines[0].startswith(
-        'tick [1],t [s],x_s [rad],xd_s [rad/s],')
-    rows = np.array([[float(v) for v in ln.split(',')] for ln in lines[1:]])
-    assert rows.shape == (5, STICK_STATE.size)
-    assert (np.diff(rows[:, 0]) == 1).all()  # consecutive ticks: none lost
-    np.testing.assert_allclose(rows[:, 1], rows[:, 0] / 500.0)
+
+    def check():
+        assert nms('topic', 'echo', '/nms/stick/state', '--csv', '--times', 5, '--domain-id',
+                   domain) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert lines[0] == R._record_csv_header(STICK_STATE) and lines[0].startswith(
+            'tick [1],t [s],x_s [rad],xd_s [rad/s],')
+        rows = np.array([[float(v) for v in ln.split(',')] for ln in lines[1:]])
+        assert rows.shape == (5, STICK_STATE.size)
+        assert (np.diff(rows[:, 0]) == 1).all()  # consecutive ticks: none lost
+        np.testing.assert_allclose(rows[:, 1], rows[:, 0] / 500.0)
+    exp.check(check)
 
 
 @pytest.mark.ros
 def test_param_get_set_list_dump(graph, capsys):
     domain, exp, _ = graph
-    exp.ensure()
-    assert nms('param', 'get', 'stick_servo', 'rate_hz', '--domain-id', domain) == 0
-    assert capsys.readouterr().out == 'Double value is: 500.0\n'
-    with pytest.raises(ParamError) as exc:
-        nms('param', 'set', '/stick_servo', 'rate_hz', '400', '--domain-id', domain)
-    assert str(exc.value) == ("/stick_servo: setting parameter 'rate_hz' to 400 failed: "
-                              'Trying to set a read-only parameter: rate_hz.')
-    assert nms('param', 'get', 'stick_servo', 'rate_hz', '--hide-type',
-               '--domain-id', domain) == 0
-    assert capsys.readouterr().out == '500.0\n'  # unchanged
-    assert nms('param', 'list', 'stick_servo', '--domain-id', domain) == 0
-    assert '  rate_hz\n' in capsys.readouterr().out
-    assert nms('param', 'dump', 'stick_servo', '--domain-id', domain) == 0
-    import yaml
-    dump = yaml.safe_load(capsys.readouterr().out)
-    assert dump['/stick_servo']['ros__parameters']['rate_hz'] == 500.0
+
+    def check():
+        assert nms('param', 'get', 'stick_servo', 'rate_hz', '--domain-id', domain) == 0
+        assert capsys.readouterr().out == 'Double value is: 500.0\n'
+        with pytest.raises(ParamError) as exc:
+            nms('param', 'set', '/stick_servo', 'rate_hz', '400', '--domain-id', domain)
+        assert str(exc.value) == ("/stick_servo: setting parameter 'rate_hz' to 400 failed: "
+                                  'Trying to set a read-only parameter: rate_hz.')
+        assert nms('param', 'get', 'stick_servo', 'rate_hz', '--hide-type',
+                   '--domain-id', domain) == 0
+        assert capsys.readouterr().out == '500.0\n'  # unchanged
+        assert nms('param', 'list', 'stick_servo', '--domain-id', domain) == 0
+        assert '  rate_hz\n' in capsys.readouterr().out
+        assert nms('param', 'dump', 'stick_servo', '--domain-id', domain) == 0
+        import yaml
+        dump = yaml.safe_load(capsys.readouterr().out)
+        assert dump['/stick_servo']['ros__parameters']['rate_hz'] == 500.0
+    exp.check(check)
 
 
 @pytest.mark.ros
@@ -381,6 +429,9 @@ def test_foreign_node_is_echoed_called_and_published_to(graph, capsys):
                    "response:\nstd_srvs.srv.SetBool_Response(success=True, message='flag is "
                    "True')\n\n")
     assert foreign.flag is True
+    with pytest.raises(ConfigError, match='service /lab/set_flag is a std_srvs/srv/SetBool, '
+                       'not a std_srvs/srv/Trigger'):
+        nms('service', 'call', '/lab/set_flag', 'std_srvs/srv/Trigger', '--domain-id', domain)
     assert nms('topic', 'pub', '/lab/input', 'std_msgs/msg/String', '{data: ping}', '--once',
                '--domain-id', domain) == 0
     assert "publishing #1: std_msgs.msg.String(data='ping')" in capsys.readouterr().out
@@ -390,17 +441,25 @@ def test_foreign_node_is_echoed_called_and_published_to(graph, capsys):
 
 
 @pytest.mark.ros
-def test_what_is_not_there_is_said_in_one_line(graph):
+def test_what_is_not_there_is_said_in_one_line(graph, monkeypatch):
     domain, exp, _ = graph
-    exp.ensure()
-    cases = [(('node', 'info', 'nobody'), 'node /nobody not found on ROS domain'),
-             (('topic', 'echo', '/nothing', '--once'), 'topic /nothing: no publisher on ROS'),
-             (('param', 'get', 'nobody', 'x'), 'node /nobody not found'),
-             (('service', 'call', '/nothing', 'std_srvs/srv/Trigger'),
-              'service /nothing not found')]
-    for argv, want in cases:
-        with pytest.raises(NmsError, match=want) as exc:
-            nms(*argv, '--timeout', '0.3', '--domain-id', domain)
-        assert '\n' not in str(exc.value)
-    with pytest.raises(ParamError, match=r"/stick_servo: parameter 'nope' is not set"):
-        nms('param', 'get', 'stick_servo', 'nope', '--domain-id', domain)
+
+    def check():
+        cases = [(('node', 'info', 'nobody'), 'node /nobody not found on ROS domain'),
+                 (('topic', 'echo', '/nothing', '--once'), 'topic /nothing: no publisher on ROS'),
+                 (('param', 'get', 'nobody', 'x'), 'node /nobody not found'),
+                 (('service', 'call', '/nothing', 'std_srvs/srv/Trigger'),
+                  'service /nothing not found')]
+        for argv, want in cases:
+            with pytest.raises(NmsError, match=want) as exc:
+                nms(*argv, '--timeout', '0.3', '--domain-id', domain)
+            assert '\n' not in str(exc.value)
+        with pytest.raises(ParamError, match=r"/stick_servo: parameter 'nope' is not set"):
+            nms('param', 'get', 'stick_servo', 'nope', '--domain-id', domain)
+        monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))  # the default domain
+        with pytest.raises(NmsError, match=f'node /nobody not found on ROS domain {domain} '):
+            nms('node', 'info', 'nobody', '--timeout', 0.3)
+        monkeypatch.setenv('ROS_DOMAIN_ID', 'lab')
+        with pytest.raises(ConfigError, match=r"ROS_DOMAIN_ID='lab': not a ROS domain"):
+            nms('node', 'list')
+    exp.check(check)
