@@ -15,7 +15,8 @@ keeps a discovered graph:
   or service goes on as soon as it is seen and gives up after ``--timeout`` (5 s) with one
   line saying what was not found;
 - streaming commands (``echo``, ``hz``, ``bw``) run until Ctrl-C, or for ``--duration`` s
-  or (``echo``) ``--times`` messages.
+  or (``echo``) ``--times`` messages; ``echo --once`` and ``--times`` give up once the topic
+  has had no publisher for ``--timeout`` s.
 
 nms' record topics (``std_msgs/msg/Float64MultiArray`` whose ``layout.dim[0].label`` names a
 layout of :data:`nms_msgs_py.LAYOUTS`) are echoed as named fields with their units from the
@@ -282,10 +283,22 @@ def set_message_fields(msg, values, where: str | None = None) -> None:
     """Set the fields of ``msg`` from ``values`` (a dict from YAML), recursively.
 
     Unnamed fields keep their defaults; an unknown field, a wrong type or a value out of its
-    range is a :class:`~nms_nodes.errors.ConfigError` naming the field.
+    range is a :class:`~nms_nodes.errors.ConfigError` naming the field. Where ROS'
+    ``rosidl_runtime_py`` is installed (a sourced ROS; not on PyPI), its setter is used.
     """
     where = where or _type_name(type(msg))
     if values is None:
+        return
+    try:
+        from rosidl_runtime_py import set_message_fields as ros_setter
+    except ImportError:
+        ros_setter = None
+    if ros_setter is not None and where == _type_name(type(msg)):
+        try:
+            ros_setter(msg, values)
+        except Exception as exc:  # it raises AttributeError, TypeError, ValueError, ...
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(f'{where}: {values!r} rejected ({reason})')
         return
     if not isinstance(values, dict):
         raise ConfigError(f'{where}: expected a mapping of field names to values, got '

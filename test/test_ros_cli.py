@@ -436,6 +436,11 @@ def test_foreign_node_is_echoed_called_and_published_to(graph, capsys):
                '--domain-id', domain) == 0
     assert "publishing #1: std_msgs.msg.String(data='ping')" in capsys.readouterr().out
     wait_for(lambda: 'ping' in foreign.received, 5, 'the published message to arrive')
+    t0 = time.monotonic()
+    assert nms('topic', 'pub', '/lab/input', 'std_msgs/String', '{data: tick}', '--times', 3,
+               '--rate', 10, '--domain-id', domain) == 0
+    assert time.monotonic() - t0 > 0.2  # three messages at 10 Hz span 0.2 s
+    wait_for(lambda: foreign.received.count('tick') == 3, 5, 'three messages to arrive')
     assert nms('service', 'list', '-t', '--domain-id', domain, *SPIN) == 0
     assert '/lab/set_flag [std_srvs/srv/SetBool]' in capsys.readouterr().out.splitlines()
 
