@@ -422,12 +422,14 @@ def _common(p: argparse.ArgumentParser, spin: bool = False, hidden: bool = False
                        '"_")')
 
 
-def _qos_args(p: argparse.ArgumentParser) -> None:
+def _qos_args(p: argparse.ArgumentParser, publisher: bool = False) -> None:
     p.add_argument('--qos-reliability', choices=('system_default', 'reliable', 'best_effort'),
-                   help="default: the publishers' (reliable if all are)")
+                   help='default: reliable' if publisher else
+                   "default: the publishers' (reliable if all are)")
     p.add_argument('--qos-durability', choices=('system_default', 'volatile',
                                                 'transient_local'),
-                   help="default: the publishers' (transient_local if all are)")
+                   help='default: volatile' if publisher else
+                   "default: the publishers' (transient_local if all are)")
     p.add_argument('--qos-depth', type=int, default=None, help='queue depth (default 100)')
 
 
@@ -1030,7 +1032,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                      help='publish this many times (after a subscription matched), then exit')
     p.add_argument('-r', '--rate', type=_positive(float), default=1.0,
                    help='publishing rate (Hz, default 1)')
-    _qos_args(p)
+    _qos_args(p, publisher=True)
     p.set_defaults(func=_command(_topic_pub))
 
     m = sub.add_parser('param', help="a running node's parameters (as ros2 param)")
