@@ -25,7 +25,7 @@ def _align(pos: int, n: int) -> int:
 def multiarray_header(raw: bytes) -> tuple[str, int, int]:
     """(label of dim[0] or '', number of doubles, byte offset of the first) of a serialised
     message; the doubles are ``raw[offset:offset + 8 count]``."""
-    if len(raw) < 12 or raw[1] != 0x01:
+    if len(raw) < 12 or raw[0] != 0x00 or raw[1] != 0x01:
         raise CdrError('not little-endian CDR')
     try:
         pos = 4
@@ -43,6 +43,8 @@ def multiarray_header(raw: bytes) -> tuple[str, int, int]:
         pos = _align(pos + 4, 8)
         if pos + 8 * count > len(raw):
             raise CdrError('truncated data')
+        if len(raw) - (pos + 8 * count) > 3:  # CDR pads to 4 at most
+            raise CdrError(f'{len(raw) - pos - 8 * count} bytes after the data')
         return label, count, pos
     except (struct.error, UnicodeDecodeError) as exc:
         raise CdrError(str(exc))

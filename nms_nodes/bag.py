@@ -878,11 +878,14 @@ def repair(path: Path, out: Path | None = None) -> tuple[Path, int, str]:
 
 # ---------------------------------------------------------------------- finding the runs
 def run_identity(bag: Path) -> tuple | None:
-    """What makes a recording one run, however often its bag is copied: from the manifest,
-    the experiment, run index, seed, clock, ticks and configuration with the processes' ids
+    """What makes a recording one run, however often its bag is copied: the manifest's
+    ``run_id``; in a manifest without one (older runs), the experiment, run index, seed,
+    clock, ticks and configuration with the processes' ids
     and the wall time measured for it (no two recordings share these); without a manifest,
     the bag's first message time (ns). None for an empty bag without a manifest."""
     m = manifest(bag)
+    if m is not None and isinstance(_get(m, 'run_id'), str):
+        return ('run', _get(m, 'run_id'))  # given by the orchestrator to each recording
     if m is not None:
         pids = _get(m, 'nodes')
         pids = sorted((str(k), _get(v, 'pid')) for k, v in pids.items()) \

@@ -166,7 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
     gr.set_defaults(func=_design)
     d = sub.add_parser('identify', help='offline identification from recorded bags')
     dsub = d.add_subparsers(dest='analysis', required=True)
-    rt = dsub.add_parser('roll-tracking', help='SPEC A6: describing functions and model fit')
+    rt = dsub.add_parser('roll-tracking', help='SPEC A6: describing functions and model fit',
+                         description='Describing functions and the model fit of SPEC A6 from '
+                         'the runs given (bags or experiment directories), per configuration '
+                         'found; every whole period of the disturbances in a measurement is '
+                         'used.')
     rt.add_argument('bags', nargs='+', metavar='BAG_OR_DIR')
     rt.add_argument('--out', required=True, help='results.json')
     rt.add_argument('--report', help='directory for Bode plots and a summary')
@@ -177,7 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
                     'default: the subject the runs were recorded with')
     rt.add_argument('--variance', choices=('auto', 'runs', 'noise', 'pooled'), default='auto',
                     help='variance of the estimates: run-to-run scatter, remnant at '
-                    'non-excited bins, or both (auto: runs with 6+ runs, else pooled)')
+                    'non-excited bins, or both (auto: noise for noise-free runs, runs with '
+                    '6+ runs x periods, else pooled)')
     rt.add_argument('--criterion', choices=('spec', 'ml'), default='spec',
                     help="fit criterion: SPEC A6's J over the describing functions (spec), "
                     'or the likelihood of the stick responses (ml: reaches the Cramer-Rao '
@@ -190,14 +195,20 @@ def build_parser() -> argparse.ArgumentParser:
     x = bsub.add_parser('export', help='signals as .npz or .csv (SI units, one row per tick)',
                         description="Export a run's signals, one row per tick, SI units: "
                         + _export_columns() + '. The format follows --out: .npz (arrays by '
-                        'name, units in the file) or .csv (a units comment line, a header).')
+                        'name, a units array) or .csv (a header row, then a units comment '
+                        'line).')
     x.add_argument('bag', help='a run directory (runNN)')
     x.add_argument('--out', required=True, help='FILE.npz or FILE.csv')
     x.set_defaults(func=_bag_export)
     r = bsub.add_parser('repair', help='rewrite a bag whose recorder died (no metadata.yaml '
-                        'or MCAP footer) from its complete chunks')
-    r.add_argument('bag')
-    r.add_argument('--out', help='new bag directory (see nms bag repair --help)')
+                        'or MCAP footer) from its complete chunks',
+                        description='Rewrite a bag whose recorder died from its complete '
+                        'chunks. The copy goes to DIR/repaired/NAME, where a scan of DIR for '
+                        'runs does not count it twice: nms identify DIR uses it in place of '
+                        'the dead DIR/NAME. A healthy bag is refused (nothing to repair).')
+    r.add_argument('bag', help='the dead run directory (DIR/NAME)')
+    r.add_argument('--out', help='the new bag directory (default DIR/repaired/NAME); must not '
+                   'exist')
     r.set_defaults(func=_bag_repair)
     s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
                        'into its safe state')
@@ -210,8 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--timeout', type=float, default=3.0, help='longest wait for a stick servo '
                    'over DDS when none answers on this host (s, default 3)')
     s.set_defaults(func=_estop)
-    i = bsub.add_parser('info', help='topics, counts and the run manifest')
-    i.add_argument('bag')
+    i = bsub.add_parser('info', help='a run in the style of ros2 bag info: files, duration, '
+                        'records per topic, loop quality or speed, how it ended')
+    i.add_argument('bag', help='a run, or an experiment directory (lists its runs)')
     i.set_defaults(func=_bag_info)
     return p
 

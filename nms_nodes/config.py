@@ -134,15 +134,23 @@ def load_subject(subject: str, stick: int) -> tuple[P.Subject, dict, Path]:
         extra = set(data) - {'name', 'description', 'hardware', 'software', 'remnant'}
         if extra:
             raise ConfigError(f'{where}: unknown key {sorted(extra)[0]!r}')
-        hw, sw = data.get('hardware') or {}, data.get('software') or {}
-        if not isinstance(hw, dict) or not isinstance(sw, dict):
-            raise ConfigError(f'{where}: hardware and software must be mappings')
+        sections = {k: data.get(k) or {} for k in ('hardware', 'software', 'remnant')}
+        for key, sec in sections.items():
+            if not isinstance(sec, dict):
+                raise ConfigError(f'{where}: {key} must be a mapping, got {sec!r}')
+        hw, sw, rem = sections['hardware'], sections['software'], sections['remnant']
         if any(str(k).startswith('stick') for k in sw):
             sec = sw.get(f'stick{stick}')
             if not isinstance(sec, dict):
                 raise ConfigError(f'{where}: no software values for stick {stick}')
             sw = sec
-        flat = {**hw, **sw, **(data.get('remnant') or {})}
+        seen: dict = {}
+        for key, sec in (('hardware', hw), ('software', sw), ('remnant', rem)):
+            for k in sec:
+                if k in seen:  # the later would silently win
+                    raise ConfigError(f'{where}: {k!r} is given in both {seen[k]} and {key}')
+                seen[k] = key
+        flat = {**hw, **sw, **rem}
         name = str(data.get('name', path.stem))
     else:
         flat, name = dict(data), path.stem

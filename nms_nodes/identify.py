@@ -9,6 +9,7 @@ Table-5-style CSV and a report (Bode plots as PNG, summary as Markdown and HTML)
 from __future__ import annotations
 
 import csv
+import hashlib
 from dataclasses import dataclass, replace
 import html
 import json
@@ -195,7 +196,26 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
     groups: dict[str, list] = {}
     for bag, m, win in zip(bags, mans, windows):
         groups.setdefault(_config_key(bag, m), []).append((bag, m, win))
+    for runs in groups.values():
+        _refuse_identical(runs)
     return groups
+
+
+def _refuse_identical(runs) -> None:
+    """Two runs with noise whose data are the same to the bit (the same seed and
+    configuration, e.g. two experiments with seed=1) would count one realisation of the
+    remnant twice and understate the run-to-run variance: refused, naming both."""
+    if all(model_of(r[1]['config']['node_parameters']).noise_free for r in runs):
+        return  # noise-free runs are all alike; their variance is taken from noise bins
+    seen: dict = {}
+    for bag, m, win in runs:
+        key = hashlib.sha1(np.ascontiguousarray(win['x_s']).tobytes()).hexdigest()
+        if key in seen:
+            raise IdentificationError(
+                f'{seen[key]} and {bag} hold the same data (the same seed {m.get("seed")} '
+                f'and configuration): the remnant would count twice; use runs recorded with '
+                f'different seeds')
+        seen[key] = bag
 
 
 def _single_threaded() -> bool:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 import time
+import uuid
 
 import numpy as np
 
@@ -157,7 +158,8 @@ def write_manifest(bag: Path, exp: C.Experiment, params: dict, r: int, seed: int
     procs['recorder'] = proc({'run': r, 'topics': topics})
     cpus = {'layout': 'free', 'note': 'in-process reference simulation (tests)'}
     return orchestrator_manifest(Path(bag), exp=exp, params=params, procs=procs, run=r,
-                                 seed=seed, wall=wall, cpus=cpus)
+                                 seed=seed, wall=wall, cpus=cpus, run_id=uuid.uuid4().hex,
+                                 started_at=time.time())
 
 
 def write_runs(out: Path, overrides=(), *, at_least: int = 0) -> list[Path]:

@@ -458,3 +458,12 @@ def test_cli_bag_info_corrupt_metadata(tmp_path, capsys):
     (tmp_path / 'metadata.yaml').write_text('rosbag2_bagfile_information: [\n')
     assert cli.main(['bag', 'info', str(tmp_path)]) == 2
     assert str(tmp_path) in _one_error_line(capsys)
+
+
+def test_a_key_in_two_sections_of_a_subject_file_is_refused(tmp_path):
+    """I_a under hardware and again under remnant: the later used to win silently."""
+    text = (C.config_dir() / 'subjects' / 'subject3.yaml').read_text()
+    path = tmp_path / 's.yaml'
+    path.write_text(text.replace('remnant:\n', 'remnant:\n  I_a: 0.05\n', 1))
+    with pytest.raises(C.ConfigError, match="'I_a' is given in both hardware and remnant"):
+        C.load_subject(str(path), 1)

@@ -73,3 +73,23 @@ def test_manifest_is_the_orchestrator_s(tmp_path):
             assert m['topics'][tp.name]['count'] == len(recs[tp.name])
             assert m['topics'][tp.name]['expected'] == tp.records_per_run(exp.n_ticks)
         assert m['records_lost'] == 0 and np.isfinite(m['realtime_factor'])
+
+
+def test_runs_with_the_same_data_are_refused(tmp_path):
+    """Two experiments with the same seed and configuration record the same remnant: their
+    runs are distinct recordings (find_bags takes them) but one realisation of the noise,
+    so identify refuses them, naming both, instead of understating the variance."""
+    import pytest
+    from nms_nodes import cli
+    sets = H.quarter_window() + ['runs=2', 'run_in_s=2.0', 'measure_s=20.48']
+    H.write_runs(tmp_path / 'a', sets)
+    H.write_runs(tmp_path / 'b', sets)
+    assert len(B.find_bags([tmp_path / 'a', tmp_path / 'b'])) == 4
+    with pytest.raises(Exception) as info:
+        from nms_nodes.identify import load_runs
+        load_runs(B.find_bags([tmp_path / 'a', tmp_path / 'b']))
+    assert 'hold the same data (the same seed 1 and configuration)' in str(info.value)
+    out = tmp_path / 'r.json'
+    assert cli.main(['identify', 'roll-tracking', str(tmp_path / 'a'), str(tmp_path / 'b'),
+                     '--out', str(out)]) == 2
+    assert not out.exists()

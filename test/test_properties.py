@@ -196,9 +196,6 @@ def test_subject_loader_on_mutated_subjects():
     @given(subject_cases())
     def run(case):
         text, stick, leaves, values_only = case
-        if _remnant_not_a_mapping(text):  # see test_subject_remnant_section_not_a_mapping
-            stats['known bug'] += 1
-            return
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / 'subject.yaml'
             path.write_text(text)
@@ -240,11 +237,9 @@ def _remnant_not_a_mapping(text: str) -> bool:
         and bool(data.get('remnant')) and not isinstance(data['remnant'], dict)
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason='nms_nodes/config.py merges a '
-                   'remnant: section that is not a mapping into the values (TypeError, a '
-                   'traceback for nms experiment); found by the fuzzer above, which skips '
-                   'such cases until it is fixed')
 def test_subject_remnant_section_not_a_mapping(tmp_path):
+    """Found by the fuzzer above: a remnant: section that is not a mapping was merged into
+    the values (a TypeError traceback for nms experiment)."""
     path = tmp_path / 'subject.yaml'
     text = (SUBJECTS / 'subject3.yaml').read_text()
     path.write_text(text + '\nremnant: m\n' if 'remnant:' not in text else

@@ -17,6 +17,7 @@ from pathlib import Path
 import signal
 import sys
 import time
+import uuid
 
 from nms_msgs_py import CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC
 from nms_nodes import config as C
@@ -227,6 +228,7 @@ class Orchestrator:
         last = {'tick': -1, 't': time.monotonic()}
         sim_total = n / v['rate_hz']
         bar = RunProgress(self.progress_mode, sim_total, f'run {r}/{v["runs"]}')
+        self.run_id, self.started_at = uuid.uuid4().hex, None
 
         def progress():
             tick = min((self.procs[c].status.get('tick') or 0) for c in CORE_NODES)
@@ -248,6 +250,7 @@ class Orchestrator:
                 p.status.get('state') == 'armed' and p.status.get('run') == r
                 for p in self.procs.values()), 10.0)
             t0 = time.monotonic()
+            self.started_at = time.time()
             self._send(cmd='go', run=r)
             self._wait(f'run {r}', finished, v['stall_timeout_s'], progress)
             wall = time.monotonic() - t0
@@ -322,7 +325,8 @@ class Orchestrator:
 
     def _write(self, bag, r, seed, wall, **kw) -> dict:
         return write_manifest(bag, exp=self.exp, params=self.params, procs=self.procs, run=r,
-                              seed=seed, wall=wall, cpus=self.cpus, **kw)
+                              seed=seed, wall=wall, cpus=self.cpus, run_id=self.run_id,
+                              started_at=self.started_at, **kw)
 
     def _shutdown(self, timeout: float = 10.0):
         self._send(cmd='shutdown')

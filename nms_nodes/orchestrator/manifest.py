@@ -26,7 +26,8 @@ def run_summary(exp) -> str:
 
 def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed: int,
                    wall: float, cpus: dict, aborted: str | None = None,
-                   aborted_at: float | None = None) -> dict:
+                   aborted_at: float | None = None, run_id: str | None = None,
+                   started_at: float | None = None) -> dict:
     v = exp.values
     rec = procs['recorder'].report
     nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
@@ -46,6 +47,8 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         'description': v['description'],
         'summary': run_summary(exp),
         'run': run, 'run_name': bag.name, 'runs': v['runs'], 'seed': seed,
+        'run_id': run_id,        # unique per recording: a copy of the bag keeps it
+        'started_at': started_at,  # Unix time of go
         'clock': v['clock'],
         'n_ticks': exp.n_ticks, 'rate_hz': v['rate_hz'],
         'measurement': {'start_s': v['run_in_s'], 'duration_s': v['measure_s']},
