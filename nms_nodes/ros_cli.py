@@ -746,6 +746,8 @@ def _topic_bw(args) -> int:
         g.node.create_subscription(cls, name, callback, _best_effort(), raw=True)
         _out(f'Subscribed to [{name}]')
         _run_stream(g, stream, 1.0, report)
+        if args.duration is not None:
+            report()  # what arrived since the last report
     return 0
 
 

@@ -156,21 +156,28 @@ class Experiment:
 
     def __init__(self, root: Path, domain_id: int):
         self.root, self.domain_id, self.starts, self.proc = root, domain_id, 0, None
+        self.ended: list[str] = []  # the end of each ended experiment's stderr
+
+    MAX_STARTS = 6  # for the whole module
 
     def ensure(self):
-        """Wait until a run is under way (started again, at most 3 times, if it ended)."""
+        """Wait until a run is under way (started again, at most MAX_STARTS times in all, if it
+        ended)."""
         while self.proc is None or self.proc.poll() is not None:
-            if self.starts == 3:
-                raise AssertionError('the experiment ended 3 times: '
-                                     + (self.proc.communicate()[1] if self.proc else ''))
+            if self.proc is not None:
+                self.ended.append(' '.join(self.err.read_text().split()[-40:]))
+            if self.starts == self.MAX_STARTS:
+                raise AssertionError(f'the experiment ended {self.starts} times: '
+                                     + ' | '.join(self.ended))
             self.starts += 1
             self.out = self.root / f'exp{self.starts}'
             args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(self.out),
                     '--progress', 'none', '--set', f'domain_id={self.domain_id}']
             for s in self.SETS:
                 args += ['--set', s]
-            self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL,
-                                         stderr=subprocess.PIPE, text=True)
+            self.err = self.root / f'exp{self.starts}.stderr'
+            with open(self.err, 'w') as err:  # a file: a pipe nobody reads could fill up
+                self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err)
             try:
                 wait_for(lambda: self.proc.poll() is not None or sum(
                     f.stat().st_size for f in (self.out / 'run01').glob('*.mcap')) > 100_000,
@@ -195,11 +202,11 @@ class Experiment:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)  # the orchestrator stops its nodes in order
             try:
-                self.proc.communicate(timeout=30)
+                self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
-                self.proc.communicate()
-        for out in self.root.glob('exp*'):
+                self.proc.wait()
+        for out in (d for d in self.root.glob('exp*') if d.is_dir()):
             for pid in _node_pids(out):
                 os.kill(pid, signal.SIGKILL)
             wait_for(lambda: not _node_pids(out), 10, 'the node processes to exit')
@@ -346,10 +353,16 @@ def test_bw_of_the_stick_state(graph, capsys):
                    domain) == 0
         out = capsys.readouterr().out
         outs.append(out)
-        last = re.findall(r'^([0-9.]+) KB/s from (\d+) messages\n\tMessage size mean: (.*)$',
-                          out, re.M)[-1]
-        assert last[1] == '100' and last[2] == f'{kb} min: {kb} max: {kb}', out
-        if float(last[0]) == pytest.approx(500 * size / 1000, rel=0.1):
+        assert out.startswith('Subscribed to [/nms/stick/state]\n')
+        reports = re.findall(r'^([0-9.]+) (K?B)/s from (\d+) messages\n\tMessage size mean: '
+                             r'(.*)$', out, re.M)
+        assert reports, out
+        for bw, unit, n, sizes in reports:
+            one = kb if unit == 'KB' else f'{size} B'  # the unit follows the bandwidth
+            assert sizes == f'{one} min: {one} max: {one}', out
+        bw, unit, n, sizes = reports[-1]
+        if unit == 'KB' and n == '100' and \
+                float(bw) == pytest.approx(500 * size / 1000, rel=0.1):
             return
     raise AssertionError(f'not 500 x {size} B/s within 10 %:\n' + '\n'.join(outs))
 
