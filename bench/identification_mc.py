@@ -96,7 +96,7 @@ def main():
         est, sds = np.array(est), np.array(sds)
         true = np.array([P.SOFTWARE[key][n] for n in res.names])
         what = {'ml': 'maximum likelihood on the stick responses',
-                'ideal': 'maximum likelihood on closed-form responses with the bound\'s noise'
+                'ideal': "maximum likelihood on closed-form responses with the bound's noise"
                          f' ({"true variances" if a.dof is None else f"{a.dof}-dof variances"})',
                 }.get(criterion,
                       f"SPEC A6's J, variance from {variance}, lowest {skip} pairs left out")

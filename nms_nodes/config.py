@@ -227,7 +227,7 @@ def describe_keys() -> str:
     for key, (typ, default, rng, doc) in EXPERIMENT_KEYS.items():
         if typ is dict:
             continue
-        allowed = (f'[{rng[0]}, {rng[1]}]' if typ in (int, float) and rng
+        allowed = (f'[{", ".join(map(str, rng))}]' if typ in (int, float) and rng
                    else f'one of {", ".join(map(str, rng))}' if rng else 'any')
         lines.append(f'  {key} ({typ.__name__}, {allowed}, default {default!r}): {doc}')
     lines.append('')

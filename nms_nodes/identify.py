@@ -33,6 +33,10 @@ from nms_nodes.science.identification import (check_free, FREE_DEFAULT, fit, fit
                                               START_SPREAD, with_values)
 from nms_nodes.science.stability import closed_loop
 
+__all__ = ['clean_json', 'CRITERIA', 'excitation_problems', 'identify', 'label', 'LIMIT_FRACTION',
+           'load_runs', 'Model', 'model_of', 'model_problems', 'run_identify', 'SIGNALS',
+           'summary_text', 'write_report', 'write_table']
+
 SIGNALS = ('e', 'x_s', 'm_s', 'i_1', 'i_2')
 CRITERIA = {
     'spec': 'SPEC A6 J over the describing functions (each weighted by its variance)',

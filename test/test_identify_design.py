@@ -17,7 +17,7 @@ from nms_nodes.errors import ConfigError
 from nms_nodes.identify import model_of
 from nms_nodes.science import params as P
 from nms_nodes.science.cramer_rao import bound
-from nms_nodes.science.identification import FITTABLE, FREE_DEFAULT
+from nms_nodes.science.identification import FITTABLE
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
 EXPERIMENT = config_dir() / 'experiments' / 'roll_tracking.yaml'
@@ -136,7 +136,7 @@ def test_target_as_fraction_or_percentage(text, value):
     assert parse_target(text) == pytest.approx(value)
 
 
-@pytest.mark.parametrize('text, words', [('15', "write 15% for a percentage or 0.15"),
+@pytest.mark.parametrize('text, words', [('15', 'write 15% for a percentage or 0.15'),
                                          ('abc', 'expected a percentage'),
                                          ('', 'expected a percentage'),
                                          ('0', 'above 0'), ('-5%', 'above 0'),

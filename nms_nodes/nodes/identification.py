@@ -18,6 +18,8 @@ from std_msgs.msg import String
 
 from nms_nodes.nodes.process import run
 
+__all__ = ['IdentificationNode', 'main', 'RESULT_TOPIC']
+
 RESULT_TOPIC = '/nms/identification/result'
 
 

@@ -35,6 +35,10 @@ from nms_nodes.science.identification import (FREE_DEFAULT, model_df, response_s
 from nms_nodes.science.multisine import Multisine
 from nms_nodes.science.params import RollParams, StickParams, Subject
 
+__all__ = ['Bound', 'bound', 'bound_error', 'design_text', 'p_within', 'remnant_psd',
+           'remnant_to_signals', 'remnant_variance_of_xt', 'response_noise_var', 'runs_needed',
+           'synthetic_responses']
+
 
 def remnant_psd(w, subject: Subject, h: float | None = None) -> np.ndarray:
     """Two-sided spectrum (rad^2 per rad/s) of the remnant r: first-order low-pass with

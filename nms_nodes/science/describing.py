@@ -16,6 +16,9 @@ from scipy.interpolate import CubicSpline
 from nms_nodes.errors import IdentificationError
 from nms_nodes.science.multisine import WINDOW_S
 
+__all__ = ['DescribingFunctions', 'estimate', 'from_responses', 'neighbour_halfwidth', 'psd_sqrt',
+           'remove_drift', 'spectra', 'stick_responses', 'StickResponses']
+
 
 @dataclass(frozen=True)
 class DescribingFunctions:
@@ -268,7 +271,7 @@ def stick_responses(runs: list[dict], k1, k2, window: float = WINDOW_S, *,
     R = len(runs)
     out = []
     for k, name in ((k1, 'i_1'), (k2, 'i_2')):
-        I = np.fft.rfft(np.mean([r[name] for r in runs], axis=0))[k]
+        I_k = np.fft.rfft(np.mean([r[name] for r in runs], axis=0))[k]
         var = []
         for j, kk in enumerate(k):
             nb = _noise_bins(int(kk), neighbour_halfwidth(int(kk)), excited)
@@ -277,7 +280,7 @@ def stick_responses(runs: list[dict], k1, k2, window: float = WINDOW_S, *,
             if R > 1:
                 v_run = np.sum(np.abs(X[:, kk] - Xa[kk]) ** 2) / (R - 1) / R
                 d_run = 2 * (R - 1)
-            var.append((d_nb * v_nb + d_run * v_run) / (d_nb + d_run) / np.abs(I[j]) ** 2)
-        out.append((Xa[k] / I, np.array(var)))
+            var.append((d_nb * v_nb + d_run * v_run) / (d_nb + d_run) / np.abs(I_k[j]) ** 2)
+        out.append((Xa[k] / I_k, np.array(var)))
     w1, w2 = 2 * np.pi * k1 / window, 2 * np.pi * k2 / window
     return StickResponses(w1, w2, out[0][0], out[1][0], out[0][1], out[1][1])

@@ -18,6 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
+__all__ = ['base_level', 'BASELINE_V', 'beat_times', 'BEAT_WINDOW_S', 'calibrate', 'Calibration',
+           'cardiac_signal', 'CARDIAC_V', 'CHANNELS', 'EnvelopeFilter', 'ErrorScore', 'GAIN_V',
+           'HEART_BPM', 'qrs_pulse', 'r_peaks', 'RECTIFIED_MEAN', 'remove_cardiac',
+           'ROTATION_SIGN', 'RR_VARIABILITY', 'SCORE_CHANNELS', 'SCORE_FULL_V', 'SCORE_SLICE_S',
+           'SCORE_TAU_S', 'signs_of', 'smoothed_rectified', 'SRE_CUTOFF_HZ', 'SRE_ORDER',
+           'synthesize_emg']
+
 #: sd (V) of the raw EMG at full excitation [choice: surface EMG at MVC, 0.1-1 mV RMS].
 GAIN_V = 300e-6
 #: sd (V) at rest: amplifier and electrode noise [choice].

@@ -69,6 +69,13 @@ from nms_nodes.errors import IdentificationError
 from nms_nodes.science.params import ArmParams, RATE_HZ
 from nms_nodes.science.perturbation import (coloured_ss, NoiseModel, poly_hold, van_loan)
 
+__all__ = ['AFTER_S', 'ALL', 'BEFORE_S', 'Bound', 'by_offset', 'Config', 'continuous_model',
+           'data_window', 'derivative', 'design_bound', 'Discrete', 'discretize', 'Estimate',
+           'expected_K_q', 'fisher_at', 'FREE', 'GRID', 'HARDWARE_FIRST', 'hold_values',
+           'identify', 'innovations', 'LOG_PARAMS', 'MEAN_S', 'MUST_BE_POSITIVE',
+           'neg_log_likelihood', 'PRIOR_SD', 'rejection', 'scoring', 'START', 'summarize',
+           'truth_values', 'UNITS', 'Window']
+
 #: SPEC A5: estimated per recording (K_e and K_c fixed).
 FREE = ('B_m', 'I_a', 'K_pec', 'B_c', 'K_q', 'tau_q')
 #: All model parameters (for the identifiability check).

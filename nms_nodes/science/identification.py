@@ -24,6 +24,10 @@ from nms_nodes.science.params import (RollParams, SOFTWARE, StickParams, Subject
                                       UNSTABLE_COLUMNS)
 from nms_nodes.science.stability import closed_loop, Stability
 
+__all__ = ['bounds', 'check_free', 'Fit', 'fit', 'fit_responses', 'fit_warnings', 'FITTABLE',
+           'FREE_DEFAULT', 'model_df', 'N_LHS', 'population_means', 'response_sets', 'SAME_J',
+           'SAME_VALUE', 'START', 'start_points', 'START_SEED', 'START_SPREAD', 'with_values']
+
 FREE_DEFAULT = ('K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f')
 FITTABLE = ('K_p', 'tau_pL', 'tau_pI', 'dt_p', 'K_n', 'tau_nL', 'tau_nI', 'dt_n', 'K_f',
             'tau_fL', 'tau_fI')

@@ -37,6 +37,14 @@ from nms_nodes.science import emg
 from nms_nodes.science.models import ADMITTANCE, arm_stick_ss, POSITION, ServoModel
 from nms_nodes.science.params import ArmParams, LEVER_M, RATE_HZ, StickParams
 
+__all__ = ['A_MAX', 'COCONTRACTION', 'coloured_psd', 'coloured_ss', 'coloured_variance',
+           'CROSSFEED', 'design_test_signal', 'EMG_DRIVE', 'EMG_GAIN_V', 'excitation_of', 'foh',
+           'isometric_gain', 'ModelSubject', 'NoiseModel', 'OFFSET_FORCES_N', 'OMEGA_W',
+           'poly_hold', 'protocol', 'psd_sqrt', 'raised_cosine_taper', 'RAMP_S', 'REPETITIONS',
+           'RUN_IN_S', 'RUN_OUT_S', 'SIGNALS', 'simulate_calibration', 'simulate_test',
+           'spec_test_signal', 'sweep_phase', 'SWEEPS', 'TEST_S', 'TestRecord', 'TestSignal',
+           'TestSpec', 'Timeline', 'V_MAX', 'van_loan', 'X_MAX', 'ZETA_W']
+
 #: SPEC A5 test-signal limits on the commanded x_s: rad, rad/s, rad/s^2.
 X_MAX, V_MAX, A_MAX = 0.279, 6.0, 60.0
 #: SPEC A5 sweeps (start, end) rad/s, and the test signal's duration (s).
@@ -500,7 +508,7 @@ def simulate_test(subject: ModelSubject, spec: TestSpec, rng: np.random.Generato
         maps[mode] = (Phi, G0, G1, L)
     C_ms = np.array([0.0, arm.K_c, arm.B_c, -arm.K_c, -arm.B_c, 0.0, 0.0])
     sig = spec_test_signal(spec.signal)
-    mode = timeline.mode()
+    modes = timeline.mode()
     u_servo = np.full(n, -M)                  # admittance: the servo's offset moment
     x_cmd = np.full(n, np.nan)
     # equilibrium at x_s = 0 with q_m = q_c[0] (+ q_w from its stationary distribution)
@@ -519,7 +527,7 @@ def simulate_test(subject: ModelSubject, spec: TestSpec, rng: np.random.Generato
             break
         if k == i0:
             x_cmd[i0:i1 + 1] = x[3] + sig.x(np.arange(i1 + 1 - i0) * h)
-        md = mode[k]
+        md = modes[k]
         Phi, G0, G1, L = maps[md]
         if md == POSITION:
             u0, u1 = np.array([q_c[k], x_cmd[k]]), np.array([q_c[k + 1], x_cmd[k + 1]])
@@ -538,12 +546,16 @@ def simulate_test(subject: ModelSubject, spec: TestSpec, rng: np.random.Generato
                              crossfeed=np.asarray(subject.crossfeed) if cardiac else None)
     clean = emg.remove_cardiac(raw, card, fs) if cardiac else raw
     sre = emg.smoothed_rectified(clean, fs)
-    q_e = (q_ideal * subject.K_q * isometric_gain(arm) / arm.m_max if ideal_q_e
-           else calibration.apply(sre))
+    if ideal_q_e:
+        q_e = q_ideal * subject.K_q * isometric_gain(arm) / arm.m_max
+    else:
+        assert calibration is not None  # made above when none was given
+        q_e = calibration.apply(sre)
     score_idx = [emg.CHANNELS.index(c) for c in emg.SCORE_CHANNELS]
     base = emg.base_level(sre[:i0, score_idx], fs)
     score = np.zeros(n)
     score[i0:] = emg.ErrorScore(base, fs).step(sre[i0:, score_idx])
     return TestRecord(timeline.t(), x_cmd, X[:, 3], m_meas, m_true, q_c + q_w, q_w, q_c, a,
-                      q_e, raw, card if cardiac else np.zeros(n), sre, score, timeline, spec,
+                      q_e, raw, card if card is not None else np.zeros(n), sre, score,
+                      timeline, spec,
                       subject)

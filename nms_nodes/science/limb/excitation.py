@@ -18,6 +18,9 @@ from nms_nodes.errors import ConfigError
 from nms_nodes.science.emg import EnvelopeFilter
 from nms_nodes.science.limb.params import ExcitationParams
 
+__all__ = ['AdcEnvelope', 'calibrate', 'Calibration', 'calibration_schedule', 'MVC', 'PAUSE',
+           'REST', 'Segment', 'trial_windows']
+
 #: Calibration segment kinds.
 REST, MVC, PAUSE = 'rest', 'mvc', 'pause'
 

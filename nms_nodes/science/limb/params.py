@@ -10,6 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 
+__all__ = ['ActivationParams', 'ACTUATORS', 'ExcitationParams', 'FORCE_GENERATOR',
+           'ForceGeneratorParams', 'LimbParams', 'MUSCLE', 'MuscleParams', 'Numerics',
+           'other_actuator', 'PlantParams', 'ProtocolParams', 'RATE_HZ', 'SEE_OVER_L0',
+           'SEE_OVER_SLACK', 'TaskParams']
+
 #: Display refresh = simulation rate = EMG sampling rate (SPEC B2, B4), Hz.
 RATE_HZ = 75.0
 

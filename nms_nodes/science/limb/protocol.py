@@ -7,6 +7,9 @@ from dataclasses import dataclass
 
 from nms_nodes.science.limb.params import ACTUATORS, other_actuator, ProtocolParams
 
+__all__ = ['FAR', 'KINDS', 'NEAR', 'schedule', 'STANDARD', 'SWITCH', 'totals', 'trial_kind',
+           'TrialSpec']
+
 STANDARD, NEAR, FAR, SWITCH = 'standard', 'near', 'far', 'switch'
 KINDS = (STANDARD, NEAR, FAR, SWITCH)
 
@@ -51,7 +54,7 @@ def schedule(group: str, params: ProtocolParams = ProtocolParams()) -> list[Tria
         raise ValueError(f'switch trials {bad} are outside the block or on a probe trial')
     targets = {STANDARD: params.standard, SWITCH: params.standard, NEAR: params.near,
                FAR: params.far}
-    out = []
+    out: list = []
     for b in range(1, params.blocks + 1):
         for i in range(1, params.trials_per_block + 1):
             kind = trial_kind(i, params)

@@ -28,6 +28,8 @@ from nms_nodes.science.limb.params import (ACTUATORS, ExcitationParams, PlantPar
 from nms_nodes.science.limb.plant import Plant
 from nms_nodes.science.limb.protocol import schedule
 
+__all__ = ['calibrate_subject', 'SAMPLE_COLUMNS', 'Session', 'simulate_session']
+
 #: Per-sample columns (SI): sample k is the instant t = k / 75 s.
 SAMPLE_COLUMNS = ('t', 'trial', 'target', 'actuator', 'phase', 'command', 'femg',
                   'excitation', 'activation', 'force', 'l_ce', 'v_ce', 'theta', 'omega')
@@ -103,7 +105,7 @@ def simulate_session(group: str, subject: S.SubjectParams = S.SubjectParams(), s
     raw_offsets = np.arange(chunk * dec) / excitation.raw_rate_hz
     adc = AdcEnvelope(excitation)
     thresh, span = calib.thresh, calib.femg_mvc - calib.thresh
-    cols = {c: [] for c in SAMPLE_COLUMNS}
+    cols: dict[str, list] = {c: [] for c in SAMPLE_COLUMNS}
     results, records = [], []
     queue = schedule(group, protocol)[:n_trials]
     sstate = S.SubjectState()
@@ -132,6 +134,7 @@ def simulate_session(group: str, subject: S.SubjectParams = S.SubjectParams(), s
                                      baseline_v=subject.emg_baseline_v)
                 c_femg = adc.step(emg[:, 0])
                 c_end = k + chunk
+            assert c_cmd is not None and c_femg is not None  # the first frame made them
             j = chunk - (c_end - k)
             cols['t'].append(t)
             cols['trial'].append(spec.index)

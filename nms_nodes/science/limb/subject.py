@@ -34,6 +34,10 @@ import numpy as np
 from nms_nodes.science.emg import BASELINE_V, GAIN_V
 from nms_nodes.science.limb import task as T
 
+__all__ = ['Burst', 'calibration_excitation', 'coast', 'Correction', 'earliest_new_onset',
+           'excitation', 'gain', 'learn', 'model_end_angle', 'observed_gain', 'perceive', 'Plan',
+           'plan_duration', 'Record', 'SubjectParams', 'SubjectState', 'vigor']
+
 
 @dataclass(frozen=True)
 class SubjectParams:
@@ -248,13 +252,14 @@ def perceive(state: SubjectState, display: T.DisplayState, rng: np.random.Genera
             plan = _plan(s, _target(display), t, rng, p)
             s = replace(s, plan=plan, bursts=_add(s.bursts, plan.burst, t))
         w = (th - s.theta_prev) / (t - s.t_prev) if t > s.t_prev else 0.0
-        b = s.plan.burst
+        assert s.plan is not None  # planned just above
+        b, b_target = s.plan.burst, s.plan.target
         if t >= b.onset:
             s = replace(s, peak_speed=max(s.peak_speed, w))
         if (p.correct and s.correction is None and t > b.onset + b.duration and w > 0.0
                 and w < p.correction_fraction * s.peak_speed):
             pred = th + float(coast(w, p))
-            if pred < s.plan.target - p.correction_margin:
+            if pred < b_target - p.correction_margin:
                 corr = _correction(s, t, pred, rng, p)
                 s = replace(s, correction=corr, bursts=_add(s.bursts, corr.burst, t))
     return replace(s, theta_prev=th, t_prev=t)
@@ -281,6 +286,7 @@ def _plan(s: SubjectState, target: float, t: float, rng, p: SubjectParams) -> Pl
 
 def _correction(s: SubjectState, t: float, pred: float, rng, p: SubjectParams):
     amp = p.correction_amp * vigor(s.practice, p)
+    assert s.plan is not None  # a correction follows a planned burst
     dur = plan_duration(gain(s, p), amp, s.plan.target - pred, p)
     a_x = amp * max(0.0, 1.0 + p.amp_cv * rng.standard_normal())
     d_x = dur * max(0.1, 1.0 + p.dur_cv * rng.standard_normal())

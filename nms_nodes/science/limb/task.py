@@ -24,6 +24,11 @@ import math
 from nms_nodes.science.limb.params import LimbParams, TaskParams
 from nms_nodes.science.limb.protocol import TrialSpec
 
+__all__ = ['ACTIVE', 'APPLAUSE', 'BUZZ', 'Circle', 'DING', 'display', 'DisplayState', 'DONE',
+           'FEEDBACK', 'GREEN', 'HELD', 'MAGENTA', 'MOVING', 'new_trial', 'NO_MOVEMENT', 'NO_STOP',
+           'READY', 'start', 'step', 'target_colour', 'TaskOutput', 'TaskState', 'TrialResult',
+           'VOID', 'void', 'WHITE', 'YELLOW']
+
 READY, ACTIVE, MOVING, FEEDBACK, VOID, DONE = ('ready', 'active', 'moving', 'feedback',
                                                'void', 'done')
 #: Phases in which the plant holds the limb.
@@ -216,7 +221,7 @@ def display(s: TaskState, t: float, theta: float, sounds=(), params: TaskParams 
     circles = (Circle('start', 0.0, params.start_radius, YELLOW),
                Circle('target', s.spec.target, params.target_tol,
                       target_colour(theta, s.spec.target, params)))
-    texts = ()
+    texts: tuple[str, ...] = ()
     r = s.result
     if s.phase in (FEEDBACK, DONE) and r is not None and not r.voided:
         best = 'best: -' if math.isnan(r.best_time) else f'best: {r.best_time:.2f} s'
