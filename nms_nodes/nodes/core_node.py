@@ -28,7 +28,7 @@ from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.sched import run_priority
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 
-__all__ = ['CoreNode', 'for_me']
+__all__ = ['core_node', 'CoreNode', 'for_me']
 
 
 def for_me(cmd: dict, name: str) -> bool:
@@ -226,3 +226,17 @@ class CoreNode(StatusReporter, Node):
 
     def output_flushed(self) -> bool:
         return True
+
+
+def core_node(name: str):
+    """(node class, process entry ``main(args=None)``) of a node that is its core and
+    nothing more (the arm plant, the controller, the pilot/display): one per process."""
+    import sys
+    from nms_nodes.nodes.process import run
+    cls = type(''.join(w.title() for w in name.split('_')) + 'Node', (CoreNode,),
+               {'NODE': name, '__doc__': f'``{name}``: the node around its core.',
+                '__module__': f'nms_nodes.nodes.{name}'})
+
+    def main(args=None):
+        sys.exit(run(cls, args))
+    return cls, main

@@ -1,20 +1,10 @@
 """``nms_controller``: see :mod:`nms_nodes.graph.roll_tracking` for the model it runs."""
 
-import sys
+from nms_nodes.nodes.core_node import core_node
 
-from nms_nodes.nodes.core_node import CoreNode
-from nms_nodes.nodes.process import run
+__all__ = ['NmsControllerNode', 'main']
 
-__all__ = ['main', 'NmsControllerNode']
-
-
-class NmsControllerNode(CoreNode):
-    NODE = 'nms_controller'
-
-
-def main(args=None):
-    sys.exit(run(NmsControllerNode, args))
-
+NmsControllerNode, main = core_node('nms_controller')
 
 if __name__ == '__main__':
     main()

@@ -1,20 +1,10 @@
 """``pilot_display``: see :mod:`nms_nodes.graph.roll_tracking` for the model it runs."""
 
-import sys
+from nms_nodes.nodes.core_node import core_node
 
-from nms_nodes.nodes.core_node import CoreNode
-from nms_nodes.nodes.process import run
+__all__ = ['PilotDisplayNode', 'main']
 
-__all__ = ['main', 'PilotDisplayNode']
-
-
-class PilotDisplayNode(CoreNode):
-    NODE = 'pilot_display'
-
-
-def main(args=None):
-    sys.exit(run(PilotDisplayNode, args))
-
+PilotDisplayNode, main = core_node('pilot_display')
 
 if __name__ == '__main__':
     main()
