@@ -321,11 +321,13 @@ def test_hz_of_the_stick_state_is_500_hz(graph, capsys):
     (its pace-maker waits for the loop's records): measured again, at most 3 times."""
     domain, exp, _ = graph
     outs = []
-    for attempt in range(3):
-        exp.ensure()
+
+    def measure():
         assert nms('topic', 'hz', '/nms/stick/state', '--duration', 3, '--domain-id',
                    domain) == 0
-        out = capsys.readouterr().out
+        return capsys.readouterr().out
+    for attempt in range(3):
+        out = exp.check(measure)
         outs.append(out)
         assert out.startswith('Subscribed to [/nms/stick/state]\n')
         last = out.strip().splitlines()[-1]
@@ -347,11 +349,13 @@ def test_bw_of_the_stick_state(graph, capsys):
         np.zeros(STICK_STATE.size)))  # every stick state message has this size
     kb = f'{size / 1000:.2f} KB'
     outs = []
-    for attempt in range(3):
-        exp.ensure()
+
+    def measure():
         assert nms('topic', 'bw', '/nms/stick/state', '--duration', 2.5, '--domain-id',
                    domain) == 0
-        out = capsys.readouterr().out
+        return capsys.readouterr().out
+    for attempt in range(3):
+        out = exp.check(measure)
         outs.append(out)
         assert out.startswith('Subscribed to [/nms/stick/state]\n')
         reports = re.findall(r'^([0-9.]+) (K?B)/s from (\d+) messages\n\tMessage size mean: '
