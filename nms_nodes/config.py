@@ -356,9 +356,28 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
     return exp
 
 
+def domain_in_use(domain_id: int, participants: int = 12) -> bool:
+    """Whether DDS participants use ``domain_id`` on this host: Fast DDS binds the UDP
+    metatraffic port 7400 + 250 d + 10 + 2 p of participant p (with shared memory and
+    localhost discovery too), so a port that cannot be bound is taken."""
+    import socket
+    for p in range(participants):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(('0.0.0.0', 7400 + 250 * domain_id + 10 + 2 * p))
+            except OSError:
+                return True
+    return False
+
+
 def pick_domain_id() -> int:
-    """A ROS domain for one experiment: random in 1..101 (Fast DDS port range on localhost)."""
-    return random.SystemRandom().randint(1, 101)
+    """A ROS domain for one experiment: random in 1..101 (Fast DDS port range on localhost),
+    one that no participant on this host uses (two experiments on one domain would take each
+    other's commands)."""
+    rng = random.SystemRandom()
+    candidates = list(range(1, 102))
+    rng.shuffle(candidates)
+    return next((d for d in candidates if not domain_in_use(d)), candidates[0])
 
 
 # ------------------------------------------------------------------- node parameter files

@@ -11,6 +11,7 @@ silent for ``hang_timeout_s`` as hung.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -22,7 +23,7 @@ from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes.graph.roll_tracking import Blocker
 from nms_nodes.nodes.diagnostics import GcPauses, page_faults, Stats
-from nms_nodes.nodes.process import exit_deadline, TEARDOWN_S
+from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.sched import run_priority
@@ -32,7 +33,12 @@ __all__ = ['core_node', 'CoreNode', 'for_me']
 
 
 def for_me(cmd: dict, name: str) -> bool:
-    """A control command addressed to node ``name`` (no ``nodes`` list: to every node)."""
+    """A control command addressed to node ``name`` (no ``nodes`` list: to every node) by
+    this node's own orchestrator: a second experiment on the same ROS domain must not
+    drive it (a node started by hand takes every command)."""
+    own = os.environ.get(EXPERIMENT_ENV)
+    if own and cmd.get('experiment') != own:
+        return False
     return 'nodes' not in cmd or name in cmd['nodes']
 
 

@@ -13,10 +13,12 @@ import threading
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
-__all__ = ['die_with_parent', 'exit_deadline', 'PARENT_ENV', 'run', 'TEARDOWN_S']
+__all__ = ['die_with_parent', 'exit_deadline', 'EXPERIMENT_ENV', 'PARENT_ENV', 'run',
+           'TEARDOWN_S']
 
 TEARDOWN_S = 3.0   # longest a node may take to destroy its ROS objects after its last run
 PARENT_ENV = 'NMS_PARENT_PID'  # set by the orchestrator for the processes it starts
+EXPERIMENT_ENV = 'NMS_EXPERIMENT'  # the experiment's id: a node takes only its commands
 
 
 def die_with_parent() -> None:

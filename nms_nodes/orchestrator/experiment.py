@@ -74,6 +74,7 @@ class Orchestrator:
         self.warn = warn or (lambda text: print(text, file=sys.stderr, flush=True))
         self.params = C.node_parameters(exp)
         self.procs: dict[str, Proc] = {}
+        self.exp_id = uuid.uuid4().hex  # in every command: the nodes take only ours
         self.node = None
         self.executor = None
         self.cpus: dict = {}
@@ -96,7 +97,7 @@ class Orchestrator:
         old = {sig: signal.signal(sig, _interrupted) for sig in SIGNALS}
         try:
             self._start_ros()
-            self.procs = spawn(self.out, NODE_NAMES, self.params, env)
+            self.procs = spawn(self.out, NODE_NAMES, self.params, env, self.exp_id)
             self._wait_ready()
             pids = {n: p.popen.pid for n, p in self.procs.items()}
             self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
@@ -144,7 +145,8 @@ class Orchestrator:
         except ValueError:
             return
         name = st.get('node')
-        if name in self.procs:
+        # a node of that name but another process: another experiment on this domain
+        if name in self.procs and st.get('pid') == self.procs[name].popen.pid:
             st['received'] = time.monotonic()
             self.procs[name].status = st
             if 'safe' in st:
@@ -198,6 +200,12 @@ class Orchestrator:
         t0 = time.monotonic()
 
         def ready():
+            names = self.node.get_node_names()
+            twice = sorted({n for n in NODE_NAMES if names.count(n) > 1})
+            if twice:  # its commands would reach our nodes, ours its nodes
+                raise ExperimentError(f'another experiment runs on ROS domain '
+                                      f'{self.exp.values["domain_id"]} (two {twice[0]} '
+                                      f'nodes): choose another domain_id, or -1')
             return all(p.status.get('state') == 'ready' for p in self.procs.values())
 
         def which():
@@ -213,7 +221,8 @@ class Orchestrator:
                   f'(ROS_DOMAIN_ID={self.exp.values["domain_id"]})')
 
     def _send(self, **cmd):
-        self.control.publish(self._String(data=json.dumps(cmd)))
+        self.control.publish(self._String(data=json.dumps({**cmd,
+                                                           'experiment': self.exp_id})))
 
     # --------------------------------------------------------------- one run
     def _run_one(self, r: int) -> Path:

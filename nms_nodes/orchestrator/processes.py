@@ -12,7 +12,7 @@ import time
 
 from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC
 from nms_nodes import config as C
-from nms_nodes.nodes.process import PARENT_ENV
+from nms_nodes.nodes.process import EXPERIMENT_ENV, PARENT_ENV
 
 __all__ = ['FASTDDS_PROFILE', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'spawn']
 
@@ -66,9 +66,10 @@ class Proc:
         return ' | '.join(lines[-n:])
 
 
-def spawn(out: Path, names, params: dict, env: dict) -> dict[str, Proc]:
-    """Start one process per node with its generated ``--params-file`` and log."""
-    env = {**env, PARENT_ENV: str(os.getpid())}  # the node follows this process' death
+def spawn(out: Path, names, params: dict, env: dict, experiment: str) -> dict[str, Proc]:
+    """Start one process per node with its generated ``--params-file`` and log; the node
+    follows this process' death and takes only commands of ``experiment``."""
+    env = {**env, PARENT_ENV: str(os.getpid()), EXPERIMENT_ENV: experiment}
     procs = {}
     for name in names:
         pfile = out / 'params' / f'{name}.yaml'
