@@ -123,6 +123,28 @@ def _export_columns() -> str:
     return ', '.join(c[0] for c in EXPORT_COLUMNS)
 
 
+def _add_estop(sub) -> None:
+    s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
+                       'into its safe state')
+    s.add_argument('--domain-id', type=int, required=True, help="the experiment's "
+                   'ROS_DOMAIN_ID (printed when the graph connects)')
+    s.add_argument('--reason', default='experimenter',
+                   help='why (recorded unchanged in the run manifest)')
+    s.add_argument('--watch', action='store_true', help='stay connected; every Enter stops '
+                   'the stick (about a millisecond: no start-up, no discovery); q quits')
+    s.add_argument('--timeout', type=float, default=3.0, help='longest wait for a stick servo '
+                   'over DDS when none answers on this host (s, default 3)')
+    s.set_defaults(func=_estop)
+
+
+def _estop_parser() -> argparse.ArgumentParser:
+    """``nms estop`` alone: its start-up is part of the time to the safe state, so it does
+    not build the other commands' parsers (whose help loads numpy and the config)."""
+    p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
+    _add_estop(p.add_subparsers(dest='command', required=True))
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest='command', required=True)
@@ -210,27 +232,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--out', help='the new bag directory (default DIR/repaired/NAME); must not '
                    'exist')
     r.set_defaults(func=_bag_repair)
-    s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
-                       'into its safe state')
-    s.add_argument('--domain-id', type=int, required=True, help="the experiment's "
-                   'ROS_DOMAIN_ID (printed when the graph connects)')
-    s.add_argument('--reason', default='experimenter',
-                   help='why (recorded unchanged in the run manifest)')
-    s.add_argument('--watch', action='store_true', help='stay connected; every Enter stops '
-                   'the stick (about a millisecond: no start-up, no discovery); q quits')
-    s.add_argument('--timeout', type=float, default=3.0, help='longest wait for a stick servo '
-                   'over DDS when none answers on this host (s, default 3)')
-    s.set_defaults(func=_estop)
+    _add_estop(sub)
     i = bsub.add_parser('info', help='a run in the style of ros2 bag info: files, duration, '
                         'records per topic, loop quality or speed, how it ended')
     i.add_argument('bag', help='a run, or an experiment directory (lists its runs)')
     i.set_defaults(func=_bag_info)
+    from nms_nodes.ros_cli import add_commands
+    add_commands(sub)  # node, topic, param, service: the ros2 command line's
     return p
 
 
 def main(argv=None) -> int:
     from nms_nodes.errors import NmsError
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = _estop_parser() if argv[:1] == ['estop'] else build_parser()
+    args = parser.parse_args(argv)
     try:
         return args.func(args)
     except NmsError as exc:  # exit 2: bad input, nothing run; 1: a run failed (bag closed)

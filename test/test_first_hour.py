@@ -175,3 +175,17 @@ def test_config_check_validates_without_running(tmp_path, capsys):
     bad.write_text('runs: many\n')
     assert 'bad.yaml: runs must be a number' in one_line_exit_2(capsys, ['config', 'check',
                                                                          str(bad)])
+
+
+def test_the_estop_command_starts_light():
+    """nms estop's start-up is part of the time to the safe state: its path loads neither
+    numpy nor rclpy until it needs DDS (a fresh interpreter, as the command runs)."""
+    code = ('import sys\n'
+            'from nms_nodes import cli\n'
+            "args = cli._estop_parser().parse_args(['estop', '--domain-id', '1'])\n"
+            'import nms_nodes.estop\n'
+            "print(sorted(m for m in ('numpy', 'rclpy', 'yaml', 'scipy') if m in sys.modules))\n")
+    res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == '[]'
