@@ -270,6 +270,8 @@ def graph(tmp_path_factory):
     finally:
         foreign.close()
         exp.stop()
+        # shown with pytest -s: how often the loaded host made the real-time run abort
+        print(f'\nexperiment started {exp.starts} time(s); ended: {exp.ended}')
         shutil.rmtree(root, ignore_errors=True)
 
 
