@@ -5,8 +5,8 @@ The CLI catches this one class and prints its message (one line) with ``exit_cod
 
 from __future__ import annotations
 
-__all__ = ['BagError', 'CdrError', 'ConfigError', 'ExperimentError', 'IdentificationError',
-           'NmsError', 'ParamError', 'RecordsError', 'SequenceError']
+__all__ = ['BagError', 'CdrError', 'ConfigError', 'ExperimentError', 'GraphError',
+           'IdentificationError', 'NmsError', 'ParamError', 'RecordsError', 'SequenceError']
 
 
 class NmsError(Exception):
@@ -45,6 +45,10 @@ class ExperimentError(NmsError, RuntimeError):
     """A run could not be completed (its bag is closed and its reason recorded)."""
 
     exit_code = 1
+
+
+class GraphError(NmsError, RuntimeError):
+    """A node, topic or service is not on the running graph, or does not answer."""
 
 
 class SequenceError(NmsError, RuntimeError):

@@ -36,7 +36,7 @@ import sys
 import time
 from typing import Any, Callable
 
-from nms_nodes.errors import ConfigError, NmsError, ParamError
+from nms_nodes.errors import ConfigError, GraphError, NmsError, ParamError
 
 __all__ = ['add_commands', 'GraphSession', 'message_to_dict', 'message_type',
            'record_layout', 'service_type', 'set_message_fields']
@@ -151,7 +151,7 @@ class GraphSession:
                          if _join(ns, n) == full), None)
         got = self.wait(found, timeout)
         if got is None:
-            raise NmsError(f'node {full} not found on ROS domain {self.domain_id} '
+            raise GraphError(f'node {full} not found on ROS domain {self.domain_id} '
                            f'(waited {timeout:g} s)')
         return got
 
@@ -160,7 +160,7 @@ class GraphSession:
         full = _absolute(name)
         got = self.wait(lambda: dict(self.node.get_topic_names_and_types()).get(full), timeout)
         if not got:
-            raise NmsError(f'topic {full} not found on ROS domain {self.domain_id} '
+            raise GraphError(f'topic {full} not found on ROS domain {self.domain_id} '
                            f'(waited {timeout:g} s)')
         return got
 
@@ -169,7 +169,7 @@ class GraphSession:
         full = _absolute(name)
         got = self.wait(lambda: self.node.get_publishers_info_by_topic(full), timeout)
         if not got:
-            raise NmsError(f'topic {full}: no publisher on ROS domain {self.domain_id} '
+            raise GraphError(f'topic {full}: no publisher on ROS domain {self.domain_id} '
                            f'(waited {timeout:g} s)')
         return sorted({i.topic_type for i in got})
 
@@ -592,7 +592,7 @@ def _run_stream(g: GraphSession, stream: _Stream, every: float | None = None,
                 ) -> int:
     """Spin until ``stream`` is done or Ctrl-C, calling ``tick`` every ``every`` s.
 
-    ``watch = (topic, timeout)``: give up (NmsError) once the topic has had no publisher for
+    ``watch = (topic, timeout)``: give up (GraphError) once the topic has had no publisher for
     ``timeout`` s, so that ``echo --once`` of a graph that ended does not wait forever.
     """
     from rclpy.executors import ExternalShutdownException
@@ -609,7 +609,7 @@ def _run_stream(g: GraphSession, stream: _Stream, every: float | None = None,
                 if g.node.count_publishers(watch[0]):
                     last_publisher = now
                 elif now - last_publisher > watch[1]:
-                    raise NmsError(f'topic {watch[0]}: no publisher left on ROS domain '
+                    raise GraphError(f'topic {watch[0]}: no publisher left on ROS domain '
                                    f'{g.domain_id} for {watch[1]:g} s, after {stream.n} '
                                    'message(s)')
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -766,7 +766,7 @@ def _topic_pub(args) -> int:
         if args.times is not None:
             # as ros2 pub --times: the first message goes out once a subscription matched
             if not g.wait(lambda: pub.get_subscription_count() > 0, args.timeout):
-                raise NmsError(f'topic {name}: no subscription matched on ROS domain '
+                raise GraphError(f'topic {name}: no subscription matched on ROS domain '
                                f'{g.domain_id} (waited {args.timeout:g} s); nothing published')
         _out('publisher: beginning loop')
         stream = _Stream(args)
@@ -815,14 +815,14 @@ class _ParamClient:
             client = self.clients[service] = self.g.node.create_client(
                 cls, f'{self.node}/{service}')
         if not self.g.wait(client.service_is_ready, self.timeout):
-            raise NmsError(f'node {self.node} offers no {service} service on ROS domain '
+            raise GraphError(f'node {self.node} offers no {service} service on ROS domain '
                            f'{self.g.domain_id} (waited {self.timeout:g} s)')
         req = cls.Request()
         for k, v in fields.items():
             setattr(req, k, v)
         future = client.call_async(req)
         if not self.g.wait(future.done, self.timeout):
-            raise NmsError(f'{self.node}/{service}: no response within {self.timeout:g} s')
+            raise GraphError(f'{self.node}/{service}: no response within {self.timeout:g} s')
         return future.result()
 
     def names(self) -> list[str]:
@@ -952,12 +952,12 @@ def _service_call(args) -> int:
         if not client.service_is_ready():
             if other:
                 raise ConfigError(f'service {name} is a {", ".join(other)}, not a {want}')
-            raise NmsError(f'service {name} not found on ROS domain {g.domain_id} '
+            raise GraphError(f'service {name} not found on ROS domain {g.domain_id} '
                            f'(waited {args.timeout:g} s)')
         _out(f'requester: making request: {req!r}\n')
         future = client.call_async(req)
         if not g.wait(future.done, args.timeout):
-            raise NmsError(f'service {name}: no response within {args.timeout:g} s')
+            raise GraphError(f'service {name}: no response within {args.timeout:g} s')
         _out(f'response:\n{future.result()!r}\n')
     return 0
 
