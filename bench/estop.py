@@ -4,7 +4,7 @@ For each clock (lock-step, real time) and path it starts a long run, stops it an
 from the bag: the request's stamp, the first safe sample's publication (the stick's stamp
 in its status) and the sample's reception by the recorder (the bag's log time). Paths:
 
-  shell     ``nms estop`` from another process; also timed from before the process starts
+  shell     ``nms estop`` from another process; also timed from before that process starts
   watch     ``nms estop --watch`` already running: Enter -> safe
   sigint    Ctrl-C (SIGINT) in the orchestrator's terminal
   watchdog  (real time) the arm stopped: from its last moment to the safe state
@@ -111,7 +111,7 @@ def one(path: str, clock: str, domain: int) -> dict:
                'wire_ms': 1e-6 * (first_bag - stamp),
                'braking_ms': 1e-6 * (rep['rest_ns'] - rep['first_safe_ns']),
                'samples': rep['tail_samples']}
-        if path in ('shell', 'watch'):
+        if path == 'shell':  # the watch client started long before
             res['with_start_ms'] = 1e-6 * (rep['first_safe_ns'] - t_cmd)
         return res
 
