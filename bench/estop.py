@@ -24,7 +24,6 @@ import time
 
 import numpy as np
 
-from nms_nodes import bag as B
 
 NMS = [sys.executable, '-m', 'nms_nodes.cli']
 LONG = ['--set', 'runs=1', '--set', 'run_in_s=1.0', '--set', 'measure_s=600.0',
