@@ -118,7 +118,12 @@ class _RosPath:
             self.statuses.append(st)
 
     def connected(self) -> bool:
-        return self.pub.get_subscription_count() > 0
+        """A stick servo's subscription is matched (the recorder's, which also takes
+        /nms/estop, does not count: a message it alone gets stops nothing)."""
+        if self.pub.get_subscription_count() == 0:
+            return False
+        return any(info.node_name == 'stick_servo' for info in
+                   self.node.get_subscriptions_info_by_topic(ESTOP_TOPIC.name))
 
     def wait_connected(self, timeout: float) -> bool:
         end = time.monotonic() + timeout

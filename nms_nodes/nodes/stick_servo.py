@@ -46,7 +46,8 @@ from nms_nodes.nodes.sched import batch_priority
 __all__ = ['StickServoNode', 'parse_estop']
 
 STICK_T = '/nms/stick/state'
-MAX_TAIL_S = 1.0       # longest safe tail on the wire; the hold settles within ~0.1 s
+MAX_TAIL_S = 3.0       # longest safe tail on the wire; the hold settles within ~0.1 s,
+# but a publish to a stopped subscriber was seen to block for about 1 s (see docs/safety.md)
 REST_SAMPLES = 5       # consecutive samples at rest that end the tail
 
 
@@ -176,7 +177,9 @@ class StickServoNode(CoreNode):
     # wake-up latency up to that long (the cost: that much CPU per tick).
     def wait_s(self) -> float:
         if self.pacer is None:
-            return 0.1
+            # the local e-stop port is read after each return: while a run goes (in
+            # lock-step the loop may wait for the recorder), at least every 5 ms
+            return 0.005 if self.core is not None else 0.1
         return min(max(self.pacer - self.spin_s - time.monotonic(), 0.0), 0.1)
 
     def after_wait(self):

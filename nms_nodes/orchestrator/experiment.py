@@ -31,7 +31,7 @@ from nms_nodes.orchestrator.progress import RunProgress
 
 __all__ = ['Orchestrator', 'run_experiment']
 
-SAFE_WAIT_S = 2.5    # longest wait for the stick to report itself braked to rest
+SAFE_WAIT_S = 4.0    # longest wait for the stick to report itself braked to rest
 CLOSE_WAIT_S = 5.0   # longest wait for the recorder to close the bag
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -106,6 +106,14 @@ class Orchestrator:
                 bags.append(self._run_one(r))
             self._shutdown()
         except BaseException:
+            # the nodes are asked to end first (a signal would shut rclpy down under a
+            # callback that is still closing the bag or logging); signals only for the rest
+            if self.node is not None and self.procs:
+                try:
+                    self._send(cmd='shutdown')
+                    self._spin_until_exited(5.0)
+                except Exception:  # the abort itself must not fail here
+                    pass
             kill_all(self.procs.values())
             raise
         finally:
@@ -337,12 +345,15 @@ class Orchestrator:
                               seed=seed, wall=wall, cpus=self.cpus, run_id=self.run_id,
                               started_at=self.started_at, **kw)
 
-    def _shutdown(self, timeout: float = 10.0):
-        self._send(cmd='shutdown')
+    def _spin_until_exited(self, timeout: float):
         end = time.monotonic() + timeout
         while time.monotonic() < end and any(p.popen.poll() is None
                                              for p in self.procs.values()):
             self._spin(0.05)
+
+    def _shutdown(self, timeout: float = 10.0):
+        self._send(cmd='shutdown')
+        self._spin_until_exited(timeout)
         kill_all(self.procs.values())
         bad = {n: p.popen.returncode for n, p in self.procs.items() if p.popen.returncode}
         if bad:
