@@ -21,6 +21,7 @@ from nms_msgs_py import DISPLAY_STATE, STICK_STATE
 from nms_msgs_py.cdr import MultiArrayEncoder
 from nms_nodes import ros_cli as R
 from nms_nodes.errors import ConfigError, NmsError, ParamError
+from test_safety import wait_for
 
 
 def nms(*argv) -> int:
@@ -34,15 +35,6 @@ def nms(*argv) -> int:
 # Listings look at the graph this long (s): more than the default, as the shared test host
 # under load has taken 3 s to discover a participant.
 SPIN = ('--spin-time', 5)
-
-
-def wait_for(cond, timeout, what):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f'timed out waiting for {what}')
 
 
 # --- without a graph --------------------------------------------------------------------------
