@@ -50,7 +50,7 @@ def strings(bag: Path, topic: str) -> list[tuple[int, str]]:
                 for c, t, raw in reader.messages(connections=conns)]
 
 
-def safe_tail(bag: Path, clock: str = 'realtime'):
+def safe_tail(bag: Path, clock: str = 'realtime', paced: bool = True):
     """The safe-state samples: (log times ns, records); checks they are the end of the
     recording, contiguous, flagged, and braked to rest within the servo's limits, and (the
     stick's own stamps, in its status in the bag) published at its rate on the wall clock.
@@ -74,15 +74,17 @@ def safe_tail(bag: Path, clock: str = 'realtime'):
     assert report['tail_samples'] == len(safe) and report['at_rest']
     span = (report['rest_ns'] - report['first_safe_ns']) / (len(safe) - 1)
     hi = 1.3 if clock == 'realtime' else 2.5
-    assert 0.7 * PERIOD_NS < span < hi * PERIOD_NS, f'safe samples {span / 1e6:.3f} ms apart'
+    assert 0.7 * PERIOD_NS < span, f'safe samples {span / 1e6:.3f} ms apart'
+    if paced:  # not with a node stopped in lock-step: publishes can stall (docs/safety.md)
+        assert span < hi * PERIOD_NS, f'safe samples {span / 1e6:.3f} ms apart'
     assert int(rec[safe[0], 0]) == report['first_safe_tick']
     assert t[safe][0] >= report['first_safe_ns'] - 1_000_000  # received after it was sent
     return t[safe], tail, report
 
 
-def react_ns(bag: Path, stamp_ns: int) -> int:
+def react_ns(bag: Path, stamp_ns: int, paced: bool = True) -> int:
     """From ``stamp_ns`` to the first safe sample's publication (stamps from the bag)."""
-    _, _, report = safe_tail(bag, B.manifest(bag)['clock'])
+    _, _, report = safe_tail(bag, B.manifest(bag)['clock'], paced)
     return int(report['first_safe_ns'] - stamp_ns)
 
 
@@ -222,7 +224,8 @@ def test_lockstep_watchdog_safe_on_the_wire(tmp_path, domain_id):
     safe sample: 0.5 s + 0.1 s (the watchdog is checked every 50 ms) in 3 of 4 runs; in the
     fourth the stick's executor stalled about 1 s after the arm was stopped (a publish to
     the stopped process; Fast DDS's shared-memory port health check waits 1 s), so the
-    bound allows 1.2 s more (docs/safety.md, known limits)."""
+    bound allows 1.2 s more, and the braking samples' spacing is not checked
+    (docs/safety.md, known limits)."""
     proc = start_running(tmp_path, domain_id, *LONG, 'nodes.stick_servo.lockstep_watchdog_s=0.5',
                          'hang_timeout_s=5.0')
     from test_safety import node_pids
@@ -232,5 +235,5 @@ def test_lockstep_watchdog_safe_on_the_wire(tmp_path, domain_id):
     bag = tmp_path / 'run01'
     safe = B.manifest(bag)['safe_state']
     assert safe['source'] == 'watchdog'
-    assert react_ns(bag, safe['request_stamp_ns']) < 1.8e9
+    assert react_ns(bag, safe['request_stamp_ns'], paced=False) < 1.8e9
     assert_no_orphans(tmp_path)
