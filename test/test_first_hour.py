@@ -94,8 +94,17 @@ def test_progress_lines_and_bar():
         assert bar.mode == 'bar'
         bar.update(5.0)
         bar.close()
-    out = os.read(master, 10000).decode(errors='replace')
+    chunks = []
+    while True:  # all the bar wrote: the slave side is closed, so the read ends in EIO
+        try:
+            data = os.read(master, 10000)
+        except OSError:
+            break
+        if not data:
+            break
+        chunks.append(data)
     os.close(master)
+    out = b''.join(chunks).decode(errors='replace')
     assert 'run 1/1' in out and '5.0/10.0 s simulated' in out
 
 
