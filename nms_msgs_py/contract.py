@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ['ARM_STATE', 'CONTROL_TOPIC', 'CONTROLLER_STATE', 'CORE_NODES', 'DATA_QOS',
-           'DATA_TOPICS', 'DISPLAY_STATE', 'estop_socket', 'ESTOP_TOPIC', 'EXPORT_COLUMNS',
-           'Field', 'FLOAT64_MULTI_ARRAY', 'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES',
-           'NODE_NAMES', 'PILOT_COMMAND', 'QosSpec', 'RECORDER_PROGRESS_TOPIC', 'STATUS_TOPIC',
-           'STICK_STATE', 'STRING', 'Topic', 'topic_by_name', 'TOPICS']
+__all__ = ['ALL_DATA_TOPICS', 'ALL_NODE_NAMES', 'ARM_STATE', 'CONTROL_TOPIC',
+           'CONTROLLER_STATE', 'CORE_NODES', 'DATA_QOS', 'DATA_TOPICS', 'DISPLAY_STATE',
+           'EMG_ENVELOPE', 'EMG_RAW', 'EMG_SLOTS', 'estop_socket', 'ESTOP_TOPIC',
+           'EXPORT_COLUMNS', 'Field', 'FLOAT64_MULTI_ARRAY', 'GRAPHS', 'GraphSpec',
+           'HW_CORE_NODES', 'HW_TOPICS', 'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES',
+           'NODE_NAMES', 'PERTURBATION_STATE', 'PILOT_COMMAND', 'QosSpec',
+           'RECORDER_PROGRESS_TOPIC', 'STATUS_TOPIC', 'STICK_STATE', 'STRING',
+           'SUBJECT_STATE', 'Topic', 'topic_by_name', 'TOPICS']
 
 FLOAT64_MULTI_ARRAY = 'std_msgs/msg/Float64MultiArray'
 
@@ -128,8 +131,55 @@ DISPLAY_STATE = Layout('nms/display_state/1', _head() + (
     Field('i_2', 'rad', 'disturbance at the controlled-system input'),
 ), doc='Published by pilot_display for tick k once the stick has reached t_k.')
 
+# --- stick-perturbation experiment (SPEC A5) -------------------------------------------------
+#: EMG channels a record carries (names are the emg_acquisition node's ``channels``
+#: parameter; unused slots are NaN), then the cardiac channel.
+EMG_SLOTS = 7
+
+SUBJECT_STATE = Layout('nms/subject_state/1', _head() + (
+    Field('q_m', '1', 'muscle activation driving the arm, q_c + q_w (moment / m_max)'),
+    Field('q_c', '1', 'activation part the EMG sees: K_q / (1 + tau_q s) of its envelope'),
+    Field('q_w', '1', 'coloured activation noise the EMG does not see (SPEC A5 w)'),
+    Field('a', '1', 'signed muscle activation (+ medial rotators): drives the EMG'),
+) + _stages('qm', '1', 'activation command', 'step k'),
+    doc='Published by nms_controller (the model subject holding an offset force) for step '
+        'k, ahead of the arm.')
+
+PERTURBATION_STATE = Layout('nms/perturbation_state/1', _head() + (
+    Field('phase', '1', '0 run-in, 1 test signal, 2 run-out, 3 isometric calibration hold'),
+    Field('x_cmd', 'rad', 'commanded stick position in the test signal (NaN outside it)'),
+    Field('m_meas', 'Nm', "moment on the stick as the servo's force sensor measures it at "
+                          't (m_s plus sensor noise v)'),
+    Field('test', '1', 'index of the test in the session (its place in the run order), or '
+                       'of the calibration hold'),
+    Field('offset_force', 'N', 'offset force at the grip the subject pushes (+ left)'),
+    Field('signal', '1', '+1 the test signal, -1 its mirror image, 0 none (calibration)'),
+    Field('repetition', '1', 'repetition of this offset force and signal (0-based)'),
+    Field('target_moment', 'Nm', 'moment the subject is asked to hold (offset force x lever)'),
+), doc='Published by stick_servo in the stick-perturbation experiment after step k: the '
+       'protocol state and the force sensor of tick k.')
+
+EMG_RAW = Layout('nms/emg_raw/1', (
+    Field('tick', '1', 'raw EMG sample counter n; the sample describes t = n / raw rate'),
+    Field('t', 's', 'sample time of the run (simulation time, or the amplifier clock mapped '
+                    'onto it)'),
+) + tuple(Field(f'emg{i}', 'V', f'raw EMG of channel {i} (named by the node parameter '
+                                'channels; NaN if unused)') for i in range(1, EMG_SLOTS + 1))
+  + (Field('cardiac', 'V', 'cardiac channel (ECG lead) for cross-feed removal'),),
+    doc='Published by emg_acquisition at the raw rate (an integer multiple of the servo '
+        'rate), in blocks.')
+
+EMG_ENVELOPE = Layout('nms/emg_envelope/1', _head() + tuple(
+    Field(f'sre{i}', 'V', f'smoothed rectified EMG of channel {i} at tick k')
+    for i in range(1, EMG_SLOTS + 1)) + (
+    Field('score', '1', "the subject's activation error bar (SPEC A5), fraction of full "
+                        'deflection; 0 before the test signal'),
+), doc='Published by emg_acquisition once per servo tick (online envelope, no cardiac '
+       'removal: that needs the whole beat; the identification removes it offline).')
+
 LAYOUTS = {lay.label: lay for lay in
-           (STICK_STATE, ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, DISPLAY_STATE)}
+           (STICK_STATE, ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, DISPLAY_STATE,
+            SUBJECT_STATE, PERTURBATION_STATE, EMG_RAW, EMG_ENVELOPE)}
 
 
 @dataclass(frozen=True)
@@ -155,8 +205,11 @@ class Topic:
     doc: str = ''
     final_record: bool = False  # also publishes the state after the last step (tick N)
 
-    def records_per_run(self, n_ticks: int) -> int:
-        return n_ticks + 1 if self.final_record else n_ticks
+    per_tick: int = 1  # records per servo tick (raw EMG: raw rate / servo rate, per run)
+
+    def records_per_run(self, n_ticks: int, per_tick: int | None = None) -> int:
+        n = n_ticks * (self.per_tick if per_tick is None else per_tick)
+        return n + 1 if self.final_record else n
 
 
 # Lock-step depth: the pilot runs up to dt_p / dt ticks ahead of the stick (dt_p <= 2 s)
@@ -176,6 +229,56 @@ TOPICS = (
           'pilot_display', (), 'servo rate', DISPLAY_STATE.doc, True),
 )
 DATA_TOPICS = TOPICS
+
+#: The stick-perturbation experiment (SPEC A5): the stick in position mode during each test,
+#: the model subject holding the offset force, its EMG acquired.
+HW_CORE_NODES = ('stick_servo', 'arm_plant', 'nms_controller', 'emg_acquisition')
+HW_TOPICS = (
+    Topic('/nms/stick/state', FLOAT64_MULTI_ARRAY, STICK_STATE, DATA_QOS, 'stick_servo',
+          ('arm_plant', 'nms_controller'), 'servo rate (500 Hz)', STICK_STATE.doc, True),
+    Topic('/nms/arm/state', FLOAT64_MULTI_ARRAY, ARM_STATE, DATA_QOS, 'arm_plant',
+          ('stick_servo',), 'servo rate', ARM_STATE.doc),
+    Topic('/nms/subject/state', FLOAT64_MULTI_ARRAY, SUBJECT_STATE, DATA_QOS,
+          'nms_controller', ('arm_plant', 'emg_acquisition'), 'servo rate',
+          SUBJECT_STATE.doc),
+    Topic('/nms/perturbation/state', FLOAT64_MULTI_ARRAY, PERTURBATION_STATE, DATA_QOS,
+          'stick_servo', (), 'servo rate', PERTURBATION_STATE.doc),
+    Topic('/nms/emg/raw', FLOAT64_MULTI_ARRAY, EMG_RAW, DATA_QOS, 'emg_acquisition', (),
+          'raw EMG rate (1-2 kHz)', EMG_RAW.doc),
+    Topic('/nms/emg/envelope', FLOAT64_MULTI_ARRAY, EMG_ENVELOPE, DATA_QOS,
+          'emg_acquisition', (), 'servo rate', EMG_ENVELOPE.doc),
+)
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One experiment's node graph: the nodes that run a core each (in start order) and the
+    data topics between them; the recorder records them all."""
+
+    experiment: str
+    core_nodes: tuple[str, ...]
+    topics: tuple[Topic, ...]
+
+    @property
+    def node_names(self) -> tuple[str, ...]:
+        return self.core_nodes + ('recorder',)
+
+    def topic(self, name: str) -> Topic:
+        for tp in self.topics:
+            if tp.name == name:
+                return tp
+        raise KeyError(name)
+
+
+GRAPHS = {g.experiment: g for g in (
+    GraphSpec('roll_tracking', CORE_NODES, TOPICS),
+    GraphSpec('hardware_perturbation', HW_CORE_NODES, HW_TOPICS),
+)}
+#: Every node any experiment runs (config sections, introspection).
+ALL_NODE_NAMES = tuple(dict.fromkeys(n for g in GRAPHS.values() for n in g.node_names))
+#: Every data topic of any experiment, first definition by name (bag tools, introspection).
+ALL_DATA_TOPICS = tuple({tp.name: tp for g in reversed(list(GRAPHS.values()))
+                         for tp in g.topics}.values())
 
 CONTROL_TOPIC = Topic(
     '/nms/control', STRING, None, QosSpec('reliable', 'transient_local', 10), 'orchestrator',
@@ -209,7 +312,8 @@ def estop_socket(domain_id: int) -> bytes:
 
 
 def topic_by_name(name: str) -> Topic:
-    for tp in TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC, RECORDER_PROGRESS_TOPIC):
+    for tp in TOPICS + HW_TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC,
+                                    RECORDER_PROGRESS_TOPIC):
         if tp.name == name:
             return tp
     raise KeyError(name)
