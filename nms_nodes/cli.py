@@ -112,6 +112,13 @@ def _bag_repair(args) -> int:
     return 0
 
 
+def _analyze(args) -> int:
+    from nms_nodes.analysis.virtual_limb import run_analyze
+    run_analyze(args.inputs, Path(args.out), Path(args.report) if args.report else None)
+    print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
+    return 0
+
+
 def _keys() -> str:
     from nms_nodes.config import EXPERIMENT_KEYS
     return ', '.join(k for k in EXPERIMENT_KEYS if k != 'nodes') + \
@@ -237,6 +244,18 @@ def build_parser() -> argparse.ArgumentParser:
                         'records per topic, loop quality or speed, how it ended')
     i.add_argument('bag', help='a run, or an experiment directory (lists its runs)')
     i.set_defaults(func=_bag_info)
+    an = sub.add_parser('analyze', help='offline analyses of recorded studies')
+    asub = an.add_subparsers(dest='analysis', required=True)
+    vl = asub.add_parser('virtual-limb', help='SPEC B5: learning curves, generalisation, '
+                         'dynamics switches, corrective submovements, group statistics',
+                         description='Study B analysis (SPEC B5) of virtual-limb session '
+                         'files (.npz, as nms bag export writes them; a directory is searched '
+                         'for *.npz). Bad sessions and voided trials are skipped with a '
+                         'reason.')
+    vl.add_argument('inputs', nargs='+', metavar='DIR_OR_FILE')
+    vl.add_argument('--out', required=True, help='results.json')
+    vl.add_argument('--report', help='directory for figures (PNG) and summary.md/.html')
+    vl.set_defaults(func=_analyze)
     from nms_nodes.ros_cli import add_commands
     add_commands(sub)  # node, topic, param, service: the ros2 command line's
     return p
