@@ -40,6 +40,7 @@ setup(
             'arm_plant = nms_nodes.nodes.arm_plant:main',
             'nms_controller = nms_nodes.nodes.nms_controller:main',
             'pilot_display = nms_nodes.nodes.pilot_display:main',
+            'emg_acquisition = nms_nodes.nodes.emg_acquisition:main',
             'recorder = nms_nodes.nodes.recorder:main',
             'identification = nms_nodes.nodes.identification:main',
             'nms = nms_nodes.cli:entry',

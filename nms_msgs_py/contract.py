@@ -277,8 +277,11 @@ GRAPHS = {g.experiment: g for g in (
 #: Every node any experiment runs (config sections, introspection).
 ALL_NODE_NAMES = tuple(dict.fromkeys(n for g in GRAPHS.values() for n in g.node_names))
 #: Every data topic of any experiment, first definition by name (bag tools, introspection).
-ALL_DATA_TOPICS = tuple({tp.name: tp for g in reversed(list(GRAPHS.values()))
-                         for tp in g.topics}.values())
+_ALL: dict[str, Topic] = {}
+for _g in GRAPHS.values():
+    for _tp in _g.topics:
+        _ALL.setdefault(_tp.name, _tp)
+ALL_DATA_TOPICS = tuple(_ALL.values())
 
 CONTROL_TOPIC = Topic(
     '/nms/control', STRING, None, QosSpec('reliable', 'transient_local', 10), 'orchestrator',

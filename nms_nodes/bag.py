@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from nms_msgs_py import EXPORT_COLUMNS, LAYOUTS, TOPICS
+from nms_msgs_py import ALL_DATA_TOPICS, EXPORT_COLUMNS, LAYOUTS
 from nms_msgs_py.cdr import multiarray_header
 from nms_msgs_py.contract import topic_by_name
 from nms_msgs_py.convert import signals_from_records
@@ -33,7 +33,7 @@ MULTIARRAY = 'std_msgs/msg/Float64MultiArray'
 REPAIRED = 'repaired'  # the subdirectory of an experiment directory for repaired copies
 _MAGIC = b'\x89MCAP0\r\n'
 _U16, _U32, _U64 = (struct.Struct(f).unpack_from for f in ('<H', '<I', '<Q'))
-_CONTRACT = {tp.name: tp for tp in TOPICS}
+_CONTRACT = {tp.name: tp for tp in ALL_DATA_TOPICS}
 
 
 def _first_line(exc) -> str:
@@ -470,7 +470,10 @@ def _topic_records(recs, tp, m) -> dict:
     received ticks; also the missing tail of a run that was not aborted) and not produced
     (after the last tick received, when the run stopped early)."""
     n_ticks = _int(_get(m, 'n_ticks'))
-    planned = tp.records_per_run(n_ticks) if tp is not None and n_ticks is not None else None
+    planned = _int(_get(m, 'topics', tp.name, 'expected')) if tp is not None else None
+    if planned is None:  # the recorder's own count, else the contract's for the run
+        planned = tp.records_per_run(n_ticks) if tp is not None and n_ticks is not None \
+            else None
     distinct, span, dup, bad = _ticks(recs) if recs is not None else (0, 0, 0, 0)
     out = {'recorded': 0 if recs is None else len(recs), 'planned': planned,
            'lost': span - distinct, 'not_produced': 0, 'duplicated': dup, 'invalid': bad}

@@ -17,10 +17,11 @@ import sys
 
 import yaml
 
-from nms_msgs_py import NODE_NAMES
+from nms_msgs_py import GRAPHS
 from nms_nodes.errors import ConfigError
 from nms_nodes.science import params as P
 from nms_nodes.science.multisine import SPEC_A6, WINDOW_S
+from nms_nodes.science.perturbation import OFFSET_FORCES_N
 
 __all__ = ['config_dir', 'default_node_parameters', 'Experiment', 'EXPERIMENT_KEYS',
            'load_experiment', 'load_subject', 'load_yaml', 'node_parameters', 'parse_override',
@@ -74,6 +75,12 @@ def _number(where: str, key: str, value, lo=None, hi=None, integer=False) -> flo
     if (lo is not None and value < lo) or (hi is not None and value > hi):
         raise ConfigError(f'{where}: {key}={value!r} is out of range [{lo}, {hi}]')
     return int(value) if integer else float(value)
+
+
+def _number_list(where: str, key: str, value, lo, hi, integer=False) -> list:
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f'{where}: {key} must be a list of numbers, got {value!r}')
+    return [_number(where, key, x, lo, hi, integer=integer) for x in value]
 
 
 def _bool(where: str, key: str, value) -> bool:
@@ -165,7 +172,9 @@ def load_subject(subject: str, stick: int) -> tuple[P.Subject, dict, Path]:
 # -------------------------------------------------------------------------- experiments
 #: Top-level experiment keys: (type, default, range/choices, doc).
 EXPERIMENT_KEYS = {
-    'experiment': (str, 'roll_tracking', ('roll_tracking',), 'protocol to run'),
+    'experiment': (str, 'roll_tracking', ('roll_tracking', 'hardware_perturbation'),
+                   'protocol to run: roll_tracking (SPEC A6) or hardware_perturbation (the '
+                   'stick-perturbation experiment, SPEC A5)'),
     'description': (str, '', None, 'free text'),
     'subject': (str, 'subject3', None, 'subject name in config/subjects or a path'),
     'stick': (int, 1, (1, 3), 'stick of SPEC A1 (1 standard, 2 no spring, 3 high mass)'),
@@ -193,8 +202,30 @@ EXPERIMENT_KEYS = {
                    'them; auto: loop_core in lock-step, free in real time'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),
+    'offsets_n': (list, [float(f) for f in OFFSET_FORCES_N], (-60.0, 60.0),
+                  'hardware_perturbation: offset forces at the grip (N, + pushes left)'),
+    'signals': (list, [1, -1], (-1, 1), 'hardware_perturbation: test signals, 1 the signal '
+                'and -1 its mirror image'),
+    'repetitions': (int, 5, (1, 100), 'hardware_perturbation: repetitions of each offset '
+                    'force and signal'),
+    'calibration_moments_nm': (list, [-8.0, -6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0, 8.0],
+                               (-40.0, 40.0), 'hardware_perturbation: moments of the '
+                               'isometric EMG calibration holds (Nm), in this order'),
+    'calibration_hold_s': (float, 4.0, (0.5, 120.0), 'hardware_perturbation: length of '
+                           'each calibration hold (s)'),
+    'run_out_s': (float, 2.0, (0.0, 600.0), 'hardware_perturbation: run-out after the test '
+                  'signal (s)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
 }
+#: Keys that belong to one experiment: set to another value in the other one's file, they
+#: are refused (they would be silently ignored); the defaults that differ.
+ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'disturbance_i1',
+                                             'disturbance_i2')},
+            **{k: 'hardware_perturbation' for k in ('offsets_n', 'signals', 'repetitions',
+                                                     'calibration_moments_nm',
+                                                     'calibration_hold_s', 'run_out_s')}}
+DEFAULTS_FOR = {'hardware_perturbation': {'run_in_s': 5.0, 'disturbance_i1': False,
+                                          'disturbance_i2': False}}
 
 
 @dataclass(frozen=True)
@@ -210,9 +241,36 @@ class Experiment:
     overridden: frozenset = frozenset()  # keys given with --set (named in errors)
 
     @property
+    def graph(self):
+        """The experiment's node graph (``nms_msgs_py.GraphSpec``)."""
+        return GRAPHS[self.values['experiment']]
+
+    @property
     def n_ticks(self) -> int:
+        """Ticks of a roll-tracking run (a stick-perturbation run's: ``trials()``)."""
         return int(round((self.values['run_in_s'] + self.values['measure_s'])
                          * self.values['rate_hz']))
+
+    def trials(self) -> list | None:
+        """The runs of a stick-perturbation session (``graph.hardware.Trial``: calibration
+        holds, then the tests in the protocol's order); None for roll tracking, whose runs
+        are ``runs`` repeats."""
+        if self.values['experiment'] != 'hardware_perturbation':
+            return None
+        from nms_nodes.graph.hardware import session_trials
+        v = self.values
+        return session_trials(v['seed'], calibration_moments=v['calibration_moments_nm'],
+                              hold_s=v['calibration_hold_s'], forces=v['offsets_n'],
+                              signals=v['signals'], repetitions=v['repetitions'],
+                              lever=v['lever_m'], run_in_s=v['run_in_s'],
+                              run_out_s=v['run_out_s'])
+
+    def run_ticks(self) -> list[int]:
+        """Ticks of each run, in order."""
+        trials = self.trials()
+        if trials is None:
+            return [self.n_ticks] * self.values['runs']
+        return [t.n_ticks(self.values['rate_hz']) for t in trials]
 
     @property
     def h(self) -> float:
@@ -291,10 +349,21 @@ def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
         if key not in EXPERIMENT_KEYS:
             raise ConfigError(f'{source}: unknown key {key!r} (allowed: '
                               f'{", ".join(EXPERIMENT_KEYS)})')
+    kind = data.get('experiment', EXPERIMENT_KEYS['experiment'][1])
+    defaults = DEFAULTS_FOR.get(kind, {}) if isinstance(kind, str) else {}
     for key, (typ, default, rng, _) in EXPERIMENT_KEYS.items():
         where = '--set' if key in overridden else source
+        default = defaults.get(key, default)
         value = data.get(key, copy.deepcopy(default))
-        if typ is bool:
+        if key in ONLY_FOR and kind != ONLY_FOR[key] and key in data and value != default:
+            raise ConfigError(f'{where}: {key}={value!r} applies to {ONLY_FOR[key]} only '
+                              f'(this is {kind})')
+        if typ is list:
+            value = _number_list(where, key, value, *rng,  # type: ignore[misc]
+                                 integer=key == 'signals')
+            if not value:
+                raise ConfigError(f'{where}: {key} must not be empty')
+        elif typ is bool:
             value = _bool(where, key, value)
         elif typ in (int, float):
             lo, hi = rng  # type: ignore[misc]
@@ -310,16 +379,20 @@ def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
                 raise ConfigError(f'{where}: {key} must be a mapping, got {value!r}')
         out[key] = value
     where = source
+    names = GRAPHS[out['experiment']].node_names
     for node, sec in out['nodes'].items():
-        if node not in NODE_NAMES:
-            raise ConfigError(f'{where}: nodes: unknown node {node!r} (nodes: '
-                              f'{", ".join(NODE_NAMES)})')
+        if node not in names:
+            raise ConfigError(f'{where}: nodes: unknown node {node!r} (nodes of '
+                              f'{out["experiment"]}: {", ".join(names)})')
         if not isinstance(sec, dict) or set(sec) != {'ros__parameters'} \
                 or not isinstance(sec['ros__parameters'], dict):
             raise ConfigError(f'{where}: nodes.{node} must be a mapping with only '
                               f'ros__parameters:')
+    if 0 in out['signals'] or len(set(out['signals'])) != len(out['signals']):
+        where = '--set' if 'signals' in overridden else source
+        raise ConfigError(f'{where}: signals={out["signals"]} must be 1 and/or -1, each once')
     rate = out['rate_hz']
-    for key in ('run_in_s', 'measure_s'):
+    for key in ('run_in_s', 'measure_s', 'run_out_s', 'calibration_hold_s'):
         ticks = out[key] * rate
         if abs(ticks - round(ticks)) > 1e-6:
             where = '--set' if key in overridden or 'rate_hz' in overridden else source
@@ -425,7 +498,11 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             'i2_amp_deg': [r[5] for r in tab],
         },
         'recorder': NP.own_defaults('recorder'),
+        'emg_acquisition': {**NP.own_defaults('emg_acquisition'), 'rate_hz': v['rate_hz']},
     }
+    graph = GRAPHS[v['experiment']]
+    params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment']}
+              for n in graph.node_names}
     for node, sec in v['nodes'].items():
         for key, value in sec['ros__parameters'].items():
             if key not in params[node]:
@@ -455,6 +532,11 @@ def default_node_parameters() -> dict[str, dict]:
     sv = dict(P.HARDWARE[3], **P.SOFTWARE[(3, 1)], remnant=True,
               remnant_std=P.PilotParams.remnant_std,
               remnant_corner=P.PilotParams.remnant_corner, motor_noise_std=0.0)
-    exp = Experiment(values, P.subject_from_values('subject3', sv), sv, Path('<builtin>'),
-                     P.StickParams.from_table(1), None)
-    return node_parameters(exp)
+    subject = P.subject_from_values('subject3', sv)
+    exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1), None)
+    params = node_parameters(exp)
+    # the nodes of the other experiments, with their experiment's defaults
+    values = _validate_values('defaults', {'domain_id': 0,
+                                           'experiment': 'hardware_perturbation'})
+    exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1), None)
+    return {**node_parameters(exp), **params}

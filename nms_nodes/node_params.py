@@ -13,11 +13,16 @@ import math
 import numpy as np
 
 from nms_nodes.errors import ParamError
+from nms_nodes.science import emg
 from nms_nodes.science import params as P
+from nms_nodes.science import perturbation as pt
+from nms_nodes.science.emg import CHANNELS as EMG_CHANNELS
 from nms_nodes.science.models import ADMITTANCE, POSITION
 from nms_nodes.science.multisine import Multisine
 
-__all__ = ['arm_params', 'controller_params', 'delay_error', 'i1_signal', 'i2_signal',
+__all__ = ['arm_params', 'controller_params', 'delay_error', 'emg_source_args', 'emg_subject',
+           'EXPERIMENTS',
+           'hold_subject', 'i1_signal', 'i2_signal',
            'MIN_DELAY_SAMPLES', 'pilot_params', 'roll_params', 'servo_mode', 'Spec', 'SPECS',
            'stick_params', 'validate']
 
@@ -42,6 +47,10 @@ def _sub(key: str, prefix: str = '', doc: str = '') -> tuple[str, Spec]:
 
 
 _RATE = ('rate_hz', Spec('double', 'servo/simulation rate (Hz)', 100.0, 2000.0))
+#: Which experiment's graph the node joins (its topics and its core).
+EXPERIMENTS = ('roll_tracking', 'hardware_perturbation')
+_EXP = ('experiment', Spec('string', 'the experiment whose graph the node joins (its topics '
+                           'and its core)', choices=EXPERIMENTS, default='roll_tracking'))
 
 
 def own_defaults(node: str) -> dict:
@@ -67,7 +76,7 @@ def _multisine(name: str, amp_key: str, amp_unit: str):
 
 
 SPECS: dict[str, dict[str, Spec]] = {
-    'stick_servo': dict([_RATE], **{
+    'stick_servo': dict([_EXP, _RATE], **{
         'mode': Spec('string', 'admittance (simulated stick) or position (follow x_cmd)',
                      choices=('admittance', 'position'), default='admittance'),
         **_STICK,
@@ -90,17 +99,38 @@ SPECS: dict[str, dict[str, Spec]] = {
                              'sleeps to the tick), so that its wake-up latency does not '
                              'become period jitter', 0.0, 500.0, default=200.0),
         **_multisine('i1', 'amp_N', 'N at the grip'),
+        'force_sensor_noise_Nm': Spec('double', "stick-perturbation experiment: sd of the "
+                                      "force sensor's white noise v on the measured moment "
+                                      '(Nm per sample), SPEC A5', 0.0, 10.0, default=0.1),
     }),
-    'arm_plant': dict([_RATE, *(_sub(k) for k in _ARM)], **{
+    'arm_plant': dict([_EXP, _RATE, *(_sub(k) for k in _ARM)], **{
         'm_max': Spec('double', 'maximum muscle moment (Nm), scales q_m', 1.0, 1000.0)}),
-    'nms_controller': dict([_RATE, *(_sub(k) for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n',
+    'nms_controller': dict([_EXP, _RATE, *(_sub(k) for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n',
                                                          'tau_nL', 'tau_nI', 'dt_n')),
                             *(_sub(k, 'im_', 'internal model ') for k in _ARM)], **{
         'im_m_max': Spec('double', 'internal model m_max (Nm)', 1.0, 1000.0),
         **{f'im_{k}': sp for k, sp in _STICK.items()},
         'motor_noise_std': Spec('double', 'white noise added to q_m per sample (std)', 0.0, 1.0),
+        # the model subject of the stick-perturbation experiment (SPEC A5); it plans the
+        # activation for a moment with its internal model (im_*) of its arm
+        'K_q': Spec('double', 'stick-perturbation: activation to q_m gain K_q [choice]', 0.05,
+                    20.0, default=1.0),
+        'tau_q': Spec('double', 'stick-perturbation: activation to q_m lag tau_q (s) '
+                      '[choice]', 0.001, 2.0, default=0.05),
+        'activation_sd': Spec('double', 'stick-perturbation: sd of the activation '
+                              'fluctuation the EMG sees (moment / m_max) [choice]', 0.0, 1.0,
+                              default=0.02),
+        'qw_sd_Nm': Spec('double', 'stick-perturbation: sd of the coloured moment '
+                         'm_max q_w the EMG does not see (Nm), SPEC A5 w', 0.0, 50.0,
+                         default=2.0),
+        'noise_omega_rad_s': Spec('double', 'stick-perturbation: corner omega_w of the '
+                                  'coloured activation noise (rad/s), SPEC A5', 0.1, 1000.0,
+                                  default=float(2 * math.pi)),
+        'noise_zeta': Spec('double', 'stick-perturbation: damping zeta_w of the coloured '
+                           'noise, SPEC A5', 0.05, 5.0, default=0.75),
     }),
-    'pilot_display': dict([_RATE, *(_sub(k) for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p'))], **{
+    'pilot_display': dict([_EXP, _RATE,
+                           *(_sub(k) for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p'))], **{
         'remnant': Spec('bool', 'remnant on'),
         'remnant_std': Spec('double', 'remnant std on x_t (rad) [choice]', 0.0, 0.5),
         'remnant_corner': Spec('double', 'remnant low-pass corner (rad/s)', 0.1, 1000.0),
@@ -108,7 +138,49 @@ SPECS: dict[str, dict[str, Spec]] = {
         'tau_a': Spec('double', 'roll lag tau_a (s), SPEC A4', 0.01, 10.0),
         **_multisine('i2', 'amp_deg', 'deg'),
     }),
-    'recorder': {'storage': Spec('string', 'bag storage plugin', choices=('mcap',),
+    'emg_acquisition': dict([_EXP, _RATE], **{
+        'raw_rate_hz': Spec('double', 'raw EMG rate (Hz): an integer multiple of rate_hz',
+                            1000.0, 2000.0, default=1000.0),
+        'channels': Spec('string[]', 'EMG channel names in slot order (at most 7; the '
+                         'error bar uses the rotators among them)', default=list(EMG_CHANNELS)),
+        'source': Spec('string', 'model: synthesised from the model subject; lsl: a Lab '
+                       'Streaming Layer inlet (an amplifier); bag: replay of a recorded run',
+                       choices=('model', 'lsl', 'bag'), default='model'),
+        'cardiac': Spec('bool', 'model: heartbeat cross-feed from a cardiac signal',
+                        default=True),
+        'emg_gain_V': Spec('double[]', 'model: raw EMG sd at full excitation per channel (V)',
+                           default=list(pt.EMG_GAIN_V)),
+        'emg_drive': Spec('double[]', 'model: drive of each channel by the activation (+1 '
+                          'medial, -1 lateral, 0 co-contraction only)',
+                          default=list(pt.EMG_DRIVE)),
+        'crossfeed': Spec('double[]', 'model: cardiac cross-feed gain per channel',
+                          default=list(pt.CROSSFEED)),
+        'cocontraction': Spec('double', 'model: co-contraction excitation', 0.0, 1.0,
+                              default=pt.COCONTRACTION),
+        'baseline_V': Spec('double', 'model: raw EMG sd at rest (V)', 0.0, 1e-3,
+                           default=emg.BASELINE_V),
+        'lsl_name': Spec('string', 'lsl: stream name to resolve ("" : by type)', default=''),
+        'lsl_type': Spec('string', 'lsl: stream type to resolve', default='EMG'),
+        'lsl_resolve_s': Spec('double', 'lsl: how long to look for the stream (s)', 0.1,
+                              60.0, default=5.0),
+        'lsl_timeout_s': Spec('double', 'lsl: a stream silent this long has dropped out (s)',
+                              0.01, 10.0, default=0.5),
+        'lsl_cardiac_channel': Spec('int', 'lsl: index of the cardiac channel in the stream '
+                                    '(-1: none)', -1, 255, default=-1),
+        'lsl_scale_to_v': Spec('double', 'lsl: factor from stream units to V (1e-6 for uV)',
+                               1e-12, 1e3, default=1.0),
+        'bag_path': Spec('string', 'bag: run directory to replay the raw EMG from',
+                         default=''),
+        'bag_topic': Spec('string', 'bag: topic of the raw EMG', default='/nms/emg/raw'),
+        'score_full_V': Spec('double', 'error bar full deflection (V), SPEC A5', 1e-7, 1e-2,
+                             default=emg.SCORE_FULL_V),
+        'score_tau_s': Spec('double', 'error bar low-pass time constant (s), SPEC A5', 0.01,
+                            60.0, default=emg.SCORE_TAU_S),
+        'score_slice_s': Spec('double', 'error bar slice (s), SPEC A5', 0.002, 10.0,
+                              default=emg.SCORE_SLICE_S),
+    }),
+    'recorder': {'experiment': _EXP[1],
+                 'storage': Spec('string', 'bag storage plugin', choices=('mcap',),
                                  default='mcap')},
 }
 
@@ -150,6 +222,10 @@ def _check(node: str, key: str, sp: Spec, val):
         if (sp.lo is not None and val < sp.lo) or (sp.hi is not None and val > sp.hi):
             raise ParamError(f'{node}: {key}={val!r} is out of range [{sp.lo}, {sp.hi}]')
         val = float(val) if sp.type == 'double' else int(val)
+    elif sp.type == 'string[]':
+        if not isinstance(val, (list, tuple)) or not all(isinstance(x, str) for x in val):
+            raise bad
+        val = [str(x) for x in val]
     else:
         if not isinstance(val, (list, tuple)) or any(
                 isinstance(x, bool) or not isinstance(x, (int, float)) for x in val):
@@ -160,13 +236,32 @@ def _check(node: str, key: str, sp: Spec, val):
 
 def _cross_checks(node: str, v: dict) -> None:
     if v.get('mode') == 'position':
-        # a value validation accepts must run: position mode needs the commanded trajectory
-        # of the stick-perturbation experiment, which the roll-tracking graph does not have
-        err = ParamError(f'{node}: mode=position needs the stick-perturbation experiment '
-                         f'(SPEC A5), which is not available yet; roll tracking runs the '
-                         f'stick in admittance mode')
+        # a value validation accepts must run: a fixed position mode has no command to
+        # follow; the stick-perturbation experiment switches it per test
+        err = ParamError(f'{node}: mode=position has no command to follow: roll tracking '
+                         f'runs the stick in admittance mode, and the stick-perturbation '
+                         f'experiment (hardware_perturbation) switches it to position mode '
+                         f'in each test itself')
         err.key = 'mode'
         raise err
+    if node == 'emg_acquisition':
+        unknown = [c for c in v['channels'] if c not in EMG_CHANNELS]
+        if v['source'] == 'model' and unknown:
+            raise _keyed(f'{node}: channel {unknown[0]!r} is not one the model subject has '
+                         f'({", ".join(EMG_CHANNELS)})', 'channels')
+        ratio = v['raw_rate_hz'] / v['rate_hz']
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise _keyed(f'{node}: raw_rate_hz={v["raw_rate_hz"]:g} is not an integer '
+                         f'multiple of rate_hz={v["rate_hz"]:g}', 'raw_rate_hz')
+        if not 1 <= len(v['channels']) <= 7 or len(set(v['channels'])) != len(v['channels']):
+            raise _keyed(f'{node}: channels must name 1 to 7 different channels, got '
+                         f'{v["channels"]}', 'channels')
+        for key in ('emg_gain_V', 'emg_drive', 'crossfeed'):
+            if len(v[key]) != len(v['channels']):
+                raise _keyed(f'{node}: {key} has {len(v[key])} values for '
+                             f'{len(v["channels"])} channels', key)
+        if v['source'] == 'bag' and not v['bag_path']:
+            raise _keyed(f'{node}: source=bag needs bag_path', 'bag_path')
     for name in ('i1', 'i2'):
         if f'{name}_k' in v:
             amp = [k for k in v if k.startswith(f'{name}_amp')][0]
@@ -183,6 +278,12 @@ def _cross_checks(node: str, v: dict) -> None:
     for lead, lag in (('tau_fL', 'tau_fI'), ('tau_nL', 'tau_nI')):
         if lag in v and v[lag] == 0.0 and v[lead] != 0.0:
             raise ParamError(f'{node}: {lead}={v[lead]} needs {lag} > 0')
+
+
+def _keyed(text: str, key: str) -> ParamError:
+    err = ParamError(text)
+    err.key = key
+    return err
 
 
 #: Shortest delays the graph can run, in samples: the controller's step k reads x_l at
@@ -237,6 +338,46 @@ def pilot_params(v: dict) -> P.PilotParams:
 
 def roll_params(v: dict) -> P.RollParams:
     return P.RollParams(K_a=v['K_a'], tau_a=v['tau_a'])
+
+
+def hold_subject(v: dict) -> pt.ModelSubject:
+    """The stick-perturbation model subject of nms_controller's parameters: its arm is its
+    internal model (im_*), by which it plans the activation for a moment."""
+    noise = pt.NoiseModel(qw_sd=v['qw_sd_Nm'], rate_hz=v['rate_hz'],
+                          omega_w=v['noise_omega_rad_s'], zeta_w=v['noise_zeta'])
+    return pt.ModelSubject(arm_params(v, 'im_'), K_q=v['K_q'], tau_q=v['tau_q'],
+                           activation_sd=v['activation_sd'], noise=noise)
+
+
+def emg_subject(v: dict) -> pt.ModelSubject:
+    """The EMG side of the model subject (emg_acquisition's model source): the per-channel
+    values of the configured ``channels``, in the order of ``emg.CHANNELS``."""
+    def full(key: str, default) -> tuple:
+        out = list(default)
+        for name, x in zip(v['channels'], v[key]):
+            out[EMG_CHANNELS.index(name)] = x
+        return tuple(out)
+    return pt.ModelSubject(P.ArmParams(0.0, 0.0, 0.0, 0.0),
+                           emg_gain_v=full('emg_gain_V', pt.EMG_GAIN_V),
+                           emg_drive=full('emg_drive', pt.EMG_DRIVE),
+                           cocontraction=v['cocontraction'], baseline_v=v['baseline_V'],
+                           crossfeed=full('crossfeed', pt.CROSSFEED))
+
+
+def emg_source_args(v: dict) -> tuple[str, dict]:
+    """(kind, arguments) of emg_acquisition's source (``emg_sources.make_source``)."""
+    kind, chans = v['source'], list(v['channels'])
+    if kind == 'model':
+        return kind, {'subject': emg_subject(v), 'rate_hz': v['raw_rate_hz'],
+                      'channels': chans, 'cardiac': v['cardiac']}
+    if kind == 'lsl':
+        return kind, {'name': v['lsl_name'] or None, 'type': v['lsl_type'],
+                      'timeout_s': v['lsl_timeout_s'], 'channels': chans,
+                      'rate_hz': v['raw_rate_hz'],
+                      'cardiac_index': v['lsl_cardiac_channel'],
+                      'scale_to_v': v['lsl_scale_to_v'],
+                      'resolve_timeout_s': v['lsl_resolve_s']}
+    return kind, {'bag': v['bag_path'], 'topic': v['bag_topic'], 'channels': chans}
 
 
 def i1_signal(v: dict) -> Multisine | None:

@@ -100,11 +100,13 @@ class Blocker:
     are held until ``sizes[topic]`` (default 1) are there or the topic's last record of the
     run is; the nodes and :func:`simulate` share this rule."""
 
-    def __init__(self, sizes: dict[str, int], n_ticks: int):
+    def __init__(self, sizes: dict[str, int], n_ticks: int,
+                 planned: dict[str, int] | None = None):
         from nms_msgs_py import topic_by_name
         self.sizes, self.n_ticks, self._topic = sizes, n_ticks, topic_by_name
         self._held: dict[str, list] = {}
-        self._last: dict[str, int] = {}
+        # records of the run by topic; default: the contract's count for n_ticks
+        self._last: dict[str, int] = {tp: n - 1 for tp, n in (planned or {}).items()}
 
     def add(self, topic: str, rec: np.ndarray) -> list[np.ndarray]:
         """Hold ``rec``; returns the records to send now (none, or a whole block)."""
@@ -287,9 +289,11 @@ class ArmCore:
     """Arm hardware plant (SPEC A2), integrated together with the advertised stick model."""
 
     inputs = (STICK_T, CTRL_T)
+    qm_slice = CONTROLLER_STATE.slice('qm')  # the activation's stage values in its input
 
     def __init__(self, arm: ArmParams, run: RunSpec):
         self.p, self.run = arm, run
+        self.ctrl_topic = CTRL_T
         self.x = np.zeros(3)
         self.k = 0
         self.stick: deque = deque()
@@ -312,7 +316,7 @@ class ArmCore:
             _expect(topic, rec, self._n_stick)
             self._n_stick += 1
             self.stick.append(rec)
-        else:
+        elif topic == self.ctrl_topic:
             _expect(topic, rec, self._n_ctrl)
             self._n_ctrl += 1
             self.ctrl.append(rec)
@@ -325,7 +329,7 @@ class ArmCore:
         S = STICK_STATE.index
         servo = ServoModel(srec[S['a0']], srec[S['a1']], srec[S['b_m']], srec[S['b_u']])
         x5 = np.concatenate((self.x, srec[S['x_s']:S['xd_s'] + 1]))
-        u = np.column_stack((crec[CONTROLLER_STATE.slice('qm')], np.zeros(4),
+        u = np.column_stack((crec[self.qm_slice], np.zeros(4),
                              srec[STICK_STATE.slice('u')]))
         x5n, y = self._ss(servo)(x5, u)
         k = self.k

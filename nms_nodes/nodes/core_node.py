@@ -18,7 +18,7 @@ import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-from nms_msgs_py import CONTROL_TOPIC, TOPICS
+from nms_msgs_py import CONTROL_TOPIC, GRAPHS
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes.graph.roll_tracking import Blocker
@@ -54,12 +54,13 @@ class CoreNode(StatusReporter, Node):
         super().__init__(self.NODE, context=context,
                          parameter_overrides=parameter_overrides or [])
         self.values = declare_validated(self, self.NODE)
-        self.published = [tp for tp in TOPICS if tp.publisher == self.NODE]
-        self.inputs = [tp for tp in TOPICS if self.NODE in tp.consumers]
+        self.graph = GRAPHS[self.values['experiment']]
+        self.published = [tp for tp in self.graph.topics if tp.publisher == self.NODE]
+        self.inputs = self.input_topics()
         self.pubs = {tp.name: self.create_publisher(Float64MultiArray, tp.name,
                                                     qos_profile(tp.qos))
                      for tp in self.published}
-        self.layouts = {tp.name: tp.layout for tp in TOPICS}
+        self.layouts = {tp.name: tp.layout for tp in self.graph.topics}
         self.planned: dict[str, int] = {}  # records of the run by topic (set at prepare)
         # data go as raw CDR both ways: no Python message objects per sample
         self._encode = {tp.name: MultiArrayEncoder(tp.layout.label, tp.layout.size)
@@ -85,6 +86,14 @@ class CoreNode(StatusReporter, Node):
         self.faults_go = (0, 0)
         self.heartbeat = self.create_timer(HEARTBEAT_S, self._heartbeat)
         self.status()  # 'connecting' is reported (and logged) even if the first beat connects
+
+    def input_topics(self) -> list:
+        """The topics this node's core is fed (the contract's, for its experiment)."""
+        return [tp for tp in self.graph.topics if self.NODE in tp.consumers]
+
+    def core_kw(self) -> dict:
+        """Hook: what the core needs beyond the parameters (the EMG node: its source)."""
+        return {}
 
     def status_tick(self):
         return getattr(self.core, 'k', None)
@@ -119,14 +128,16 @@ class CoreNode(StatusReporter, Node):
         if op == 'prepare':
             self.run = cmd
             self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
-                                    int(cmd['seed']))
+                                    int(cmd['seed']), cmd.get('trial'), **self.core_kw())
             self.stats = Stats()
             if self.owns_process:
                 self.sched = run_priority(self.NODE, cmd, self.sched)
             self.counts = {tp.name: 0 for tp in self.published}
-            self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks'])) for tp in TOPICS}
+            self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks']))
+                            for tp in self.graph.topics}
+            self.planned.update({k: int(n) for k, n in cmd.get('planned', {}).items()})
             self.blocker = Blocker({k: int(b) for k, b in cmd.get('blocks', {}).items()},
-                                   int(cmd['n_ticks']))
+                                   int(cmd['n_ticks']), self.planned)
             self.prepare(cmd)
             self.status('armed')
         elif op == 'go' and self.run and cmd.get('run') == self.run['run']:

@@ -21,8 +21,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Float64MultiArray, Int64, String
 
-from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, RECORDER_PROGRESS_TOPIC, STATUS_TOPIC,
-                         TOPICS)
+from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, GRAPHS, RECORDER_PROGRESS_TOPIC,
+                         STATUS_TOPIC)
 from nms_msgs_py.cdr import records
 from nms_nodes import node_params as NP
 from nms_nodes.errors import CdrError
@@ -44,8 +44,9 @@ RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
 class _TopicLog:
     """Accounting of one data topic: records are counted by their ticks."""
 
-    def __init__(self, planned: int):
+    def __init__(self, planned: int, per_tick: int = 1):
         self.planned = planned
+        self.per_tick = per_tick  # records per servo tick (the raw EMG: several)
         self.count = 0         # records received
         self.messages = 0      # messages received (a message holds one record or a block)
         self.next_tick = 0
@@ -70,6 +71,11 @@ class _TopicLog:
             self.gaps -= 1  # it was counted as lost when the gap opened
 
     @property
+    def ticks(self) -> int:
+        """Servo ticks recorded without a gap."""
+        return self.next_tick // self.per_tick
+
+    @property
     def complete(self) -> bool:
         return self.next_tick >= self.planned
 
@@ -91,15 +97,18 @@ class RecorderNode(StatusReporter, Node):
     def __init__(self, *, context=None, parameter_overrides=None):
         super().__init__(self.NODE, context=context,
                          parameter_overrides=parameter_overrides or [])
+        defaults = NP.own_defaults(self.NODE)
         for key, spec in NP.SPECS[self.NODE].items():
-            self.declare_parameter(key, 'mcap', descriptor=descriptor(spec))
-        NP.validate(self.NODE, {k: self.get_parameter(k).value for k in NP.SPECS[self.NODE]})
+            self.declare_parameter(key, defaults[key], descriptor=descriptor(spec))
+        values = NP.validate(self.NODE, {k: self.get_parameter(k).value
+                                         for k in NP.SPECS[self.NODE]})
+        self.topics = GRAPHS[values['experiment']].topics
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._init_status()
         self.progress_pub = self.create_publisher(Int64, RECORDER_PROGRESS_TOPIC.name,
                                                   qos_profile(RECORDER_PROGRESS_TOPIC.qos))
         self.subs = []
-        for tp in TOPICS + RECORDED:
+        for tp in self.topics + RECORDED:
             msg_cls = Float64MultiArray if tp.layout is not None else String
             self.subs.append(self.create_subscription(
                 msg_cls, tp.name, self._cb(tp), qos_profile(tp.qos), raw=True))
@@ -123,12 +132,13 @@ class RecorderNode(StatusReporter, Node):
         return self._progress()
 
     def _progress(self):
-        return min((lg.next_tick for lg in self.logs.values()), default=None)
+        return min((lg.ticks for lg in self.logs.values()), default=None)
 
     def _heartbeat(self):
         if self.state == 'connecting':
-            pubs = [s.get_publisher_count() for s in self.subs[:len(TOPICS)]]
-            if all(n >= 1 for n in pubs) and self.subs[len(TOPICS)].get_publisher_count():
+            n = len(self.topics)
+            pubs = [s.get_publisher_count() for s in self.subs[:n]]
+            if all(c >= 1 for c in pubs) and self.subs[n].get_publisher_count():
                 self.state = 'ready'
         self.status()
 
@@ -163,9 +173,13 @@ class RecorderNode(StatusReporter, Node):
         self.writer.open()
         self.conns = {tp.name: self.writer.add_connection(tp.name, tp.msg_type,
                                                           typestore=self.typestore)
-                      for tp in TOPICS + RECORDED}
+                      for tp in self.topics + RECORDED}
         n = int(cmd['n_ticks'])
-        self.logs = {tp.name: _TopicLog(tp.records_per_run(n)) for tp in TOPICS}
+        planned = {tp.name: tp.records_per_run(n) for tp in self.topics}
+        planned.update({k: int(c) for k, c in cmd.get('planned', {}).items()})
+        self.logs = {tp.name: _TopicLog(planned[tp.name],
+                                        max(1, (planned[tp.name] - tp.final_record) // max(n, 1)))
+                     for tp in self.topics}
         self.progress_sent = 0
         self.t_open = time.monotonic()
 

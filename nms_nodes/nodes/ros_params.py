@@ -14,6 +14,7 @@ _TYPES = {
     'bool': ParameterType.PARAMETER_BOOL, 'string': ParameterType.PARAMETER_STRING,
     'double[]': ParameterType.PARAMETER_DOUBLE_ARRAY,
     'int[]': ParameterType.PARAMETER_INTEGER_ARRAY,
+    'string[]': ParameterType.PARAMETER_STRING_ARRAY,
 }
 
 

@@ -212,10 +212,16 @@ class StickServoNode(CoreNode):
     def publish(self, topic, rec):
         super().publish(topic, rec)
         k = int(rec[0])
-        if k < len(self.sent_at):
+        if topic == STICK_T and k < len(self.sent_at):
             self.sent_at[k] = time.monotonic()
 
     def emit(self, out):
+        # only the stick's state is paced (the clock, the recorder's progress); what else
+        # the core gives (the protocol state of a stick-perturbation test) goes out at once
+        side = [(topic, rec) for topic, rec in out if topic != STICK_T]
+        if side:
+            super().emit(side)
+            out = [(topic, rec) for topic, rec in out if topic == STICK_T]
         if not self.realtime:
             if not self.gate:
                 return super().emit(out)

@@ -19,7 +19,7 @@ import sys
 import time
 import uuid
 
-from nms_msgs_py import CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC
+from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC
 from nms_nodes import config as C
 from nms_nodes import graph as G
 from nms_nodes.errors import ConfigError, ExperimentError
@@ -73,6 +73,9 @@ class Orchestrator:
         self.exp, self.out, self.echo, self.progress_mode = exp, Path(out), echo, progress
         self.warn = warn or (lambda text: print(text, file=sys.stderr, flush=True))
         self.params = C.node_parameters(exp)
+        self.core_nodes, self.node_names = exp.graph.core_nodes, exp.graph.node_names
+        self.trials = exp.trials()
+        self.ticks = exp.run_ticks()
         self.procs: dict[str, Proc] = {}
         self.exp_id = uuid.uuid4().hex  # in every command: the nodes take only ours
         self.node = None
@@ -83,9 +86,11 @@ class Orchestrator:
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
         check_out_dir(self.out)
-        from nms_nodes.design import identifiability_problems
-        for text in identifiability_problems(self.exp):  # say so before, not after, the run
-            self.warn(f'warning: {text}')
+        if self.trials is None:
+            from nms_nodes.design import identifiability_problems
+            for text in identifiability_problems(self.exp):  # say so before the run
+                self.warn(f'warning: {text}')
+        self._check_sources()
         profile = self.out / 'params' / 'fastdds.xml'
         profile.write_text(FASTDDS_PROFILE)
         env = ros_env(self.exp.values['domain_id'], profile)
@@ -97,12 +102,12 @@ class Orchestrator:
         old = {sig: signal.signal(sig, _interrupted) for sig in SIGNALS}
         try:
             self._start_ros()
-            self.procs = spawn(self.out, NODE_NAMES, self.params, env, self.exp_id)
+            self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id)
             self._wait_ready()
             pids = {n: p.popen.pid for n, p in self.procs.items()}
             self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
                                               self.exp.values['clock'], pids)
-            for r in range(1, self.exp.values['runs'] + 1):
+            for r in range(1, len(self.ticks) + 1):
                 bags.append(self._run_one(r))
             self._shutdown()
         except BaseException:
@@ -209,7 +214,7 @@ class Orchestrator:
 
         def ready():
             names = self.node.get_node_names()
-            twice = sorted({n for n in NODE_NAMES if names.count(n) > 1})
+            twice = sorted({n for n in self.node_names if names.count(n) > 1})
             if twice:  # its commands would reach our nodes, ours its nodes
                 raise ExperimentError(f'another experiment runs on ROS domain '
                                       f'{self.exp.values["domain_id"]} (two {twice[0]} '
@@ -236,19 +241,21 @@ class Orchestrator:
     def _run_one(self, r: int) -> Path:
         """Run ``r`` (1-based, as ``runNN`` on disk and in every log)."""
         v = self.exp.values
-        bag = self.out / f'run{r:02d}'
-        n = self.exp.n_ticks
+        total = len(self.ticks)
+        bag = self.out / f'run{r:0{max(2, len(str(total)))}d}'
+        n = self.ticks[r - 1]
+        trial = self.trials[r - 1].as_dict() if self.trials is not None else None
         seed = v['seed'] + r - 1
         for p in self.procs.values():
             p.report, p.safe = {}, {}
         t0 = time.monotonic()
         last = {'tick': -1, 't': time.monotonic()}
         sim_total = n / v['rate_hz']
-        bar = RunProgress(self.progress_mode, sim_total, f'run {r}/{v["runs"]}')
+        bar = RunProgress(self.progress_mode, sim_total, f'run {r}/{total}')
         self.run_id, self.started_at = uuid.uuid4().hex, None
 
         def progress():
-            tick = min((self.procs[c].status.get('tick') or 0) for c in CORE_NODES)
+            tick = min((self.procs[c].status.get('tick') or 0) for c in self.core_nodes)
             if tick != last['tick']:
                 last.update(tick=tick, t=time.monotonic())
                 bar.update(tick / v['rate_hz'])
@@ -256,12 +263,13 @@ class Orchestrator:
 
         def finished():
             return all(self.procs[c].status.get('state') == 'done'
-                       and self.procs[c].report.get('run') == r for c in CORE_NODES) \
+                       and self.procs[c].report.get('run') == r for c in self.core_nodes) \
                 and self.procs['recorder'].status.get('state') == 'complete'
 
         try:
+            blocks, planned = self._blocks(n)
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
-                       bag=str(bag), blocks=G.message_blocks(self.params, v['block_ticks']),
+                       bag=str(bag), blocks=blocks, planned=planned, trial=trial,
                        rt_priority=v['rt_priority'], pace_by_recorder=v['clock'] == 'lockstep')
             self._wait(f'run {r} to arm', lambda: all(
                 p.status.get('state') == 'armed' and p.status.get('run') == r
@@ -277,28 +285,61 @@ class Orchestrator:
             t_abort = time.time()
             self._abort(r, exc)
             self._write(bag, r, seed, time.monotonic() - t0, aborted=str(exc),
-                        aborted_at=t_abort)
+                        aborted_at=t_abort, n_ticks=n, trial=trial)
             raise ExperimentError(f'run {r}: {exc}')
         bar.close()
-        m = self._write(bag, r, seed, wall)
+        m = self._write(bag, r, seed, wall, n_ticks=n, trial=trial)
         lost = {tp: st['lost'] for tp, st in m['topics'].items() if st.get('lost')}
         if lost:  # never in lock-step (paced by the recorder); in real time, a starved one
             tp, k = max(lost.items(), key=lambda kv: kv[1])
             raise ExperimentError(f'run {r}: recorder fell behind: {k} records lost on {tp}'
                                   + (f' (and {sum(lost.values()) - k} on other topics)'
                                      if len(lost) > 1 else ''))
-        self.echo(self._run_line(r, m, bag))
+        self.echo(self._run_line(r, m, bag, n, trial))
         return bag
 
-    def _run_line(self, r: int, m: dict, bag: Path) -> str:
+    def _blocks(self, n: int) -> tuple[dict, dict]:
+        """Message blocks and planned records by topic of a run of ``n`` ticks."""
         v = self.exp.values
-        sim_s = self.exp.n_ticks / v['rate_hz']
-        line = f'run {r}/{v["runs"]}: {sim_s:.2f} s simulated in {m["wall_s"]:.1f} s'
+        if self.trials is None:
+            return G.message_blocks(self.params, v['block_ticks']), {}
+        from nms_nodes.graph import hardware as hw
+        e = self.params['emg_acquisition']
+        ratio = int(round(e['raw_rate_hz'] / e['rate_hz']))
+        return hw.block_sizes(v['block_ticks'], ratio), hw.planned_records(n, ratio)
+
+    def _check_sources(self):
+        """A real EMG source (an LSL stream, a bag) is opened once before any process
+        starts: a missing one is a one-line ConfigError, never a half-run experiment."""
+        e = self.params.get('emg_acquisition')
+        if e is None or e['source'] == 'model':
+            return
+        from nms_nodes.emg_sources import make_source
+        from nms_nodes.node_params import emg_source_args
+        kind, args = emg_source_args(e)
+        src = make_source(kind, **args)
+        try:
+            src.open()
+        finally:
+            src.close()
+
+    def _run_line(self, r: int, m: dict, bag: Path, n: int, trial: dict | None) -> str:
+        v = self.exp.values
+        sim_s = n / v['rate_hz']
+        what = ''
+        if trial is not None:
+            moment = trial['offset_force'] * trial['lever']
+            what = (f' (calibration hold {trial["index"] + 1}, {moment:+.1f} Nm)'
+                    if trial['kind'] == 'calibration' else
+                    f' (test {trial["index"] + 1}, {trial["offset_force"]:+.2f} N, signal '
+                    f'{trial["signal"]:+d}, repetition {trial["repetition"] + 1})')
+        line = (f'run {r}/{len(self.ticks)}{what}: {sim_s:.2f} s simulated in '
+                f'{m["wall_s"]:.1f} s')
         lt = m.get('loop_timing')
         if v['clock'] == 'lockstep':
             line += f' ({m["realtime_factor"]:.2f}x real time)'
         elif lt:
-            cycles = max(self.exp.n_ticks, 1)
+            cycles = max(n, 1)
             line += (f'; real-time loop: {lt["missed_cycles"]} missed cycles '
                      f'({100 * lt["missed_cycles"] / cycles:.3f} %), jitter p99 '
                      f'{lt["jitter_p99_ms"]:.3f} ms, {lt["late_ticks"]} late ticks')
@@ -311,7 +352,7 @@ class Orchestrator:
         old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS}  # one abort only
         try:
             self._send(cmd='stop', run=r, reason=str(exc), stamp_ns=stamp,
-                       nodes=list(CORE_NODES))
+                       nodes=list(self.core_nodes))
             stick = self.procs['stick_servo']
 
             def braked():

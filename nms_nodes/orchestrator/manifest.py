@@ -18,6 +18,12 @@ def run_summary(exp) -> str:
     resolved values, so it always says what was run."""
     from nms_nodes.science.params import STICK_NAMES
     v = exp.values
+    trials = exp.trials()
+    if trials is not None:
+        holds = sum(t.kind == 'calibration' for t in trials)
+        return (f'{v["experiment"]}, {exp.subject_path.stem}, stick {v["stick"]} '
+                f'({STICK_NAMES[v["stick"]]}) in run-in and run-out, {holds} calibration '
+                f'hold(s) and {len(trials) - holds} test(s), {v["clock"]} clock')
     return (f'{v["experiment"]}, {exp.subject_path.stem}, stick {v["stick"]} '
             f'({STICK_NAMES[v["stick"]]}), {v["runs"]} run(s) of '
             f'{v["run_in_s"] + v["measure_s"]:g} s, {v["clock"]} clock, remnant '
@@ -27,13 +33,15 @@ def run_summary(exp) -> str:
 def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed: int,
                    wall: float, cpus: dict, aborted: str | None = None,
                    aborted_at: float | None = None, run_id: str | None = None,
-                   started_at: float | None = None) -> dict:
+                   started_at: float | None = None, n_ticks: int | None = None,
+                   trial: dict | None = None) -> dict:
     v = exp.values
+    n_ticks = exp.n_ticks if n_ticks is None else n_ticks
     rec = procs['recorder'].report
     nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
                  'stats': p.report.get('stats')} for n, p in procs.items()}
     topics = rec.get('topics', {}) if rec.get('run') == run else {}
-    sim_s = exp.n_ticks / v['rate_hz']
+    sim_s = n_ticks / v['rate_hz']
     for st in topics.values():
         st['rate_hz'] = st['count'] / sim_s if sim_s else None
     faults = {n: p.fault for n, p in procs.items() if p.fault}
@@ -46,12 +54,13 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         'experiment': v['experiment'],
         'description': v['description'],
         'summary': run_summary(exp),
-        'run': run, 'run_name': bag.name, 'runs': v['runs'], 'seed': seed,
+        'run': run, 'run_name': bag.name, 'runs': len(exp.run_ticks()), 'seed': seed,
         'run_id': run_id,        # unique per recording: a copy of the bag keeps it
         'started_at': started_at,  # Unix time of go
         'clock': v['clock'],
-        'n_ticks': exp.n_ticks, 'rate_hz': v['rate_hz'],
-        'measurement': {'start_s': v['run_in_s'], 'duration_s': v['measure_s']},
+        'n_ticks': n_ticks, 'rate_hz': v['rate_hz'],
+        'measurement': _measurement(v, trial),
+        'trial': trial,            # a stick-perturbation run: its hold or test
         'wall_s': wall,
         # lock-step only: real time runs at 1x by definition, its quality is loop_timing
         'realtime_factor': sim_s / wall if wall and v['clock'] == 'lockstep' else None,
@@ -75,6 +84,16 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
     with open(bag / 'manifest.json', 'w') as f:
         json.dump(manifest, f, indent=1, default=str)
     return manifest
+
+
+def _measurement(v: dict, trial: dict | None) -> dict:
+    """Where the run's data for the analysis lie (s from the run's start)."""
+    if trial is None:
+        return {'start_s': v['run_in_s'], 'duration_s': v['measure_s']}
+    if trial['kind'] == 'calibration':
+        return {'start_s': 0.0, 'duration_s': trial['hold_s']}
+    from nms_nodes.science.perturbation import TEST_S
+    return {'start_s': trial['run_in_s'], 'duration_s': TEST_S}
 
 
 def _estop(safe: dict | None) -> dict | None:
