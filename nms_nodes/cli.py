@@ -50,6 +50,21 @@ def _design(args) -> int:
     return 0
 
 
+def _design_hardware(args) -> int:
+    from nms_nodes.design_hardware import design_hardware
+    print(design_hardware(args.file, args.set))
+    return 0
+
+
+def _identify_hardware(args) -> int:
+    from nms_nodes.identify_hardware import run_identify as run_hw
+    run_hw(args.bags, Path(args.out), report=Path(args.report) if args.report else None,
+           table=Path(args.table) if args.table else None, jobs=args.jobs,
+           progress=args.progress)
+    print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
+    return 0
+
+
 def _bag_export(args) -> int:
     from nms_nodes.bag import export
     out = export(Path(args.bag), Path(args.out))
@@ -70,7 +85,8 @@ def _identify(args) -> int:
     run_identify(args.bags, Path(args.out), report=Path(args.report) if args.report else None,
                  table=Path(args.table) if args.table else None, subject_file=args.subject,
                  bias_correction=not args.no_bias_correction, variance=args.variance,
-                 criterion=args.criterion, **kw)
+                 criterion=args.criterion,
+                 hardware=Path(args.hardware) if args.hardware else None, **kw)
     print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
     return 0
 
@@ -193,6 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help='relative precision asked for: a percentage (15%%) or a fraction '
                     '(0.15); default 15%%')
     gr.set_defaults(func=_design)
+    gh = gsub.add_parser('hardware', help='SPEC A5 experiment: the bound of one test '
+                         'recording, and whether K_e and K_c could be identified with it')
+    gh.add_argument('file', nargs='?', help='experiment YAML (default: the shipped '
+                    'hardware_perturbation.yaml)')
+    gh.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='override a top-level key, e.g. subject=subject2, stick=3')
+    gh.set_defaults(func=_design_hardware)
     d = sub.add_parser('identify', help='offline identification from recorded bags')
     dsub = d.add_subparsers(dest='analysis', required=True)
     rt = dsub.add_parser('roll-tracking', help='SPEC A6: describing functions and model fit',
@@ -218,7 +241,28 @@ def build_parser() -> argparse.ArgumentParser:
                     'bound, several times tighter for some parameters)')
     rt.add_argument('--no-bias-correction', action='store_true',
                     help='compare with the closed form itself, not as seen by the estimator')
+    rt.add_argument('--hardware', metavar='HW_RESULTS.json',
+                    help='results of nms identify hardware: the hardware identified for '
+                    "the runs' subject (B_m, I_a, K_pec, B_c; K_e, K_c as fixed there) "
+                    "instead of the subject file's")
     rt.set_defaults(func=_identify)
+    hw = dsub.add_parser('hardware', help='SPEC A5: per-recording maximum likelihood of the '
+                         'arm hardware, Table 2 per subject',
+                         description='Filter-error maximum likelihood (Kalman filter) of '
+                         'B_m, I_a, K_pec, B_c, K_q, tau_q per test recording of the '
+                         'stick-perturbation sessions given (session directories or runs; a '
+                         "session's calibration holds calibrate its EMG), K_e and K_c fixed; "
+                         'per subject the mean, sigma, Cramer-Rao sd and n accepted. A run '
+                         'that cannot be used is reported and skipped.')
+    hw.add_argument('bags', nargs='+', metavar='BAG_OR_DIR')
+    hw.add_argument('--out', required=True, help='results.json')
+    hw.add_argument('--report', help='directory for the per-offset-force plot and a summary')
+    hw.add_argument('--table', help='Table-2 CSV (one row per subject)')
+    hw.add_argument('--jobs', type=int, default=None,
+                    help='processes identifying in parallel (default: the CPU count)')
+    hw.add_argument('--progress', choices=('auto', 'bar', 'lines', 'none'), default='auto',
+                    help='a bar on a terminal (auto), lines, or none')
+    hw.set_defaults(func=_identify_hardware)
     b = sub.add_parser('bag', help='inspect and export recorded bags')
     bsub = b.add_subparsers(dest='bag_command', required=True)
     x = bsub.add_parser('export', help='signals as .npz or .csv (SI units, one row per tick)',

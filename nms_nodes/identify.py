@@ -309,15 +309,25 @@ def _window(bag: Path, m: dict) -> dict:
     return {**out, 'periods': periods, 'unused_s': unused, 'notes': notes}
 
 
-def _subject_for(model: Model, subject_file: str | None, stick: int
-                 ) -> tuple[P.Subject, dict, str]:
-    """Fixed values: a given subject file, else the subject the runs were made with; and
-    where they came from (``configuration.hardware_source``)."""
+def _subject_for(model: Model, subject_file: str | None, stick: int, hardware=None,
+                 subject: str | None = None) -> tuple[P.Subject, dict, str]:
+    """Fixed values: a given subject file, else the subject the runs were made with; with
+    ``hardware`` (results of ``nms identify hardware``) its arm values for ``subject``
+    replace theirs; and where they came from (``configuration.hardware_source``)."""
     from nms_nodes.config import load_subject
     if subject_file:
         subj, values, path = load_subject(subject_file, stick)
-        return subj, values, f'subject file {path}'
-    return model.subject, model.values, 'recorded subject'
+        source = f'subject file {path}'
+    else:
+        subj, values, source = model.subject, model.values, 'recorded subject'
+    if hardware is None:
+        return subj, values, source
+    from nms_nodes.identify_hardware import hardware_for
+    hw, text = hardware_for(hardware, subject or 'unknown')
+    values = {**values, **hw}
+    arm = replace(subj.arm, **hw)
+    return P.Subject(subj.name, arm, subj.controller, subj.pilot), values, \
+        f'{text}; the rest from the {source}'
 
 
 def _segments(runs: list) -> list[dict]:
@@ -327,7 +337,7 @@ def _segments(runs: list) -> list[dict]:
 
 def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
              bias_correction: bool = True, variance: str = 'auto', detrend: int = 3,
-             criterion: str = 'spec') -> dict:
+             criterion: str = 'spec', hardware: Path | None = None) -> dict:
     """Identify one configuration; returns the results dictionary (JSON-ready).
 
     runs: one group of :func:`load_runs`. Each whole period of the measurement of each run
@@ -365,7 +375,9 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
                                   'scatter is zero; use --variance noise (or auto)')
     df = estimate(segs, i1.k, i2.k, window, variance=variance, detrend=detrend)
     stick_no = _get(bag0, m0, 'config', 'experiment', 'stick')
-    subject, fixed, source = _subject_for(model, subject_file, stick_no)
+    from nms_nodes.identify_hardware import subject_name
+    subject, fixed, source = _subject_for(model, subject_file, stick_no, hardware,
+                                          subject_name(m0))
     sr = None
     if criterion == 'ml':
         sr = stick_responses(segs, i1.k, i2.k, window, detrend=detrend)
@@ -611,7 +623,8 @@ def clean_json(obj):
 
 def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | None = None,
                  free=FREE_DEFAULT, subject_file=None, bias_correction=True,
-                 variance='auto', criterion='spec', echo=print) -> list[dict]:
+                 variance='auto', criterion='spec', echo=print,
+                 hardware: Path | None = None) -> list[dict]:
     """``nms identify roll-tracking``: every configuration among ``paths``, each printed
     with :func:`summary_text`; results.json holds one result (or a list of them)."""
     out = _writable(out, '--out')
@@ -619,12 +632,14 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
     if report and Path(report).exists() and not Path(report).is_dir():
         raise IdentificationError(f'{report}: exists and is not a directory (--report)')
     free = check_free(free)
+    if hardware is not None and not Path(hardware).is_file():
+        raise IdentificationError(f'{hardware}: no such file (--hardware)')
     groups = load_runs(find_bags(paths))
     results = []
     for runs in groups.values():
         res = identify(runs, free=free, subject_file=subject_file,
                        bias_correction=bias_correction, variance=variance,
-                       criterion=criterion)
+                       criterion=criterion, hardware=hardware)
         results.append(res)
     labels = [label(r) for r in results]
     for r, lab in zip(results, labels):
