@@ -98,6 +98,9 @@ class AnalysisParams:
         stays below stop_speed for stop_window (the task's rule, SPEC B4); given up after
         resim_timeout (s).
     tau_bounds : bounds of the exponential fit's time constant (trials).
+    tau_max_rel_se : [choice] a fit whose tau has a standard error above this fraction of
+        tau has failed (noise alone, fitted, passes this about never; practised model
+        subjects' performance fits have 0.1-0.3).
     """
 
     error_range: tuple = (0.0, math.radians(13.0))
@@ -111,6 +114,7 @@ class AnalysisParams:
     stop_window: float = 0.3
     resim_timeout: float = 10.0
     tau_bounds: tuple = (0.5, 5000.0)
+    tau_max_rel_se: float = 0.5
 
 
 # ------------------------------------------------------------------------------------------
@@ -198,7 +202,7 @@ class SessionData:
             arrays[f'trials/{c}'] = _plain(self.trials[c])
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, 'wb') as f:
-            np.savez_compressed(f, **arrays)
+            np.savez_compressed(f, allow_pickle=False, **arrays)
         return path
 
     @classmethod
@@ -362,7 +366,8 @@ def fit_exponential(n, y, params: AnalysisParams = AnalysisParams()) -> dict:
     n : trial numbers (1 = the session's first trial); y : a measure per trial. Returns tau
     (trials), its standard error, asymptote a, amplitude b (y at n = 1 is a + b), ok and,
     if not ok, the reason: too few points, no convergence, tau at a bound (no time constant
-    within the bounds describes the data), or an undefined covariance.
+    within the bounds describes the data), an undefined covariance, or a standard error
+    above tau_max_rel_se of tau.
     """
     from scipy.optimize import curve_fit
     n = np.asarray(n, float)
@@ -396,6 +401,9 @@ def fit_exponential(n, y, params: AnalysisParams = AnalysisParams()) -> dict:
         out['reason'] = f'tau at its bound ({p[2]:.4g} trials; bounds {lo:g}-{hi:g})'
     elif not np.isfinite(se[2]):
         out['reason'] = 'covariance undefined (tau not determined by the data)'
+    elif se[2] > params.tau_max_rel_se * p[2]:
+        out['reason'] = (f'tau not determined: {p[2]:.3g} trials with a standard error of '
+                         f'{se[2]:.3g}')
     else:
         out['ok'] = True
     return out
@@ -569,7 +577,7 @@ def mixed_model(rows: list, measure: str) -> dict:
     linear in the log), and their interaction; a random intercept per subject (the
     repeated measures); REML; Wald z-tests of the fixed effects.
     """
-    out = {'test': 'linear mixed model (statsmodels MixedLM, REML): ' + measure
+    out: dict = {'test': 'linear mixed model (statsmodels MixedLM, REML): ' + measure
            + ' ~ group * ln(practice), random intercept per subject; Wald z-tests',
            'measure': measure, 'n_obs': 0, 'n_subjects': 0, 'fixed_effects': [],
            'random_intercept_var': math.nan, 'converged': False, 'warnings': [],
@@ -865,8 +873,8 @@ def _detection(per, params, detect_all: bool) -> dict:
                  'peaks >= 150 ms apart and each >= 10 deg/s above the trough between them '
                  '(scipy find_peaks distance and prominence); re-simulation from the '
                  'preceding activation minimum (>= 5% below the activation peak before '
-                 'the second velocity peak) with activation held, the science\'s plant, '
-                 'the task\'s stop rule', 'trials': rows, 'against_record': {}}
+                 "the second velocity peak) with activation held, the science's plant, "
+                 "the task's stop rule", 'trials': rows, 'against_record': {}}
     for name, sel in (('switch_fg_to_muscle', lambda r: r['fg_to_muscle']),
                       ('all_trials', lambda r: True)):
         rs = [r for r in rows if sel(r) and r['has_record']]
@@ -910,15 +918,15 @@ def _switches(per, detection) -> dict:
                          **_summary([c['mean'] for c in cs]),
                          'test': ttest_1samp([c['mean'] for c in cs])}
     return {'method': 'switch trial signed error (end minus target; before correction) '
-            'minus the mean signed error of the same block\'s standard trials; per subject '
+            "minus the mean signed error of the same block's standard trials; per subject "
             'the mean over blocks', 'subjects': subj, 'groups': groups}
 
 
 def _speeds(per) -> dict:
     """Peak and mean speeds of practised movements (the last block's standard trials)."""
-    out = {'method': 'last block, standard trials: peak = largest omega between leaving '
-           'the start circle and the stop; mean = |end angle| / movement time',
-           'spec_deg_s': SPEC_SPEEDS_DEG_S, 'groups': {}}
+    out: dict = {'method': 'last block, standard trials: peak = largest omega between '
+                 'leaving the start circle and the stop; mean = |end angle| / movement time',
+                 'spec_deg_s': SPEC_SPEEDS_DEG_S, 'groups': {}}
     for g in ACTUATORS:
         ps = [(sd, d) for sd, d in per if sd.group == g]
         if not ps:
@@ -1082,7 +1090,7 @@ def write_report(res: dict, out: Path) -> list:
         md += ['| ' + ' | '.join(r) + ' |' for r in rows]
     md += [''] + [f'![{p.stem}]({p.name})' for p in files] + ['']
     (out / 'summary.md').write_text('\n'.join(md))
-    body = [f'<h1>Study B: learning and generalisation (SPEC B5)</h1>']
+    body = ['<h1>Study B: learning and generalisation (SPEC B5)</h1>']
     body += [f'<p>{html.escape(line.lstrip("- "))}</p>' for line in _intro(res) if line]
     for title, head, rows in tables:
         body.append(f'<h2>{html.escape(title)}</h2><table border="1" cellpadding="3" '
@@ -1142,7 +1150,7 @@ def _tables(res) -> list:
         rows.append([name, str(c['trials']), str(c['hits']), str(c['misses']),
                      str(c['false_alarms']), _fmt(c['hit_rate'], '{:.2f}'),
                      _fmt(c['false_alarm_rate'], '{:.2f}'), str(c['recorded_after_stop'])])
-    t.append(('Corrective submovements: detector vs the model subjects\' record',
+    t.append(("Corrective submovements: detector vs the model subjects' record",
               ['trials', 'n', 'hits', 'misses', 'false alarms', 'hit rate',
                'false-alarm rate', 'recorded, begun after the stop'], rows))
     rows = []
@@ -1150,7 +1158,7 @@ def _tables(res) -> list:
         rows.append([_GROUP_LABEL[g], _fmt(s['mean_deg_s']['mean'], '{:.0f}'),
                      _fmt(s['peak_deg_s']['mean'], '{:.0f}'),
                      f'{SPEC_SPEEDS_DEG_S["mean"]:.0f}', f'{SPEC_SPEEDS_DEG_S["peak"]:.0f}'])
-    t.append(('Speeds of practised movements (deg/s; last block) next to SPEC\'s',
+    t.append(("Speeds of practised movements (deg/s; last block) next to SPEC's",
               ['group', 'mean', 'peak', 'SPEC mean', 'SPEC peak'], rows))
     return t
 
