@@ -186,7 +186,8 @@ def outlets():
     for o in made:
         o.close()
     for o in made:
-        del o.outlet
+        if hasattr(o, 'outlet'):
+            del o.outlet
 
 
 def lsl(out, **kw):
@@ -276,6 +277,25 @@ def test_lsl_stream_stopped_mid_run_raises_dropout_within_timeout(outlets):
     assert isinstance(e.value, ExperimentError) and e.value.exit_code == 1
     # every sample sent was read first (a block of 2 may have lost its half)
     assert round(last / 1e-5) >= out.stop_after - 2
+
+
+def test_lsl_outlet_gone_mid_run_raises_dropout(outlets):
+    out = outlets()
+    src = lsl(out, timeout_s=0.3)
+    src.open()
+    try:
+        src.start_run(100000, seed=0)
+        src.read(20)
+        out.close()
+        gone = time.monotonic()
+        del out.outlet                                 # the amplifier's LSL app quits
+        with pytest.raises(S.EmgDropout) as e:
+            while True:
+                src.read(2)
+        assert time.monotonic() - gone <= 0.3 + 0.5
+    finally:
+        src.close()
+    assert out.name in one_line(e)
 
 
 def test_lsl_missing_stream_is_one_line_config_error():
