@@ -182,7 +182,8 @@ def test_shipped_experiment_defaults():
     assert 1 <= v['domain_id'] <= 101
     assert exp.stick == P.StickParams.from_table(1)
     assert {k: exp.subject_values[k] for k in P.SUBJECT_KEYS} == _flat_values()
-    assert C.node_parameters(exp) == C.default_node_parameters()
+    defaults = C.default_node_parameters()  # also the other experiments' nodes
+    assert C.node_parameters(exp) == {n: defaults[n] for n in exp.graph.node_names}
 
 
 def test_experiment_overrides(tmp_path):
@@ -298,8 +299,10 @@ def test_node_parameters_validate_for_every_node():
     unchanged; the SPEC A6 multisines and the subject reach the nodes."""
     exp = C.load_experiment(EXPERIMENT, ['stick=3', 'subject=subject2'])
     params = C.node_parameters(exp)
-    assert set(params) == set(NP.SPECS)
-    for node, values in params.items():
+    assert set(params) == set(exp.graph.node_names) == set(NP.SPECS) - {'emg_acquisition'}
+    hw_exp = C.load_experiment(C.config_dir() / 'experiments' / 'hardware_perturbation.yaml',
+                               ['domain_id=0'])
+    for node, values in {**params, **C.node_parameters(hw_exp)}.items():
         assert set(values) == set(NP.SPECS[node]), node
         assert NP.validate(node, dict(values)) == values, node
     stick, hw, sw = P.StickParams.from_table(3), P.HARDWARE[2], P.SOFTWARE[(2, 3)]

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from rclpy.node import Node
 
-from nms_msgs_py import (CONTROL_TOPIC, CORE_NODES, ESTOP_TOPIC, LOOP_NODES, NODE_NAMES,
+from nms_msgs_py import (ALL_NODE_NAMES, CONTROL_TOPIC, CORE_NODES, ESTOP_TOPIC, GRAPHS,
+                         LOOP_NODES, NODE_NAMES,
                          RECORDER_PROGRESS_TOPIC, STATUS_TOPIC, TOPICS)
 from nms_nodes import graph as G
 from nms_nodes import nodes as node_pkg
@@ -127,10 +128,11 @@ def test_core_nodes_are_the_node_modules_that_run_cores():
     runs no core."""
     modules = _node_modules()
     runs_core = {n for n, cls in modules.items() if issubclass(cls, CoreNode)}
-    assert runs_core == set(CORE_NODES)
+    assert runs_core == {n for g in GRAPHS.values() for n in g.core_nodes}
+    assert GRAPHS['roll_tracking'].core_nodes == CORE_NODES
     assert NODE_NAMES == CORE_NODES + ('recorder',)
-    assert set(NODE_NAMES) <= set(modules)
+    assert set(ALL_NODE_NAMES) <= set(modules)
     assert not issubclass(modules['recorder'], CoreNode)
-    for n in set(modules) - set(NODE_NAMES):
+    for n in set(modules) - set(ALL_NODE_NAMES):
         assert not issubclass(modules[n], CoreNode), n
     assert 'identification' in set(modules) - set(NODE_NAMES)

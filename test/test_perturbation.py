@@ -37,6 +37,12 @@ def test_test_signal_meets_and_reaches_the_limits():
     assert_allclose(m.peaks(), (px, pv, pa), rtol=1e-12)
 
 
+def test_the_shipped_test_signal_is_the_design():
+    """The constants spec_test_signal uses are what design_test_signal solves for."""
+    d = pt.design_test_signal()
+    assert_allclose((d.c1, d.c2), pt.SPEC_C, rtol=1e-9)
+
+
 def test_test_signal_starts_and_ends_at_rest():
     """Zero, with zero slope, at both ends (raised-cosine tapers), zero outside."""
     s = pt.spec_test_signal()

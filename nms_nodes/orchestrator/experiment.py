@@ -314,6 +314,11 @@ class Orchestrator:
         e = self.params.get('emg_acquisition')
         if e is None or e['source'] == 'model':
             return
+        if e['source'] == 'lsl' and not os.environ.get('LSLAPICFG'):
+            # liblsl's INFO lines on stderr would bury a one-line error; warnings stay
+            cfg = self.out / 'params' / 'lsl_api.cfg'
+            cfg.write_text('[log]\nlevel = -1\n')
+            os.environ['LSLAPICFG'] = str(cfg)
         from nms_nodes.emg_sources import make_source
         from nms_nodes.node_params import emg_source_args
         kind, args = emg_source_args(e)

@@ -150,13 +150,16 @@ def design_test_signal(*, x_max: float = X_MAX, a_max: float = A_MAX, v_max: flo
     return s
 
 
+#: :func:`design_test_signal`'s c1, c2 for SPEC A5's limits (it takes ~1 s, too long for a
+#: node's start or a run's prepare; test_perturbation.py checks them against the design).
+SPEC_C = (0.9376521581859487, 0.8743373267793749)
 _DESIGNED: dict = {}
 
 
 def spec_test_signal(sign: int = 1) -> TestSignal:
-    """SPEC A5's test signal (sign +1) or its mirror image (-1), designed once."""
+    """SPEC A5's test signal (sign +1) or its mirror image (-1)."""
     if 's' not in _DESIGNED:
-        _DESIGNED['s'] = design_test_signal()
+        _DESIGNED['s'] = TestSignal(*SPEC_C)
     s = _DESIGNED['s']
     return s if sign == 1 else s.mirror()
 
