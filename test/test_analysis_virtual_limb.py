@@ -337,12 +337,19 @@ def test_cli_writes_results_figures_and_summaries(tmp_path, study, capsys):
     assert '| subject | group | tau |' in md and 'MixedLM' in md
 
 
-@pytest.mark.parametrize('args,msg', [
-    (['/nonexistent/dir'], 'no such file or directory'),
-    ([], 'no .npz session file'),
+@pytest.mark.parametrize('case,msg', [
+    ('missing', 'no such file or directory'),
+    ('empty', 'no .npz session file'),
+    ('all bad', 'no session could be analysed: 1 skipped'),
 ])
-def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, args, msg):
-    args = args or [str(tmp_path)]
-    assert main(['analyze', 'virtual-limb', *args, '--out', str(tmp_path / 'r.json')]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith('nms: error: ') and msg in err and err.count('\n') == 1
+def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, study, case, msg):
+    args = [str(tmp_path / 'nonexistent')] if case == 'missing' else [str(tmp_path)]
+    if case == 'all bad':
+        replace(study[0][0], femg_mvc=math.nan).save_npz(tmp_path / 'nocal.npz')
+    out = tmp_path / 'r.json'
+    assert main(['analyze', 'virtual-limb', *args, '--out', str(out)]) == 2
+    cap = capsys.readouterr()
+    assert cap.err.startswith('nms: error: ') and msg in cap.err and cap.err.count('\n') == 1
+    assert not out.exists()
+    if case == 'all bad':
+        assert 'calibration missing' in cap.out   # the reason, before the error

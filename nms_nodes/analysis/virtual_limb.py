@@ -1185,7 +1185,8 @@ def summary_text(res: dict) -> str:
 def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams(),
                 echo=print) -> dict:
     """``nms analyze virtual-limb``: read the session files, analyse, write results.json and
-    optionally the report; AnalysisError (one line) for paths that cannot be used."""
+    optionally the report; AnalysisError (one line) for paths that cannot be used, or when
+    no session can be analysed (each one's reason echoed first; nothing written)."""
     out = Path(out)
     if out.is_dir():
         raise AnalysisError(f'{out}: is a directory; --out must be a file name')
@@ -1197,6 +1198,8 @@ def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams
     sessions, skipped = load_sessions(files)
     res = analyze(sessions, params, skipped=skipped)
     echo(summary_text(res))
+    if res.get('problem'):   # the reasons are in the lines above; nothing is written
+        raise AnalysisError(f'{res["problem"]}: {len(res["skipped"])} skipped')
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         with open(out, 'w') as f:
