@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 __all__ = ['ALL_DATA_TOPICS', 'ALL_NODE_NAMES', 'ARM_STATE', 'CONTROL_TOPIC',
            'CONTROLLER_STATE', 'CORE_NODES', 'DATA_QOS', 'DATA_TOPICS', 'DISPLAY_STATE',
            'EMG_ENVELOPE', 'EMG_RAW', 'EMG_SLOTS', 'estop_socket', 'ESTOP_TOPIC',
-           'EXPORT_COLUMNS', 'Field', 'FLOAT64_MULTI_ARRAY', 'GRAPHS', 'GraphSpec',
-           'HW_CORE_NODES', 'HW_TOPICS', 'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES',
+           'export_columns', 'EXPORT_COLUMNS', 'Field', 'FLOAT64_MULTI_ARRAY', 'GRAPHS', 'GraphSpec',
+           'HW_CORE_NODES', 'HW_EXPORT_COLUMNS', 'HW_TOPICS', 'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES',
            'NODE_NAMES', 'PERTURBATION_STATE', 'PILOT_COMMAND', 'QosSpec',
            'RECORDER_PROGRESS_TOPIC', 'STATUS_TOPIC', 'STICK_STATE', 'STRING',
            'SUBJECT_STATE', 'Topic', 'topic_by_name', 'TOPICS']
@@ -339,3 +339,33 @@ EXPORT_COLUMNS = (
     ('i_1', '/nms/stick/state', 'i_1'),
     ('i_2', '/nms/display/state', 'i_2'),
 )
+#: `nms bag export` of a stick-perturbation run, one row per servo tick; the subject's
+#: columns only where a model subject took part (a person has no /nms/subject/state).
+HW_EXPORT_COLUMNS = (
+    ('t', '/nms/stick/state', 't'),
+    ('phase', '/nms/perturbation/state', 'phase'),
+    ('x_cmd', '/nms/perturbation/state', 'x_cmd'),
+    ('x_s', '/nms/stick/state', 'x_s'),
+    ('xd_s', '/nms/stick/state', 'xd_s'),
+    ('m_meas', '/nms/perturbation/state', 'm_meas'),
+    ('status', '/nms/stick/state', 'status'),
+    ('m_s', '/nms/arm/state', 'm_s'),
+    ('x_l', '/nms/arm/state', 'x_l'),
+    ('q_m', '/nms/subject/state', 'q_m'),
+    ('q_c', '/nms/subject/state', 'q_c'),
+    ('q_w', '/nms/subject/state', 'q_w'),
+    ('a', '/nms/subject/state', 'a'),
+) + tuple((f'sre{i}', '/nms/emg/envelope', f'sre{i}') for i in range(1, EMG_SLOTS + 1)) + (
+    ('score', '/nms/emg/envelope', 'score'),
+)
+OPTIONAL_EXPORT_TOPICS = ('/nms/subject/state', '/nms/arm/state')
+
+
+def export_columns(topics) -> tuple:
+    """The export columns for a bag holding ``topics``: a stick-perturbation run's if it
+    has the protocol state (without the optional topics it lacks), else roll tracking's."""
+    topics = set(topics)
+    if '/nms/perturbation/state' not in topics:
+        return EXPORT_COLUMNS
+    return tuple(c for c in HW_EXPORT_COLUMNS
+                 if c[1] in topics or c[1] not in OPTIONAL_EXPORT_TOPICS)

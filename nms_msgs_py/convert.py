@@ -41,8 +41,8 @@ def signals_from_records(recs: dict, columns=None) -> dict[str, np.ndarray]:
     Rows are ticks 0..N-1 where N is the shortest topic; a missing topic or a tick gap is an
     error (never silently misaligned data).
     """
-    from nms_msgs_py.contract import EXPORT_COLUMNS, topic_by_name
-    wanted = [c for c in EXPORT_COLUMNS if columns is None or c[0] in columns]
+    from nms_msgs_py.contract import export_columns, topic_by_name
+    wanted = [c for c in export_columns(recs) if columns is None or c[0] in columns]
     topics = {tp for _, tp, _ in wanted}
     missing = sorted(topics - set(recs))
     if missing:

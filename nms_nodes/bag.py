@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from nms_msgs_py import ALL_DATA_TOPICS, EXPORT_COLUMNS, LAYOUTS
+from nms_msgs_py import ALL_DATA_TOPICS, EXPORT_COLUMNS, export_columns, LAYOUTS
 from nms_msgs_py.cdr import multiarray_header
 from nms_msgs_py.contract import topic_by_name
 from nms_msgs_py.convert import signals_from_records
@@ -34,6 +34,7 @@ REPAIRED = 'repaired'  # the subdirectory of an experiment directory for repaire
 _MAGIC = b'\x89MCAP0\r\n'
 _U16, _U32, _U64 = (struct.Struct(f).unpack_from for f in ('<H', '<I', '<Q'))
 _CONTRACT = {tp.name: tp for tp in ALL_DATA_TOPICS}
+EMG_RAW_T = '/nms/emg/raw'
 
 
 def _first_line(exc) -> str:
@@ -341,8 +342,7 @@ def _gather(path, topic, buf, u8, offs, lens) -> list[np.ndarray]:
 
 def signals(path: Path, columns=None) -> dict[str, np.ndarray]:
     """The export columns (SI units, or only ``columns``), one row per servo tick 0..N-1."""
-    topics = {tp for c, tp, _ in EXPORT_COLUMNS if columns is None or c in columns}
-    recs = read_records(path, topics)
+    recs = read_records(path)
     if not recs:
         raise BagError(f'{path}: no nms data topics in this bag')
     try:
@@ -351,10 +351,10 @@ def signals(path: Path, columns=None) -> dict[str, np.ndarray]:
         raise BagError(f'{path}: {exc}')
 
 
-def column_units() -> dict[str, str]:
+def column_units(spec=EXPORT_COLUMNS) -> dict[str, str]:
     """{export column: SI unit} from the topic contract's fields."""
     return {col: topic_by_name(tp).layout.fields[topic_by_name(tp).layout.index[fld]].unit
-            for col, tp, fld in EXPORT_COLUMNS}
+            for col, tp, fld in spec}
 
 
 # ------------------------------------------------------------------------------ export
@@ -377,6 +377,13 @@ def export(path: Path, out: Path) -> Path:
     (column, unit) rows in column order: ``dict(np.load(f)['units'])['x_s'] == 'rad'``
     (no pickle, so ``np.load`` needs no ``allow_pickle``).
 
+    A stick-perturbation run (SPEC A5) has its own columns
+    (``nms_msgs_py.HW_EXPORT_COLUMNS``: the protocol phase, command, measured moment,
+    stick, arm, the model subject's activations where one took part, the EMG envelope and
+    the error bar); its NPZ also holds the raw EMG at its own rate, ``emg_raw`` (samples,
+    8: the seven EMG slots in V, NaN if unused, then the cardiac channel) and ``emg_raw_t``
+    (s).
+
     The file is written whole or not at all (a temporary file beside it, then renamed); an
     existing file of that name is replaced. Errors, one line each (BagError): an extension
     other than .npz or .csv, an ``out`` that is a directory, a directory that does not
@@ -392,9 +399,19 @@ def export(path: Path, out: Path) -> Path:
     if not parent.is_dir():
         raise BagError(f'{out}: directory {parent} '
                        + ('is a file' if parent.exists() else 'does not exist'))
-    sig = signals(path)
-    names = [c for c, _, _ in EXPORT_COLUMNS]
-    units = column_units()
+    recs = read_records(path)
+    if not recs:
+        raise BagError(f'{path}: no nms data topics in this bag')
+    spec = export_columns(recs)
+    try:
+        sig = signals_from_records(recs)
+    except RecordsError as exc:
+        raise BagError(f'{path}: {exc}')
+    names = [c for c, _, _ in spec]
+    units = column_units(spec)
+    extra = {}
+    if EMG_RAW_T in recs:  # the raw EMG at its own rate: NPZ only (emg_raw, emg_raw_t)
+        extra = {'emg_raw': recs[EMG_RAW_T][:, 2:], 'emg_raw_t': recs[EMG_RAW_T][:, 1]}
     try:
         fd, tmp = tempfile.mkstemp(prefix=f'.{out.name}.', dir=parent)
     except OSError as exc:
@@ -402,7 +419,7 @@ def export(path: Path, out: Path) -> Path:
     try:
         with os.fdopen(fd, 'wb') as f:
             if kind == '.npz':
-                np.savez(f, **sig, units=np.array([[c, units[c]] for c in names]))
+                np.savez(f, **sig, **extra, units=np.array([[c, units[c]] for c in names]))
             else:
                 head = ','.join(names) + '\n# units: ' + ', '.join(
                     f'{c} [{units[c]}]' for c in names)

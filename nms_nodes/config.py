@@ -509,6 +509,13 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
                 raise ConfigError(f'nodes.{node}: unknown parameter {key!r} (have: '
                                   f'{", ".join(params[node])})')
             params[node][key] = value
+    e = params.get('emg_acquisition')
+    if e is not None and e['source'] == 'lsl' and v['clock'] != 'realtime':
+        # an amplifier streams in real time: a lock-step graph would wait on it each tick
+        src = '--set' if 'nodes.emg_acquisition.source' in exp.overridden else (
+            str(exp.source) if exp.source else 'defaults')
+        raise ConfigError(f'{src}: nodes.emg_acquisition.source=lsl needs clock=realtime '
+                          f'(a person and an amplifier run on the wall clock)')
     for node, values in params.items():
         try:
             params[node] = NP.validate(node, values)

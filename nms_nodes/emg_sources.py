@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from nms_msgs_py.contract import EMG_RAW, EMG_SLOTS
-from nms_nodes.errors import BagError, ConfigError, ExperimentError
+from nms_nodes.errors import BagError, ConfigError, EmgDropout
 from nms_nodes.science import emg
 from nms_nodes.science.perturbation import excitation_of, ModelSubject
 
@@ -46,13 +46,6 @@ _UNIQUE_WAIT_S = 0.2
 #: Seed tag of the model source's noise (so that it shares no stream with another core
 #: seeded with the same run seed).
 _MODEL_TAG = 0x454D47  # 'EMG'
-
-
-class EmgDropout(ExperimentError):
-    """An EMG stream stopped delivering during a run (or a replayed recording ended).
-
-    Defined here until it moves to :mod:`nms_nodes.errors`; exit code 1 (the run could not
-    be completed)."""
 
 
 def _channels(channels, limit: int = EMG_SLOTS) -> tuple[str, ...]:

@@ -5,7 +5,7 @@ The CLI catches this one class and prints its message (one line) with ``exit_cod
 
 from __future__ import annotations
 
-__all__ = ['BagError', 'CdrError', 'ConfigError', 'ExperimentError', 'GraphError',
+__all__ = ['BagError', 'CdrError', 'ConfigError', 'EmgDropout', 'ExperimentError', 'GraphError',
            'IdentificationError', 'NmsError', 'ParamError', 'RecordsError', 'SequenceError']
 
 
@@ -45,6 +45,10 @@ class ExperimentError(NmsError, RuntimeError):
     """A run could not be completed (its bag is closed and its reason recorded)."""
 
     exit_code = 1
+
+
+class EmgDropout(ExperimentError):
+    """An EMG stream stopped delivering during a run (or a replayed recording ended)."""
 
 
 class GraphError(NmsError, RuntimeError):

@@ -183,6 +183,11 @@ def test_bad_session_configuration_is_one_line(sets, words):
     assert words in text and '\n' not in text
 
 
+def test_an_amplifier_needs_the_wall_clock():
+    with pytest.raises(C.ConfigError, match='source=lsl needs clock=realtime'):
+        C.load_experiment(HW_FILE, ['domain_id=0', 'nodes.emg_acquisition.source=lsl'])
+
+
 def test_roll_tracking_refuses_the_sessions_keys():
     with pytest.raises(C.ConfigError, match='repetitions=2 applies to hardware_perturbation'):
         C.load_experiment(None, ['domain_id=0', 'repetitions=2'])
@@ -191,6 +196,7 @@ def test_roll_tracking_refuses_the_sessions_keys():
 def test_a_missing_lsl_stream_stops_the_session_before_it_starts(tmp_path, domain_id):
     res = nms('experiment', str(HW_FILE), '--out', str(tmp_path / 'o'), '--set',
               f'domain_id={domain_id}', '--set', 'nodes.emg_acquisition.source=lsl',
+              '--set', 'clock=realtime',
               '--set', 'nodes.emg_acquisition.lsl_name=no_such_amplifier', '--set',
               'nodes.emg_acquisition.lsl_resolve_s=0.3', *[a for s in SHORT for a in ('--set', s)],
               timeout=120)
