@@ -5,8 +5,9 @@ The CLI catches this one class and prints its message (one line) with ``exit_cod
 
 from __future__ import annotations
 
-__all__ = ['BagError', 'CdrError', 'ConfigError', 'EmgDropout', 'ExperimentError', 'GraphError',
-           'IdentificationError', 'NmsError', 'ParamError', 'RecordsError', 'SequenceError']
+__all__ = ['AnalysisError', 'BagError', 'CdrError', 'ConfigError', 'EmgDropout', 'ExperimentError',
+           'GraphError', 'IdentificationError', 'NmsError', 'ParamError', 'RecordsError',
+           'SequenceError']
 
 
 class NmsError(Exception):
@@ -39,6 +40,10 @@ class RecordsError(NmsError, ValueError):
 
 class IdentificationError(NmsError, ValueError):
     """The data cannot be identified."""
+
+
+class AnalysisError(IdentificationError):
+    """Data that cannot be analysed (a session file, the paths given, the output)."""
 
 
 class ExperimentError(NmsError, RuntimeError):

@@ -34,7 +34,7 @@ import warnings
 
 import numpy as np
 
-from nms_nodes.errors import IdentificationError
+from nms_nodes.errors import AnalysisError
 from nms_nodes.science.limb.params import (ActivationParams, ACTUATORS, FORCE_GENERATOR,
                                            ForceGeneratorParams, LimbParams, MUSCLE,
                                            MuscleParams, Numerics, PlantParams,
@@ -76,10 +76,6 @@ TRIAL_UNITS = {'index': '1 (0-based schedule position)', 'block': '1 (1-based)',
 SPEC_SPEEDS_DEG_S = {'mean': 36.0, 'peak': 52.0}
 
 _GROUP_LABEL = {MUSCLE: 'muscle', FORCE_GENERATOR: 'force generator'}
-
-
-class AnalysisError(IdentificationError):
-    """Data that cannot be analysed (a session file, the paths given, the output)."""
 
 
 @dataclass(frozen=True)

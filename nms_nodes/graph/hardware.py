@@ -297,7 +297,7 @@ class EmgCore:
         self.score_from = tl.start if trial.kind == 'test' else None
         self.base_from = max(0, tl.start - int(round(rate)))
         self.base_rows: list = []
-        self.score = None
+        self.score: emg.ErrorScore | None = None
         self.score_kw = dict(slice_s=slice_s, tau_s=tau_s, full_v=full_v)
         source.start_run(run.n_ticks * ratio, run.seed)
         self.k = 0
