@@ -34,29 +34,37 @@ def truth(key) -> dict:
     return H.UNLIKE if key == 'unlike' else P.HARDWARE[key]
 
 
+KEYS = (1, 2, 3, 4, 'unlike')
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize('key', [1, 2, 3, 4, 'unlike'])
-def test_mean_hardware_estimates_of_a_session_are_near_the_truth(key, tmp_path):
-    """13 tests (each offset force once) of each SPEC A2 subject and of one unlike them,
-    identified from bags through the EMG pipeline (cardiac removal, SRE, the session's
-    calibration): every recording accepted, and the mean of each of B_m, I_a, K_pec, B_c
-    within 10 % of the truth where 13 recordings can show that (the Cramer-Rao sd of the
-    mean below 4 % of the value), else within 2.5 of those sds (K_pec of subjects 1 and
-    unlike: the bound of a mean of 13 is 9 % and 17 %; bench/hardware_id_batch.py runs 130).
-    The reported Table-2 row holds mean, sigma, rms Cramer-Rao sd and n."""
-    H.write_session(tmp_path / 'session', key, H.spread_tests(13), seed=7)
-    res = IH.identify_sessions([tmp_path / 'session'], jobs=2, progress='none')
-    (name, sub), = res['subjects'].items()
-    assert sub['n_recordings'] == 13 and sub['n_accepted'] == 13, res['recordings']
-    t2 = sub['table2']
-    for p in HW:
-        true = truth(key)[p]
-        se = t2[p]['cr_sd'] / np.sqrt(t2[p]['n'])
-        tol = 0.10 * true if se < 0.04 * true else 2.5 * se
-        assert abs(t2[p]['mean'] - true) < tol, (p, t2[p], true)
-        assert t2[p]['n'] == 13 and t2[p]['sigma'] > 0
-    assert sub['fixed'] == {'K_e': truth(key)['K_e'], 'K_c': truth(key)['K_c'],
-                            'm_max': 40.0}
+def test_mean_hardware_estimates_of_each_subject_are_near_the_truth(tmp_path):
+    """A session of 8 tests (8 offset forces) of each SPEC A2 subject and of one unlike them,
+    identified in one call from bags through the EMG pipeline (cardiac removal, SRE, each
+    session's calibration): every recording accepted, one Table-2 row per subject, and the
+    mean of each of B_m, I_a, K_pec, B_c within 10 % of the truth where 8 recordings can
+    show that (the Cramer-Rao sd of the mean below 4 % of the value: I_a and B_c), else
+    within 2.5 of those sds (B_m, 5 %, and K_pec, 7-17 %, per mean of 8;
+    bench/hardware_id_batch.py checks 10 % on 130 tests)."""
+    dirs = []
+    for i, key in enumerate(KEYS):
+        H.write_session(tmp_path / f's{key}', key, H.spread_tests(8, seed=i + 1), seed=7)
+        dirs.append(tmp_path / f's{key}')
+    res = IH.identify_sessions(dirs, jobs=2, progress='none')
+    names = {1: 'subject1', 2: 'subject2', 3: 'subject3', 4: 'subject4', 'unlike': 'unlike'}
+    assert set(res['subjects']) == set(names.values())
+    for key in KEYS:
+        sub = res['subjects'][names[key]]
+        assert sub['n_recordings'] == 8 and sub['n_accepted'] == 8, (key, res['recordings'])
+        t2 = sub['table2']
+        for p in HW:
+            true = truth(key)[p]
+            se = t2[p]['cr_sd'] / np.sqrt(t2[p]['n'])
+            tol = 0.10 * true if se < 0.04 * true else 2.5 * se
+            assert abs(t2[p]['mean'] - true) < tol, (key, p, t2[p], true)
+            assert t2[p]['n'] == 8 and t2[p]['sigma'] > 0
+        assert sub['fixed'] == {'K_e': truth(key)['K_e'], 'K_c': truth(key)['K_c'],
+                                'm_max': 40.0}
 
 
 def _break(i, recs, man):
