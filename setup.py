@@ -41,6 +41,7 @@ setup(
             'nms_controller = nms_nodes.nodes.nms_controller:main',
             'pilot_display = nms_nodes.nodes.pilot_display:main',
             'emg_acquisition = nms_nodes.nodes.emg_acquisition:main',
+            'virtual_limb_task = nms_nodes.nodes.virtual_limb_task:main',
             'recorder = nms_nodes.nodes.recorder:main',
             'identification = nms_nodes.nodes.identification:main',
             'nms = nms_nodes.cli:entry',

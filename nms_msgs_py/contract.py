@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ['ALL_DATA_TOPICS', 'ALL_NODE_NAMES', 'ARM_STATE', 'CONTROL_TOPIC',
-           'CONTROLLER_STATE', 'CORE_NODES', 'DATA_QOS', 'DATA_TOPICS', 'DISPLAY_STATE',
-           'EMG_ENVELOPE', 'EMG_RAW', 'EMG_SLOTS', 'estop_socket', 'ESTOP_TOPIC',
-           'export_columns', 'EXPORT_COLUMNS', 'Field', 'FLOAT64_MULTI_ARRAY', 'GRAPHS', 'GraphSpec',
-           'HW_CORE_NODES', 'HW_EXPORT_COLUMNS', 'HW_TOPICS', 'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES',
-           'NODE_NAMES', 'PERTURBATION_STATE', 'PILOT_COMMAND', 'QosSpec',
-           'RECORDER_PROGRESS_TOPIC', 'STATUS_TOPIC', 'STICK_STATE', 'STRING',
-           'SUBJECT_STATE', 'Topic', 'topic_by_name', 'TOPICS']
+__all__ = ['ALL_DATA_TOPICS', 'ALL_NODE_NAMES', 'ARM_STATE', 'CONTROL_TOPIC', 'CONTROLLER_STATE',
+           'CORE_NODES', 'DATA_QOS', 'DATA_TOPICS', 'DISPLAY_STATE', 'EMG_ENVELOPE', 'EMG_RAW',
+           'EMG_SLOTS', 'estop_socket', 'ESTOP_TOPIC', 'export_columns', 'EXPORT_COLUMNS', 'Field',
+           'FLOAT64_MULTI_ARRAY', 'GRAPHS', 'GraphSpec', 'HW_CORE_NODES', 'HW_EXPORT_COLUMNS',
+           'HW_TOPICS', 'LIMB_ACTUATORS', 'LIMB_CORE_NODES', 'LIMB_DECIMATION', 'LIMB_EMG_ADC',
+           'LIMB_KINDS', 'LIMB_PHASES', 'LIMB_SUBJECT_STATE', 'LIMB_TASK_STATE', 'LIMB_TOPICS',
+           'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES', 'NODE_NAMES',
+           'PERTURBATION_STATE', 'PILOT_COMMAND', 'QosSpec', 'RECORDER_PROGRESS_TOPIC',
+           'STATUS_TOPIC', 'STICK_STATE', 'STRING', 'SUBJECT_STATE', 'Topic', 'topic_by_name',
+           'TOPICS']
 
 FLOAT64_MULTI_ARRAY = 'std_msgs/msg/Float64MultiArray'
 
@@ -177,9 +179,81 @@ EMG_ENVELOPE = Layout('nms/emg_envelope/1', _head() + tuple(
 ), doc='Published by emg_acquisition once per servo tick (online envelope, no cardiac '
        'removal: that needs the whole beat; the identification removes it offline).')
 
+# --- the virtual-limb study (Study B) -------------------------------------------------------
+#: Samples of raw EMG per 75 Hz frame in the virtual-limb study's subject record (the raw
+#: rate is 20 x 75 = 1500 Hz, SPEC B2 [choice]).
+LIMB_DECIMATION = 20
+#: Codes of the task record's ``phase`` (the trial logic of SPEC B4, then the calibration's
+#: segments of B2, then the end of the session).
+LIMB_PHASES = ('ready', 'active', 'moving', 'feedback', 'void', 'done', 'pause', 'rest',
+               'mvc', 'end')
+#: Codes of ``actuator`` and ``kind``.
+LIMB_ACTUATORS = ('muscle', 'force_generator')
+LIMB_KINDS = ('standard', 'near', 'far', 'switch')
+
+LIMB_TASK_STATE = Layout('nms/limb_task_state/1', _head() + (
+    Field('ts', 's', 'session time of the trials (negative in the calibration before them)'),
+    Field('trial', '1', 'index of the scheduled trial (-1 in the calibration)'),
+    Field('block', '1', 'block of the trial (1-based; 0 in the calibration)'),
+    Field('kind', '1', 'trial kind: 0 standard, 1 near, 2 far, 3 switch (-1 calibration)'),
+    Field('target', 'rad', 'target angle of the trial'),
+    Field('actuator', '1', 'actuator in the loop: 0 muscle, 1 force generator'),
+    Field('phase', '1', 'phase: 0 ready, 1 active, 2 moving, 3 feedback, 4 void, 5 done, '
+                        '6 pause, 7 rest, 8 mvc (calibration), 9 end of session'),
+    Field('theta', 'rad', 'limb angle at the frame'),
+    Field('omega', 'rad/s', 'limb angular velocity'),
+    Field('excitation', '1', 'excitation driving the plant from this frame to the next'),
+    Field('femg', 'V', 'ADC envelope sample at the end of the previous frame'),
+    Field('activation', '1', 'actuator activation'),
+    Field('force', 'N', 'actuator force'),
+    Field('l_ce', 'm', 'contractile-element length (NaN for the force generator)'),
+    Field('v_ce', 'm/s', 'contractile-element velocity (NaN for the force generator)'),
+    Field('hold', '1', '1: the plant holds the limb over the next frame (safe state)'),
+    Field('target_green', '1', '1: the target circle is green (limb within tolerance)'),
+    Field('sounds', '1', 'bit flags of sounds started at this frame: 1 ding, 2 buzz, '
+                         '4 applause'),
+    Field('best_time', 's', 'best successful movement time so far (NaN: none)'),
+    Field('result', '1', '1: a trial result became known at this frame (fields below)'),
+    Field('voided', '1', '1: the trial was voided'),
+    Field('void_reason', '1', 'void reason: 0 none, 1 no movement, 2 no stop, 3 stopped '
+                              'from outside (EMG lost, abort)'),
+    Field('t_free', 's', 'result: session time the limb was freed'),
+    Field('t_left', 's', 'result: left the start circle'),
+    Field('t_stop', 's', 'result: start of the still window'),
+    Field('t_detect', 's', 'result: stop detected'),
+    Field('movement_time', 's', 'result: t_stop - t_left'),
+    Field('theta_end', 'rad', 'result: limb angle at t_stop'),
+    Field('theta_detect', 'rad', 'result: limb angle at t_detect'),
+    Field('error', 'rad', 'result: theta_end - target'),
+    Field('success', '1', 'result: |error| within the target tolerance'),
+    Field('new_best', '1', 'result: a new best successful time'),
+), doc='Published by virtual_limb_task once per 75 Hz frame k, before frame k (the display '
+       'state and the plant).')
+
+LIMB_SUBJECT_STATE = Layout('nms/limb_subject_state/1', _head() + tuple(
+    Field(f'u{i}', '1', f'excitation at raw sample {i} of the frame')
+    for i in range(1, LIMB_DECIMATION + 1)) + (
+    Field('planned', '1', "1: the subject has planned the trial's primary movement"),
+    Field('gain_belief', 'Nm', 'believed actuator gain of the plan'),
+    Field('onset', 's', 'session time the primary burst starts'),
+    Field('amplitude', '1', 'primary burst amplitude'),
+    Field('duration', 's', 'primary burst duration'),
+    Field('corrected', '1', '1: the subject decided on a corrective submovement (ground '
+                            'truth for the detector)'),
+    Field('t_decision', 's', 'when it decided to correct'),
+    Field('theta_predicted', 'rad', 'where it predicted the limb would stop'),
+    Field('correction_onset', 's', 'session time the corrective burst starts'),
+), doc='Published by nms_controller (the virtual-limb model subject) for frame k: its '
+       'excitation over the frame, and its own record of what it planned and corrected.')
+
+LIMB_EMG_ADC = Layout('nms/limb_emg_adc/1', _head() + (
+    Field('femg', 'V', 'ADC sample of the EMG envelope at the end of frame k (SPEC B2)'),
+), doc='Published by emg_acquisition in the virtual-limb study once per frame.')
+
 LAYOUTS = {lay.label: lay for lay in
            (STICK_STATE, ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, DISPLAY_STATE,
-            SUBJECT_STATE, PERTURBATION_STATE, EMG_RAW, EMG_ENVELOPE)}
+            SUBJECT_STATE, PERTURBATION_STATE, EMG_RAW, EMG_ENVELOPE, LIMB_TASK_STATE,
+            LIMB_SUBJECT_STATE, LIMB_EMG_ADC)}
 
 
 @dataclass(frozen=True)
@@ -250,6 +324,22 @@ HW_TOPICS = (
 )
 
 
+#: The virtual-limb study (Study B): the task, its model subject, the EMG; 75 Hz frames.
+LIMB_CORE_NODES = ('virtual_limb_task', 'nms_controller', 'emg_acquisition')
+LIMB_TOPICS = (
+    Topic('/nms/limb/task', FLOAT64_MULTI_ARRAY, LIMB_TASK_STATE, DATA_QOS,
+          'virtual_limb_task', ('nms_controller', 'emg_acquisition'), 'frame rate (75 Hz)',
+          LIMB_TASK_STATE.doc,
+          True),
+    Topic('/nms/limb/subject', FLOAT64_MULTI_ARRAY, LIMB_SUBJECT_STATE, DATA_QOS,
+          'nms_controller', ('emg_acquisition',), 'frame rate', LIMB_SUBJECT_STATE.doc),
+    Topic('/nms/emg/raw', FLOAT64_MULTI_ARRAY, EMG_RAW, DATA_QOS, 'emg_acquisition', (),
+          'raw EMG rate (1500 Hz)', EMG_RAW.doc),
+    Topic('/nms/emg/adc', FLOAT64_MULTI_ARRAY, LIMB_EMG_ADC, DATA_QOS, 'emg_acquisition',
+          ('virtual_limb_task',), 'frame rate', LIMB_EMG_ADC.doc),
+)
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     """One experiment's node graph: the nodes that run a core each (in start order) and the
@@ -273,6 +363,7 @@ class GraphSpec:
 GRAPHS = {g.experiment: g for g in (
     GraphSpec('roll_tracking', CORE_NODES, TOPICS),
     GraphSpec('hardware_perturbation', HW_CORE_NODES, HW_TOPICS),
+    GraphSpec('virtual_limb', LIMB_CORE_NODES, LIMB_TOPICS),
 )}
 #: Every node any experiment runs (config sections, introspection).
 ALL_NODE_NAMES = tuple(dict.fromkeys(n for g in GRAPHS.values() for n in g.node_names))
@@ -315,7 +406,7 @@ def estop_socket(domain_id: int) -> bytes:
 
 
 def topic_by_name(name: str) -> Topic:
-    for tp in TOPICS + HW_TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC,
+    for tp in TOPICS + HW_TOPICS + LIMB_TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC,
                                     RECORDER_PROGRESS_TOPIC):
         if tp.name == name:
             return tp

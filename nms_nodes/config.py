@@ -169,19 +169,49 @@ def load_subject(subject: str, stick: int) -> tuple[P.Subject, dict, Path]:
     return subj, values, path
 
 
+def load_limb_subject(name: str) -> dict:
+    """A virtual-limb model subject (SPEC B6): ``config/limb_subjects/NAME.yaml`` or a path;
+    keys are ``limb.subject.SubjectParams``' fields (any not given keep their defaults).
+    Returns every field's value."""
+    from dataclasses import asdict
+    from nms_nodes.science.limb.subject import SubjectParams
+    path = Path(name)
+    if not path.suffix:
+        path = config_dir() / 'limb_subjects' / f'{name}.yaml'
+    if not path.is_file():
+        raise ConfigError(f'limb_subject={name!r}: no such file {path}')
+    data = load_yaml(path)
+    data.pop('name', None)
+    data.pop('description', None)
+    known = asdict(SubjectParams())
+    for key, value in data.items():
+        if key not in known:
+            raise ConfigError(f'{path}: unknown key {key!r} (SPEC B6 model subject keys: '
+                              f'{", ".join(known)})')
+        if isinstance(known[key], bool):
+            _bool(str(path), key, value)
+        else:
+            _number(str(path), key, value)
+    try:
+        return asdict(SubjectParams(**{**known, **data}))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f'{path}: {exc}')
+
+
 # -------------------------------------------------------------------------- experiments
 #: Top-level experiment keys: (type, default, range/choices, doc).
 EXPERIMENT_KEYS = {
-    'experiment': (str, 'roll_tracking', ('roll_tracking', 'hardware_perturbation'),
-                   'protocol to run: roll_tracking (SPEC A6) or hardware_perturbation (the '
-                   'stick-perturbation experiment, SPEC A5)'),
+    'experiment': (str, 'roll_tracking', ('roll_tracking', 'hardware_perturbation',
+                                          'virtual_limb'),
+                   'protocol to run: roll_tracking (SPEC A6), hardware_perturbation (the '
+                   'stick-perturbation experiment, SPEC A5) or virtual_limb (Study B)'),
     'description': (str, '', None, 'free text'),
     'subject': (str, 'subject3', None, 'subject name in config/subjects or a path'),
     'stick': (int, 1, (1, 3), 'stick of SPEC A1 (1 standard, 2 no spring, 3 high mass)'),
     'runs': (int, 8, (1, 1000), 'runs per configuration'),
     'run_in_s': (float, 15.0, (0.0, 600.0), 'run-in before the measurement window (s)'),
     'measure_s': (float, WINDOW_S, (0.02, 3600.0), 'measurement window (s)'),
-    'rate_hz': (float, P.RATE_HZ, (100.0, 2000.0), 'servo/simulation rate (Hz)'),
+    'rate_hz': (float, P.RATE_HZ, (50.0, 2000.0), 'servo/simulation (frame) rate (Hz)'),
     'clock': (str, 'lockstep', ('lockstep', 'realtime'), 'lockstep: deterministic, fast'),
     'seed': (int, 1, (0, 2 ** 31 - 1), 'base seed; run k (run01 is 1) uses seed + k - 1'),
     'remnant': (bool, True, None, 'pilot remnant (and motor noise) on'),
@@ -215,6 +245,12 @@ EXPERIMENT_KEYS = {
                            'each calibration hold (s)'),
     'run_out_s': (float, 2.0, (0.0, 600.0), 'hardware_perturbation: run-out after the test '
                   'signal (s)'),
+    'group': (str, 'muscle', ('muscle', 'force_generator'), 'virtual_limb: the actuator '
+              'the group practises with (SPEC B4)'),
+    'trials': (int, 0, (0, 100000), 'virtual_limb: scheduled trials to run (0: all 276 of '
+               'SPEC B4)'),
+    'limb_subject': (str, 'limb_subject1', None, 'virtual_limb: model subject name in '
+                     'config/limb_subjects or a path (SPEC B6 parameters)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
 }
 #: Keys that belong to one experiment: set to another value in the other one's file, they
@@ -223,9 +259,14 @@ ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'dis
                                              'disturbance_i2')},
             **{k: 'hardware_perturbation' for k in ('offsets_n', 'signals', 'repetitions',
                                                      'calibration_moments_nm',
-                                                     'calibration_hold_s', 'run_out_s')}}
+                                                     'calibration_hold_s', 'run_out_s')},
+            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject')}}
 DEFAULTS_FOR = {'hardware_perturbation': {'run_in_s': 5.0, 'disturbance_i1': False,
-                                          'disturbance_i2': False}}
+                                          'disturbance_i2': False},
+                'virtual_limb': {'rate_hz': 75.0, 'runs': 1, 'run_in_s': 0.0,
+                                 'measure_s': 1.0, 'disturbance_i1': False,
+                                 'disturbance_i2': False, 'block_ticks': 1,
+                                 'hang_timeout_s': 2.0}}
 
 
 @dataclass(frozen=True)
@@ -265,8 +306,20 @@ class Experiment:
                               lever=v['lever_m'], run_in_s=v['run_in_s'],
                               run_out_s=v['run_out_s'])
 
+    def limb_setup(self):
+        """A virtual-limb session's set-up (``graph.virtual_limb.LimbSetup``)."""
+        from nms_nodes.node_params import limb_setup
+        return limb_setup(node_parameters(self)['virtual_limb_task'], self.values['seed'])
+
+    @property
+    def dynamic(self) -> bool:
+        """Runs end when the task says so (the virtual-limb session), not at a tick."""
+        return self.values['experiment'] == 'virtual_limb'
+
     def run_ticks(self) -> list[int]:
-        """Ticks of each run, in order."""
+        """Ticks of each run, in order (a virtual-limb session: the most it can take)."""
+        if self.dynamic:
+            return [self.limb_setup().max_frames()]
         trials = self.trials()
         if trials is None:
             return [self.n_ticks] * self.values['runs']
@@ -419,7 +472,7 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
         sub_values = {**sub_values, 'remnant': False}
         subject = P.subject_from_values(subject.name, sub_values)
     from nms_nodes import node_params as NP
-    for key in NP.MIN_DELAY_SAMPLES:
+    for key in NP.MIN_DELAY_SAMPLES if values['experiment'] == 'roll_tracking' else ():
         why = NP.delay_error(key, sub_values[key], values['rate_hz'])
         if why:
             raise ConfigError(f'{sub_path}: {why}')
@@ -499,7 +552,17 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
         },
         'recorder': NP.own_defaults('recorder'),
         'emg_acquisition': {**NP.own_defaults('emg_acquisition'), 'rate_hz': v['rate_hz']},
+        'virtual_limb_task': {**NP.own_defaults('virtual_limb_task'), 'rate_hz': v['rate_hz']},
     }
+    if v['experiment'] == 'virtual_limb':
+        limb = {'group': v['group'], 'n_trials': v['trials']}
+        sub = load_limb_subject(v['limb_subject'])
+        params['virtual_limb_task'].update(limb)
+        params['nms_controller'].update(limb, **{f'limb_{k}': x for k, x in sub.items()})
+        params['emg_acquisition'].update(
+            limb, raw_rate_hz=20 * v['rate_hz'], channels=['muscle'],
+            emg_gain_V=[sub['emg_gain_v']], emg_drive=[1.0], crossfeed=[0.0],
+            baseline_V=sub['emg_baseline_v'], cardiac=False)
     graph = GRAPHS[v['experiment']]
     params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment']}
               for n in graph.node_names}
@@ -543,7 +606,9 @@ def default_node_parameters() -> dict[str, dict]:
     exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1), None)
     params = node_parameters(exp)
     # the nodes of the other experiments, with their experiment's defaults
-    values = _validate_values('defaults', {'domain_id': 0,
-                                           'experiment': 'hardware_perturbation'})
-    exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1), None)
-    return {**node_parameters(exp), **params}
+    for kind in ('virtual_limb', 'hardware_perturbation'):
+        values = _validate_values('defaults', {'domain_id': 0, 'experiment': kind})
+        exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1),
+                         None)
+        params = {**node_parameters(exp), **params}
+    return params

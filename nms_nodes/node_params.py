@@ -21,7 +21,7 @@ from nms_nodes.science.models import ADMITTANCE, POSITION
 from nms_nodes.science.multisine import Multisine
 
 __all__ = ['arm_params', 'controller_params', 'delay_error', 'emg_source_args', 'emg_subject',
-           'EXPERIMENTS',
+           'EXPERIMENTS', 'limb_setup', 'limb_subject',
            'hold_subject', 'i1_signal', 'i2_signal',
            'MIN_DELAY_SAMPLES', 'pilot_params', 'roll_params', 'servo_mode', 'Spec', 'SPECS',
            'stick_params', 'validate']
@@ -46,9 +46,9 @@ def _sub(key: str, prefix: str = '', doc: str = '') -> tuple[str, Spec]:
     return prefix + key, Spec('double', f'{doc}{key} ({unit}), SPEC A2-A4', lo, hi)
 
 
-_RATE = ('rate_hz', Spec('double', 'servo/simulation rate (Hz)', 100.0, 2000.0))
+_RATE = ('rate_hz', Spec('double', 'servo/simulation (frame) rate (Hz)', 50.0, 2000.0))
 #: Which experiment's graph the node joins (its topics and its core).
-EXPERIMENTS = ('roll_tracking', 'hardware_perturbation')
+EXPERIMENTS = ('roll_tracking', 'hardware_perturbation', 'virtual_limb')
 _EXP = ('experiment', Spec('string', 'the experiment whose graph the node joins (its topics '
                            'and its core)', choices=EXPERIMENTS, default='roll_tracking'))
 
@@ -74,6 +74,32 @@ def _multisine(name: str, amp_key: str, amp_unit: str):
         f'{name}_{amp_key}': Spec('double[]', f'amplitude of each sine ({amp_unit})'),
     }
 
+
+def _limb_subject_specs() -> dict[str, Spec]:
+    """The virtual-limb model subject's parameters (SPEC B6; ``limb.subject.SubjectParams``,
+    whose docstring says what each is) as ``limb_<field>``."""
+    from dataclasses import fields
+    from nms_nodes.science.limb.subject import SubjectParams
+    out = {}
+    for f in fields(SubjectParams):
+        default = getattr(SubjectParams(), f.name)
+        if isinstance(default, bool):
+            out[f'limb_{f.name}'] = Spec('bool', f'virtual limb: model subject {f.name} (SPEC '
+                                         'B6)', default=default)
+        else:
+            out[f'limb_{f.name}'] = Spec('double', f'virtual limb: model subject {f.name} '
+                                         '(SPEC B6)', -1e3, 1e3, default=float(default))
+    return out
+
+
+_LIMB = {
+    'group': Spec('string', 'virtual limb: the actuator the group practises with (SPEC B4)',
+                  choices=('muscle', 'force_generator'), default='muscle'),
+    'n_trials': Spec('int', 'virtual limb: scheduled trials to run (0: all 276)', 0, 100000,
+                     default=0),
+    'max_voided': Spec('int', 'virtual limb: voided trials (each repeated) after which the '
+                       'session ends', 0, 10000, default=50),
+}
 
 SPECS: dict[str, dict[str, Spec]] = {
     'stick_servo': dict([_EXP, _RATE], **{
@@ -128,6 +154,7 @@ SPECS: dict[str, dict[str, Spec]] = {
                                   default=float(2 * math.pi)),
         'noise_zeta': Spec('double', 'stick-perturbation: damping zeta_w of the coloured '
                            'noise, SPEC A5', 0.05, 5.0, default=0.75),
+        **_LIMB, **_limb_subject_specs(),
     }),
     'pilot_display': dict([_EXP, _RATE,
                            *(_sub(k) for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p'))], **{
@@ -178,7 +205,9 @@ SPECS: dict[str, dict[str, Spec]] = {
                             60.0, default=emg.SCORE_TAU_S),
         'score_slice_s': Spec('double', 'error bar slice (s), SPEC A5', 0.002, 10.0,
                               default=emg.SCORE_SLICE_S),
+        **_LIMB,
     }),
+    'virtual_limb_task': dict([_EXP, _RATE], **_LIMB),
     'recorder': {'experiment': _EXP[1],
                  'storage': Spec('string', 'bag storage plugin', choices=('mcap',),
                                  default='mcap')},
@@ -246,7 +275,7 @@ def _cross_checks(node: str, v: dict) -> None:
         raise err
     if node == 'emg_acquisition':
         unknown = [c for c in v['channels'] if c not in EMG_CHANNELS]
-        if v['source'] == 'model' and unknown:
+        if v['source'] == 'model' and unknown and v['experiment'] == 'hardware_perturbation':
             raise _keyed(f'{node}: channel {unknown[0]!r} is not one the model subject has '
                          f'({", ".join(EMG_CHANNELS)})', 'channels')
         ratio = v['raw_rate_hz'] / v['rate_hz']
@@ -271,7 +300,7 @@ def _cross_checks(node: str, v: dict) -> None:
                                  f'the same length')
             if any(k <= 0 for k in v[f'{name}_k']):
                 raise ParamError(f'{node}: {name}_k must be positive integers')
-    for key in MIN_DELAY_SAMPLES:
+    for key in MIN_DELAY_SAMPLES if v.get('experiment') == 'roll_tracking' else ():
         why = delay_error(key, v[key], v['rate_hz']) if key in v else None
         if why:
             raise ParamError(f'{node}: {why}')
@@ -362,6 +391,27 @@ def emg_subject(v: dict) -> pt.ModelSubject:
                            emg_drive=full('emg_drive', pt.EMG_DRIVE),
                            cocontraction=v['cocontraction'], baseline_v=v['baseline_V'],
                            crossfeed=full('crossfeed', pt.CROSSFEED))
+
+
+def limb_setup(v: dict, seed: int):
+    """The virtual-limb session's shared set-up (``graph.virtual_limb.LimbSetup``) from a
+    node's parameters: every node of the session makes the same one."""
+    from nms_nodes.graph.virtual_limb import LimbSetup
+    from nms_nodes.science.limb.params import ExcitationParams, PlantParams
+    raw = v.get('raw_rate_hz', 20 * v['rate_hz'])
+    return LimbSetup(v['group'], seed, plant=PlantParams(rate_hz=v['rate_hz']),
+                     excitation=ExcitationParams(raw_rate_hz=raw, adc_rate_hz=v['rate_hz']),
+                     n_trials=v['n_trials'] or None, max_voided=v['max_voided'])
+
+
+def limb_subject(v: dict):
+    """The virtual-limb model subject (SPEC B6) of nms_controller's ``limb_*`` parameters;
+    the EMG node's (``emg_gain_V``, ``baseline_V``) set its EMG."""
+    from dataclasses import fields
+    from nms_nodes.science.limb.subject import SubjectParams
+    if 'limb_gain_prior' in v:
+        return SubjectParams(**{f.name: v[f'limb_{f.name}'] for f in fields(SubjectParams)})
+    return SubjectParams(emg_gain_v=v['emg_gain_V'][0], emg_baseline_v=v['baseline_V'])
 
 
 def emg_source_args(v: dict) -> tuple[str, dict]:

@@ -24,6 +24,8 @@ def make_core(node: str, v: dict, n_ticks: int, seed: int, trial: dict | None = 
     h = 1.0 / v['rate_hz']
     if v.get('experiment') == 'hardware_perturbation':
         return _hardware_core(node, v, rt.RunSpec(n_ticks, h, seed), trial, source)
+    if v.get('experiment') == 'virtual_limb':
+        return _limb_core(node, v, rt.RunSpec(n_ticks, h, seed), source)
     if node == 'stick_servo':
         return rt.StickCore(stick_params(v), rt.RunSpec(n_ticks, h, seed, i_1=i1_signal(v)),
                             servo_mode(v))
@@ -54,6 +56,20 @@ def _hardware_core(node: str, v: dict, run, trial: dict | None, source):
         return hw.EmgCore(source, int(round(v['raw_rate_hz'] / v['rate_hz'])), run, tr,
                           slice_s=v['score_slice_s'], tau_s=v['score_tau_s'],
                           full_v=v['score_full_V'])
+    raise KeyError(node)
+
+
+def _limb_core(node: str, v: dict, run, source):
+    from nms_nodes.graph import virtual_limb as vl
+    from nms_nodes.node_params import limb_setup, limb_subject
+    setup = limb_setup(v, run.seed)
+    if node == 'virtual_limb_task':
+        return vl.LimbTaskCore(setup, run)
+    if node == 'nms_controller':
+        return vl.LimbSubjectCore(setup, limb_subject(v), run)
+    if node == 'emg_acquisition':
+        return vl.LimbEmgCore(setup, run, subject=limb_subject(v),
+                              source=None if v['source'] == 'model' else source)
     raise KeyError(node)
 
 

@@ -314,8 +314,8 @@ class EmgCore:
         raw = self.source.read(self.ratio, None if a is None else np.full(self.ratio, a))
         h_raw = self.run.h / self.ratio
         j = k * self.ratio + np.arange(self.ratio)
-        out = [(EMG_RAW_T, np.concatenate(([j[i], j[i] * h_raw], raw[i])))
-               for i in range(self.ratio)]
+        rows = np.column_stack((j, j * h_raw, raw))
+        out = [(EMG_RAW_T, row) for row in rows]
         sre = self.env.step(raw[:, :self.used])[0]
         bar = 0.0
         if self.score_from is not None and self.score_idx:

@@ -24,24 +24,34 @@ __all__ = ['EmgAcquisitionNode', 'main']
 class EmgAcquisitionNode(CoreNode):
     NODE = 'emg_acquisition'
 
+    #: What paces a real source (an amplifier, a replay) in each experiment.
+    PACE = {'hardware_perturbation': '/nms/stick/state', 'virtual_limb': '/nms/limb/task'}
+
     def __init__(self, **kw):
         super().__init__(**kw)
-        kind, args = emg_source_args(self.values)
-        self.source = make_source(kind, **args)
-        self.source.open()
+        self.source = None
+        v = self.values
+        if not (v['experiment'] == 'virtual_limb' and v['source'] == 'model'):
+            # (the virtual-limb model subject's EMG is synthesised in its core)
+            kind, args = emg_source_args(v)
+            self.source = make_source(kind, **args)
+            self.source.open()
 
     def input_topics(self) -> list:
-        name = '/nms/subject/state' if self.values['source'] == 'model' else '/nms/stick/state'
-        return [self.graph.topic(name)]
+        if self.values['source'] == 'model':
+            return super().input_topics()
+        return [self.graph.topic(self.PACE[self.values['experiment']])]
 
     def core_kw(self) -> dict:
         return {'source': self.source}
 
     def done_stats(self) -> dict:
-        return {**super().done_stats(), 'source': self.source.info()}
+        info = self.source.info() if self.source is not None else {'kind': 'model'}
+        return {**super().done_stats(), 'source': info}
 
     def destroy_node(self):
-        self.source.close()
+        if self.source is not None:
+            self.source.close()
         super().destroy_node()
 
 

@@ -32,6 +32,8 @@ from nms_nodes.orchestrator.progress import RunProgress
 __all__ = ['Orchestrator', 'run_experiment']
 
 SAFE_WAIT_S = 4.0    # longest wait for the stick to report itself braked to rest
+LIMB_STOP_WAIT_S = 0.3  # the virtual limb's voided-trial record reaches the recorder
+LIMB_TRIAL_S = 4.5   # a virtual-limb trial's typical length (s), for the progress estimate
 CLOSE_WAIT_S = 5.0   # longest wait for the recorder to close the bag
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -86,7 +88,7 @@ class Orchestrator:
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
         check_out_dir(self.out)
-        if self.trials is None:
+        if self.exp.values['experiment'] == 'roll_tracking':
             from nms_nodes.design import identifiability_problems
             for text in identifiability_problems(self.exp):  # say so before the run
                 self.warn(f'warning: {text}')
@@ -251,6 +253,9 @@ class Orchestrator:
         t0 = time.monotonic()
         last = {'tick': -1, 't': time.monotonic()}
         sim_total = n / v['rate_hz']
+        if self.exp.dynamic:  # a session ends when its trials are done: an estimate
+            setup = self.exp.limb_setup()
+            sim_total = setup.n_calibration / v['rate_hz'] + LIMB_TRIAL_S * len(setup.trials())
         bar = RunProgress(self.progress_mode, sim_total, f'run {r}/{total}')
         self.run_id, self.started_at = uuid.uuid4().hex, None
 
@@ -264,7 +269,8 @@ class Orchestrator:
         def finished():
             return all(self.procs[c].status.get('state') == 'done'
                        and self.procs[c].report.get('run') == r for c in self.core_nodes) \
-                and self.procs['recorder'].status.get('state') == 'complete'
+                and (self.exp.dynamic
+                     or self.procs['recorder'].status.get('state') == 'complete')
 
         try:
             blocks, planned = self._blocks(n)
@@ -288,6 +294,8 @@ class Orchestrator:
                         aborted_at=t_abort, n_ticks=n, trial=trial)
             raise ExperimentError(f'run {r}: {exc}')
         bar.close()
+        if self.exp.dynamic:  # the frames the session took
+            n = self._published().get('/nms/limb/task', n + 1) - 1
         m = self._write(bag, r, seed, wall, n_ticks=n, trial=trial)
         lost = {tp: st['lost'] for tp, st in m['topics'].items() if st.get('lost')}
         if lost:  # never in lock-step (paced by the recorder); in real time, a starved one
@@ -301,6 +309,9 @@ class Orchestrator:
     def _blocks(self, n: int) -> tuple[dict, dict]:
         """Message blocks and planned records by topic of a run of ``n`` ticks."""
         v = self.exp.values
+        if self.exp.dynamic:
+            from nms_nodes.graph import virtual_limb as vl
+            return vl.block_sizes(v['block_ticks']), vl.planned_records(n)
         if self.trials is None:
             return G.message_blocks(self.params, v['block_ticks']), {}
         from nms_nodes.graph import hardware as hw
@@ -358,11 +369,14 @@ class Orchestrator:
         try:
             self._send(cmd='stop', run=r, reason=str(exc), stamp_ns=stamp,
                        nodes=list(self.core_nodes))
-            stick = self.procs['stick_servo']
+            stick = self.procs.get('stick_servo')
 
             def braked():
+                if stick is None:  # the virtual limb: its task holds it and says so
+                    return time.monotonic() > t_stop + LIMB_STOP_WAIT_S
                 return 'at_rest' in stick.safe or stick.popen.poll() is not None \
                     or (stick.fault and 'safe' not in stick.fault)
+            t_stop = time.monotonic()
             end = time.monotonic() + SAFE_WAIT_S
             while time.monotonic() < end and not braked():
                 self._spin(0.02)
@@ -371,11 +385,24 @@ class Orchestrator:
             for sig, handler in old.items():
                 signal.signal(sig, handler)
 
+    def _published(self) -> dict[str, int]:
+        """Records each data topic's publisher reported for the run just done."""
+        out: dict[str, int] = {}
+        for c in self.core_nodes:
+            out.update((self.procs[c].report.get('stats') or {}).get('published') or {})
+        return out
+
     def _close_bag(self, r: int, reason: str | None, strict: bool = True):
         rec = self.procs['recorder']
-        last = self.procs['stick_servo'].safe.get('last_safe_tick')
-        self._send(cmd='close', run=r, reason=reason, nodes=['recorder'],
-                   wait_for={'/nms/stick/state': last} if last is not None else {})
+        stick = self.procs.get('stick_servo')
+        last = stick.safe.get('last_safe_tick') if stick is not None else None
+        wait_for, planned = ({'/nms/stick/state': last} if last is not None else {}), {}
+        if self.exp.dynamic and reason is None:
+            # the session's length is known now: every record published must be in the bag
+            planned = self._published()
+            wait_for = {tp: n - 1 for tp, n in planned.items() if n}
+        self._send(cmd='close', run=r, reason=reason, nodes=['recorder'], wait_for=wait_for,
+                   planned=planned)
 
         def closed():
             return rec.report.get('run') == r and 'topics' in rec.report

@@ -18,6 +18,10 @@ def run_summary(exp) -> str:
     resolved values, so it always says what was run."""
     from nms_nodes.science.params import STICK_NAMES
     v = exp.values
+    if v['experiment'] == 'virtual_limb':
+        n = len(exp.limb_setup().trials())
+        return (f'virtual_limb, {v["limb_subject"]}, group {v["group"]}, EMG calibration and '
+                f'{n} trial(s), {v["clock"]} clock')
     trials = exp.trials()
     if trials is not None:
         holds = sum(t.kind == 'calibration' for t in trials)
@@ -45,8 +49,9 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
     for st in topics.values():
         st['rate_hz'] = st['count'] / sim_s if sim_s else None
     faults = {n: p.fault for n, p in procs.items() if p.fault}
-    stick = procs['stick_servo']
-    safe = stick.safe or ((nodes['stick_servo']['stats'] or {}).get('safe_tail'))
+    stick = procs.get('stick_servo')
+    safe = None if stick is None else (
+        stick.safe or ((nodes['stick_servo']['stats'] or {}).get('safe_tail')))
     manifest = {
         'format': FORMAT,
         'software': {'nms': __version__, 'python': platform.python_version(),
@@ -68,7 +73,8 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         'topics': topics,
         'records_lost': sum(t.get('lost', 0) for t in topics.values()),
         'lost_messages': sum(t.get('lost', 0) for t in topics.values()),
-        'loop_timing': (nodes['stick_servo']['stats'] or {}).get('period'),
+        'loop_timing': ((nodes['stick_servo']['stats'] or {}).get('period')
+                        if 'stick_servo' in nodes else None),
         'cpus': cpus,
         'aborted': aborted,
         'aborted_at': aborted_at,  # Unix time of the abort decision
