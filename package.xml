@@ -19,6 +19,7 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-statsmodels</exec_depend>
+  <exec_depend>python3-distributed</exec_depend>
   <!-- from PyPI (no Debian/ROS package): rosdep's pip keys -->
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>

@@ -683,22 +683,28 @@ def _detection_counts(truth, detected) -> dict:
 def load_sessions(paths) -> tuple[list, list]:
     """Session files under ``paths`` read: (sessions, skipped [{source, reason}]). A file
     that is not a session, or not readable, is skipped with its reason."""
+    from nms_nodes.analysis.limb_bags import session_from_bag
     sessions, skipped = [], []
     for p in find_session_files(paths):
         try:
-            sessions.append(SessionData.load_npz(p))
+            sessions.append(session_from_bag(p) if p.is_dir() else SessionData.load_npz(p))
         except AnalysisError as exc:
             skipped.append({'source': str(p), 'reason': str(exc).split(': ', 1)[-1]})
     return sessions, skipped
 
 
 def find_session_files(paths) -> list:
-    """NPZ files named directly, and every ``*.npz`` below a directory named (sorted)."""
+    """NPZ files named directly, and every ``*.npz`` below a directory named (sorted); a
+    virtual-limb bag (a run directory) named or below a directory named."""
+    from nms_nodes.analysis.limb_bags import is_limb_bag
     out = []
     for p in paths:
         p = Path(p)
-        if p.is_dir():
+        if p.is_dir() and is_limb_bag(p):
+            out.append(p)
+        elif p.is_dir():
             out += sorted(p.rglob('*.npz'))
+            out += sorted(m.parent for m in p.rglob('metadata.yaml') if is_limb_bag(m.parent))
         elif p.is_file():
             out.append(p)
         else:
@@ -1190,7 +1196,8 @@ def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams
         raise AnalysisError(f'{report}: exists and is not a directory (--report)')
     files = find_session_files(paths)
     if not files:
-        raise AnalysisError(f'no .npz session file in {", ".join(str(p) for p in paths)}')
+        raise AnalysisError(f'no session (.npz file or virtual-limb bag) in '
+                            f'{", ".join(str(p) for p in paths)}')
     sessions, skipped = load_sessions(files)
     res = analyze(sessions, params, skipped=skipped)
     echo(summary_text(res))
