@@ -24,7 +24,7 @@ from nms_msgs_py import ALL_DATA_TOPICS, EXPORT_COLUMNS, export_columns, LAYOUTS
 from nms_msgs_py.cdr import multiarray_header
 from nms_msgs_py.contract import topic_by_name
 from nms_msgs_py.convert import signals_from_records
-from nms_nodes.errors import BagError, CdrError, RecordsError
+from nms_nodes.errors import AnalysisError, BagError, CdrError, RecordsError
 
 __all__ = ['BagError', 'by_tick', 'column_units', 'export', 'find_bags', 'info', 'manifest',
            'MULTIARRAY', 'read_records', 'repair', 'REPAIRED', 'run_identity', 'signals']
@@ -399,6 +399,12 @@ def export(path: Path, out: Path) -> Path:
     if not parent.is_dir():
         raise BagError(f'{out}: directory {parent} '
                        + ('is a file' if parent.exists() else 'does not exist'))
+    from nms_nodes.analysis.limb_bags import export_session, is_limb_bag
+    if is_limb_bag(path):  # a virtual-limb session: the analysis' session file
+        try:
+            return export_session(path, out)
+        except AnalysisError as exc:
+            raise BagError(str(exc))
     recs = read_records(path)
     if not recs:
         raise BagError(f'{path}: no nms data topics in this bag')
@@ -623,7 +629,10 @@ def info(path: Path) -> str:
              f'Bag size:          {_size(s["size"])}',
              f'Storage id:        {s["storage"]}']
     if s['messages']:
-        lines += [f'Duration:          {s["duration_ns"] * 1e-9:.3f} s (wall clock, first to '
+        # the recorder logs a lock-step run on its simulation time (custom_data says so)
+        sim = (_bag_metadata(path).get('custom_data') or {}).get('nms.log_time') == 'simulation'
+        axis = 'simulated time' if sim else 'wall clock'
+        lines += [f'Duration:          {s["duration_ns"] * 1e-9:.3f} s ({axis}, first to '
                   f'last message)',
                   f'Start:             {_when(s["start_ns"])}',
                   f'End:               {_when(s["end_ns"])}']

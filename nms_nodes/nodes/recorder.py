@@ -8,15 +8,33 @@ stick's safe-state samples after the last tick); it closes the bag (metadata.yam
 on the orchestrator's ``close``, on ``shutdown`` or when its process ends. MCAP chunks are
 kept small so a killed recorder loses little (see ``nms bag repair``). In lock-step it
 publishes its progress, by which the stick servo paces the graph (``LOCKSTEP_WINDOW``).
+
+Log times. A real-time run's messages are logged at their arrival (the wall clock, which is
+the simulation's clock there). A lock-step run's are logged on its simulation time, as
+rosbag2 records under ``use_sim_time``, so that Foxglove or PlotJuggler plot the run as it
+happened: the axis starts at the epoch, the wall clock when the recorder opened the bag
+(``prepare``; so the bags of a session start in the order they were run), and a data
+message is logged at epoch + ``t`` of its first record. Messages without a simulation time
+(control, status, e-stop) are logged at epoch + the ``t`` of the latest stick state
+received (the pace-maker's tick: how far the graph had got when they arrived), everything
+before the first stick state at the epoch. The recorder writes ``/clock``
+(``rosgraph_msgs/msg/Clock``, the same epoch + t) every ``1 / SIM_CLOCK_HZ`` s of simulated
+time up to the latest stick state; nothing is published on ``/clock``. The bag's
+``custom_data`` says which: ``nms.log_time`` is ``simulation`` (with ``nms.sim_epoch_ns``)
+or ``wall_clock``. Each connection carries the QoS its topic is offered with
+(``offered_qos_profiles``, from the topic contract), so tools replay it as it was offered.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 
 from rclpy.node import Node
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Float64MultiArray, Int64, String
@@ -24,6 +42,7 @@ from std_msgs.msg import Float64MultiArray, Int64, String
 from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, GRAPHS, RECORDER_PROGRESS_TOPIC,
                          STATUS_TOPIC)
 from nms_msgs_py.cdr import records
+from nms_msgs_py.contract import QosSpec
 from nms_nodes import node_params as NP
 from nms_nodes.errors import CdrError
 from nms_nodes.nodes.core_node import for_me
@@ -33,12 +52,48 @@ from nms_nodes.nodes.ros_params import descriptor
 from nms_nodes.nodes.sched import batch_priority, LOCKSTEP_NICE
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 
-__all__ = ['RecorderNode']
+__all__ = ['CLOCK_QOS', 'CLOCK_TOPIC', 'flush_bag', 'offered_qos', 'open_bag', 'RecorderNode',
+           'SIM_CLOCK_HZ']
 
 FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
 PROGRESS_EVERY = 64  # ticks between progress reports (lock-step pacing)
 CLOSE_WAIT_S = 1.0   # longest wait for the records a close names
 RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
+PACE_TOPIC = '/nms/stick/state'  # the pace-maker: its latest record is the graph's time
+CLOCK_TOPIC = '/clock'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+SIM_CLOCK_HZ = 100  # /clock messages per simulated second (lock-step bags)
+_INFINITE = QosTime(0, 0)  # rmw's "default" duration: no deadline, lifespan or lease
+
+
+def offered_qos(spec: QosSpec) -> Qos:
+    """The rosbag2 ``offered_qos_profiles`` entry of a topic the contract offers as ``spec``."""
+    return Qos(QosHistory.KEEP_LAST, spec.depth,
+               QosReliability.RELIABLE if spec.reliability == 'reliable'
+               else QosReliability.BEST_EFFORT,
+               QosDurability.TRANSIENT_LOCAL if spec.durability == 'transient_local'
+               else QosDurability.VOLATILE,
+               _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False)
+
+
+#: ``/clock`` as ROS offers it (rclcpp's ClockQoS: keep last 1, best effort).
+CLOCK_QOS = offered_qos(QosSpec('best_effort', 'volatile', 1))
+
+
+def open_bag(path) -> Writer:
+    """A rosbag2 (version 9) bag with MCAP storage at ``path`` (which must not exist), open."""
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    return writer
+
+
+def flush_bag(writer: Writer | None):
+    """Close the MCAP chunk in memory and flush it to the file: what a SIGKILL loses is
+    what came since (see ``nms bag repair``)."""
+    storage = getattr(writer, 'storage', None)
+    if storage is not None and storage.chunk.msgs:
+        storage.close_chunk()
+        storage.bio.flush()
 
 
 class _TopicLog:
@@ -104,6 +159,8 @@ class RecorderNode(StatusReporter, Node):
                                          for k in NP.SPECS[self.NODE]})
         self.topics = GRAPHS[values['experiment']].topics
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._Clock = self.typestore.types[CLOCK_TYPE]
+        self._Time = self.typestore.types['builtin_interfaces/msg/Time']
         self._init_status()
         self.progress_pub = self.create_publisher(Int64, RECORDER_PROGRESS_TOPIC.name,
                                                   qos_profile(RECORDER_PROGRESS_TOPIC.qos))
@@ -114,6 +171,10 @@ class RecorderNode(StatusReporter, Node):
                 msg_cls, tp.name, self._cb(tp), qos_profile(tp.qos), raw=True))
         self.writer = None
         self.conns = {}
+        self.sim = False        # this run's bag is logged on simulation time (lock-step)
+        self.epoch_ns = 0       # the simulation time axis' origin (wall clock, ns)
+        self.sim_ns = 0         # latest stick state's t (ns of simulated time)
+        self.next_clock_ns = 0  # simulated time of the next /clock message
         self.logs: dict[str, _TopicLog] = {}
         self.progress_sent = 0
         self.sched = 'SCHED_OTHER'
@@ -160,20 +221,25 @@ class RecorderNode(StatusReporter, Node):
 
     def _flush(self):
         self._last_flush = time.monotonic()
-        storage = getattr(self.writer, 'storage', None)
-        if storage is not None and storage.chunk.msgs:
-            storage.close_chunk()
-            storage.bio.flush()
+        flush_bag(self.writer)
 
     def on_exit(self):
         self._close(aborted='interrupted')
 
     def _open(self, cmd):
-        self.writer = Writer(cmd['bag'], version=9, storage_plugin=StoragePlugin.MCAP)
-        self.writer.open()
-        self.conns = {tp.name: self.writer.add_connection(tp.name, tp.msg_type,
-                                                          typestore=self.typestore)
-                      for tp in self.topics + RECORDED}
+        self.writer = open_bag(cmd['bag'])
+        self.conns = {tp.name: self.writer.add_connection(
+            tp.name, tp.msg_type, typestore=self.typestore,
+            offered_qos_profiles=[offered_qos(tp.qos)]) for tp in self.topics + RECORDED}
+        self.sim = cmd.get('clock') == 'lockstep'
+        self.epoch_ns, self.sim_ns, self.next_clock_ns = time.time_ns(), 0, 0
+        self.writer.set_custom_data('nms.log_time', 'simulation' if self.sim else 'wall_clock')
+        if self.sim:
+            self.writer.set_custom_data('nms.sim_epoch_ns', str(self.epoch_ns))
+            self.conns[CLOCK_TOPIC] = self.writer.add_connection(
+                CLOCK_TOPIC, CLOCK_TYPE, typestore=self.typestore,
+                offered_qos_profiles=[CLOCK_QOS])
+            self._write_clock()
         n = int(cmd['n_ticks'])
         planned = {tp.name: tp.records_per_run(n) for tp in self.topics}
         planned.update({k: int(c) for k, c in cmd.get('planned', {}).items()})
@@ -202,12 +268,16 @@ class RecorderNode(StatusReporter, Node):
             if self.writer is None:
                 return
             now = time.time_ns()
-            self.writer.write(self.conns[name], now, raw)
+            recs = None
             if is_data:
                 try:
-                    ticks = records(raw, tp.layout.label, tp.layout.size)[:, 0]
+                    recs = records(raw, tp.layout.label, tp.layout.size)
                 except CdrError:
-                    ticks = (-1,)
+                    pass
+            self.writer.write(self.conns[name], self._stamp(name, recs) if self.sim else now,
+                              raw)
+            if is_data:
+                ticks = (-1,) if recs is None else recs[:, 0]
                 log = self.logs[name]
                 log.bytes += len(raw)
                 log.messages += 1
@@ -215,6 +285,30 @@ class RecorderNode(StatusReporter, Node):
                     log.add(int(tick), now)
                 self._after_data()
         return cb
+
+    def _stamp(self, name: str, recs) -> int:
+        """A lock-step message's log time: epoch + the simulation time of its first record,
+        or (no record) of the latest stick state; a stick state advances /clock."""
+        t = recs[0, 1] if recs is not None and len(recs) else math.nan
+        if not (math.isfinite(t) and t >= 0.0):
+            return self.epoch_ns + self.sim_ns
+        if name == PACE_TOPIC:
+            last = recs[-1, 1]
+            if math.isfinite(last) and last * 1e9 > self.sim_ns:
+                self.sim_ns = round(last * 1e9)
+                self._write_clock()
+        return self.epoch_ns + round(t * 1e9)
+
+    def _write_clock(self):
+        """/clock up to the latest stick state, every 1 / SIM_CLOCK_HZ s of simulated time."""
+        step = 10 ** 9 // SIM_CLOCK_HZ
+        conn = self.conns[CLOCK_TOPIC]
+        while self.next_clock_ns <= self.sim_ns:
+            at = self.epoch_ns + self.next_clock_ns
+            sec, nsec = divmod(at, 10 ** 9)
+            msg = self._Clock(clock=self._Time(sec=sec, nanosec=nsec))
+            self.writer.write(conn, at, self.typestore.serialize_cdr(msg, CLOCK_TYPE))
+            self.next_clock_ns += step
 
     def _after_data(self):
         now_m = time.monotonic()
@@ -255,6 +349,9 @@ class RecorderNode(StatusReporter, Node):
         elif op == 'go':
             self.status('running')
         elif op == 'close':
+            for tp, n in (cmd.get('planned') or {}).items():
+                if tp in self.logs:  # a session whose length was known only at its end
+                    self.logs[tp].planned = int(n)
             self.closing = (cmd.get('reason'), cmd.get('wait_for') or {},
                             time.monotonic() + CLOSE_WAIT_S)
             self._close_when_complete()
