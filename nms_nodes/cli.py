@@ -38,9 +38,10 @@ def _config_check(args) -> int:
     node_parameters(exp)
     from nms_nodes.orchestrator.manifest import run_summary
     print(f'{args.file}: valid ({run_summary(exp)})')
-    from nms_nodes.design import identifiability_problems
-    for text in identifiability_problems(exp):
-        print(f'warning: {text}')
+    if exp.values['experiment'] == 'roll_tracking':
+        from nms_nodes.design import identifiability_problems
+        for text in identifiability_problems(exp):
+            print(f'warning: {text}')
     return 0
 
 
@@ -132,6 +133,15 @@ def _analyze(args) -> int:
     from nms_nodes.analysis.virtual_limb import run_analyze
     run_analyze(args.inputs, Path(args.out), Path(args.report) if args.report else None)
     print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
+    return 0
+
+
+def _study(args) -> int:
+    from nms_nodes.study import run_study
+    groups = ['muscle', 'force'] if args.group == 'both' else [args.group]
+    run_study(Path(args.out), groups=groups, subjects=args.subjects, seed=args.seed,
+              trials=args.trials, limb_subject=args.subject, jobs=args.jobs,
+              scheduler=args.scheduler, progress=args.progress, analyse=not args.no_analysis)
     return 0
 
 
