@@ -298,6 +298,32 @@ def build_parser() -> argparse.ArgumentParser:
                         'records per topic, loop quality or speed, how it ended')
     i.add_argument('bag', help='a run, or an experiment directory (lists its runs)')
     i.set_defaults(func=_bag_info)
+    st = sub.add_parser('study', help='many model-subject sessions at once, then their '
+                        'analysis')
+    ssub = st.add_subparsers(dest='study', required=True)
+    sv = ssub.add_parser('virtual-limb', help='Study B with model subjects: sessions in '
+                         'parallel (or on a Dask cluster), one bag each, then nms analyze',
+                         description='Runs --subjects model-subject sessions per group '
+                         '(the virtual-limb graph cores in process, which the node '
+                         'graph reproduces bit for bit), writes each as a bag in '
+                         'OUT/<group>_sNN/run01, and analyses them into OUT/results.json and '
+                         'OUT/report/.')
+    sv.add_argument('--group', choices=('muscle', 'force', 'both'), default='both',
+                    help='the group(s): muscle, force (the force generator) or both')
+    sv.add_argument('--subjects', type=int, default=10, help='model subjects per group')
+    sv.add_argument('--out', required=True, help='study directory (new)')
+    sv.add_argument('--seed', type=int, default=1, help='base seed (subject s of group g: '
+                    'seed + 1000 g + s)')
+    sv.add_argument('--trials', type=int, default=0, help='scheduled trials per session '
+                    '(0: all 276)')
+    sv.add_argument('--subject', default=None, help='limb subject file (default '
+                    'limb_subject1)')
+    sv.add_argument('--jobs', type=int, default=None, help='processes (default: the CPUs)')
+    sv.add_argument('--scheduler', default=None, metavar='ADDRESS', help='run the sessions '
+                    'on this Dask distributed scheduler (tcp://host:8786) instead')
+    sv.add_argument('--progress', choices=('auto', 'bar', 'lines', 'none'), default='auto')
+    sv.add_argument('--no-analysis', action='store_true', help='only run the sessions')
+    sv.set_defaults(func=_study)
     an = sub.add_parser('analyze', help='offline analyses of recorded studies')
     asub = an.add_subparsers(dest='analysis', required=True)
     vl = asub.add_parser('virtual-limb', help='SPEC B5: learning curves, generalisation, '
