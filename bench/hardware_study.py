@@ -165,8 +165,8 @@ def table(key: str, exp, res: dict, sim: dict, wall_id: float) -> tuple[list[str
              f'bags); nms identify hardware {wall_id:.1f} s wall '
              f'({res["wall_s"]:.1f} s inside, {res["cpu_s"]:.0f} s CPU in the fits, '
              f'{res["jobs"]} jobs)',
-             f'| param | truth | mean | rel. err | err/se | sigma | CR sd (rms) | ratio |'
-             f' ratio 95 % if CR right |', '|---|---|---|---|---|---|---|---|---|']
+             '| param | truth | mean | rel. err | err/se | sigma | CR sd (rms) | ratio |'
+             ' ratio 95 % if CR right |', '|---|---|---|---|---|---|---|---|---|']
     verdict = {}
     for p in hi.FREE:
         t = sub['table2'][p]
