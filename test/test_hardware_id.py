@@ -57,18 +57,44 @@ def dense_nll(m: hi.Discrete, win: hi.Window, offset: bool) -> float:
     return 0.5 * (logdet + r @ Si @ r)
 
 
+@pytest.mark.parametrize('method', ['exact', 'recursive'])
 @pytest.mark.parametrize('n', [60, 700])
 @pytest.mark.parametrize('offset', [False, True])
-def test_innovations_likelihood_equals_dense_gaussian(n, offset):
+def test_innovations_likelihood_equals_dense_gaussian(n, offset, method):
     """The Kalman filter's -log L equals the dense Gaussian's, for a record shorter than
     the covariance's settling (all time-varying) and one longer (the steady, modal part);
-    with the offset profiled out on both sides."""
+    with the offset profiled out on both sides; the loop-free filter and the recursion."""
     rng = np.random.default_rng(1)
     win = random_window(n, rng)
     m = hi.discretize(S3, pt.NoiseModel(), FS)
-    e, S = hi.innovations([m], win, offset=offset)
+    e, S = hi.innovations([m], win, offset=offset, method=method)
     assert_allclose(hi.neg_log_likelihood(e[0], S[0]), dense_nll(m, win, offset),
                     rtol=1e-9)
+
+
+@pytest.mark.parametrize('offset', [False, True])
+def test_loop_free_filter_equals_the_recursion(offset):
+    """The loop-free filter (steady-state filter, FFT, least squares on the initial state)
+    gives the recursion's innovations and variances to 1e-9 on a window shorter than the
+    covariance's settling (where the recursion is exact), for a batch of models from a fast
+    to a slow EMG lag and a light to a heavy muscle damping."""
+    rng = np.random.default_rng(4)
+    win = random_window(300, rng)
+    ms = [hi.discretize(dict(S3, B_m=b, tau_q=t), pt.NoiseModel(), FS)
+          for b, t in [(0.15, 0.02), (0.54, 0.05), (1.2, 0.4), (0.3, 2.0)]]
+    e1, S1 = hi.innovations(ms, win, offset=offset, method='recursive', tol=0.0)
+    e2, S2 = hi.innovations(ms, win, offset=offset, method='exact')
+    assert e2.shape == e1.shape == S2.shape == (4, 300)
+    assert_allclose(e2, e1, rtol=0, atol=1e-9 * np.abs(e1).max())
+    assert_allclose(S2, S1, rtol=1e-9)
+    # 1e-9 is far from the filter's own scale: the two differ where the prior matters
+    assert np.ptp(S1[:, :50], axis=1).min() > 1e3 * 1e-9 * S1.max()
+
+
+def test_innovations_rejects_an_unknown_method():
+    win = random_window(20, np.random.default_rng(5))
+    with pytest.raises(ValueError, match='exact or recursive'):
+        hi.innovations([hi.discretize(S3, pt.NoiseModel(), FS)], win, method='fast')
 
 
 def test_batched_models_equal_single_ones():
@@ -78,7 +104,7 @@ def test_batched_models_equal_single_ones():
     e, S = hi.innovations(ms, win)
     for i, m in enumerate(ms):
         e1, S1 = hi.innovations([m], win)
-        assert_allclose(e[i], e1[0], rtol=1e-8, atol=1e-9)   # the steady switch is joint
+        assert_allclose(e[i], e1[0], rtol=1e-8, atol=1e-9)
         assert_allclose(S[i], S1[0], rtol=1e-9)
 
 

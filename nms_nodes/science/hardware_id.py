@@ -24,9 +24,12 @@ S_k give the exact Gaussian likelihood
 
     -log L = 1/2 sum_k (log 2 pi S_k + e_k^2 / S_k)
 
-(tested against the dense Gaussian). The predicted covariance is propagated until it is
-stationary to 1e-10 (relative), then the steady gain is used, the filter running mode by
-mode. Fisher scoring with Levenberg-Marquardt step control maximises L over B_m, I_a,
+(tested against the dense Gaussian). The filter has no loop over time
+(:func:`_innovations_exact`): the steady-state filter (its covariance by doubling) is a
+convolution of the data (FFT), and the exact innovations follow from it by recursive least
+squares on the initial state's deviation from the steady prior, in cumulative sums -- the
+same as the covariance recursion (kept as the reference, ``method='recursive'``) to
+rounding, at a third of its cost. Fisher scoring with Levenberg-Marquardt step control maximises L over B_m, I_a,
 K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as its logarithm) from the generic start
 and the best point of a coarse grid, each fitted over the hardware alone first
 (:func:`identify`); the sensitivities of e_k and S_k are central differences, for all
@@ -63,7 +66,7 @@ from dataclasses import dataclass, field, replace
 import warnings
 
 import numpy as np
-from scipy import linalg, signal
+from scipy import fft, linalg, signal
 
 from nms_nodes.errors import IdentificationError
 from nms_nodes.science.params import ArmParams, RATE_HZ
@@ -237,8 +240,8 @@ def hold_values(win: Window) -> np.ndarray:
     return np.column_stack([x[:-1], v[:-1], x[1:], v[1:], q[:-1], q[1:]])
 
 
-def innovations(models: list[Discrete], win: Window, *, tol: float = 1e-10,
-                offset: bool = True):
+def innovations(models: list[Discrete], win: Window, *, offset: bool = True,
+                method: str = 'exact', tol: float = 1e-10):
     """Kalman-filter innovations of one window under several models at once.
 
     Returns e (B, N) (Nm) and S (B, N) (Nm^2). With ``offset`` the innovations are those
@@ -248,12 +251,18 @@ def innovations(models: list[Discrete], win: Window, *, tol: float = 1e-10,
     m_s off the model's equilibrium by what the wander of q_w and of the activation made
     of that mean; no state of the model can hold a constant for 3 s.
 
-    The covariance recursion runs until every model's predicted covariance is stationary
-    (relative change < tol), then the gain is held: the result is the exact likelihood's
-    to that tolerance. From there the filter is
-    time-invariant and runs mode by mode (``scipy.signal.lfilter`` on the eigenvectors of
-    Phi - K C; step by step if they are ill-conditioned).
+    ``method='exact'`` (:func:`_innovations_exact`): the steady-state filter plus recursive
+    least squares on the initial state's deviation, with no loop over time (the exact
+    innovations, to rounding). ``method='recursive'`` (:func:`_filter_recursive`, the
+    reference): the covariance recursion step by step until every model's predicted
+    covariance is stationary (relative change < ``tol``), then the steady gain.
     """
+    if method == 'exact':
+        parts = [_innovations_exact(models[i:i + _CHUNK], win, offset)
+                 for i in range(0, len(models), _CHUNK)]
+        return tuple(np.concatenate(x) for x in zip(*parts))
+    if method != 'recursive':
+        raise ValueError(f'method {method!r}: exact or recursive')
     nb, N = len(models), len(win)
     Phi = np.stack([m.Phi for m in models])
     Gam = np.stack([m.Gamma for m in models])
@@ -269,16 +278,143 @@ def innovations(models: list[Discrete], win: Window, *, tol: float = 1e-10,
     drive[:, :-1] = hold_values(win) @ np.transpose(Gam, (0, 2, 1))   # (B, N - 1, n)
     x0 = np.stack([m.X0 for m in models]) @ U[0]
     if offset:   # the same filters on a unit step in m_s, no inputs, from rest
-        e, S = _filter(Phi, np.concatenate([d, np.ones((nb, N))]),
-                       np.concatenate([drive, np.zeros_like(drive)]),
-                       np.concatenate([x0, np.zeros_like(x0)]), C, Q, R, P, tol)
-        e, g, S = e[:nb], e[nb:], S[:nb]
-        delta = np.sum(e * g / S, axis=1) / np.sum(g * g / S, axis=1)
-        return e - delta[:, None] * g, S
-    return _filter(Phi, d, drive, x0, C, Q, R, P, tol)
+        e, S = _filter_recursive(Phi, np.concatenate([d, np.ones((nb, N))]),
+                                 np.concatenate([drive, np.zeros_like(drive)]),
+                                 np.concatenate([x0, np.zeros_like(x0)]), C, Q, R, P, tol)
+        return _remove_offset(e[:nb], e[nb:], S[:nb])
+    return _filter_recursive(Phi, d, drive, x0, C, Q, R, P, tol)
 
 
-def _filter(Phi, d, drive, x0, C, Q, R, P, tol):
+#: Models per batch of the exact filter (its arrays are 36 x N per model: beyond a few
+#: dozen models memory traffic, not arithmetic, sets the pace).
+_CHUNK = 16
+
+
+def _remove_offset(e, g, S):
+    """Innovations e less the maximum-likelihood multiple of g (those of a unit step)."""
+    delta = np.sum(e * g / S, axis=1) / np.sum(g * g / S, axis=1)
+    return e - delta[:, None] * g, S
+
+
+def _steady_covariance(Phi, C, Q, R, max_iter: int = 80):
+    """Predicted steady-state covariance (B, n, n) of the filter Riccati equation
+    P = Phi P Phi^T - Phi P C^T (C P C^T + R)^-1 C P Phi^T + Q, by the structure-preserving
+    doubling algorithm (its k-th iterate is the recursion's 2^k-th from P = 0: quadratic
+    convergence, batched over the models)."""
+    n = Phi.shape[1]
+    eye = np.eye(n)
+    A = np.transpose(Phi, (0, 2, 1)).copy()
+    G = C[:, :, None] * C[:, None, :] / R[:, None, None]
+    H = Q.copy()
+    for _ in range(max_iter):
+        W = eye + G @ H
+        WA = np.linalg.solve(W, A)
+        WG = np.linalg.solve(W, G)
+        AT = np.transpose(A, (0, 2, 1))
+        Hn = H + AT @ H @ WA
+        G = G + A @ WG @ AT
+        A = A @ WA
+        Hn = 0.5 * (Hn + np.transpose(Hn, (0, 2, 1)))
+        done = np.abs(Hn - H).max(axis=(1, 2)) <= 1e-15 * np.abs(Hn).max(axis=(1, 2))
+        H = Hn
+        if np.all(done):
+            return H
+    raise FloatingPointError('the Riccati doubling did not converge')
+
+
+def _cholesky_forward(A, B):
+    """L^-1 B for the Cholesky factor L (L L^T = A) of symmetric positive definite
+    A (n, n, b, t) and B (n, m, b, t): vectorised over the trailing axes (a loop over n
+    only; LAPACK would cost microseconds per 6 x 6 system)."""
+    n = A.shape[0]
+    L = np.zeros_like(A)
+    Y = np.empty(B.shape)
+    for j in range(n):
+        piv = A[j, j] - np.einsum('kbt,kbt->bt', L[j, :j], L[j, :j])
+        L[j, j] = np.sqrt(piv)
+        inv = 1.0 / L[j, j]
+        if j + 1 < n:
+            L[j + 1:, j] = (A[j + 1:, j] - np.einsum('ikbt,kbt->ibt', L[j + 1:, :j],
+                                                     L[j, :j])) * inv
+        Y[j] = (B[j] - np.einsum('kbt,kmbt->mbt', L[j, :j], Y[:j])) * inv
+    return Y
+
+
+def _innovations_exact(models: list[Discrete], win: Window, offset: bool):
+    """Exact innovations (B, N) and variances of one window under several models, without
+    a loop over time (:func:`innovations`).
+
+    Split x_0 = a + b, a ~ N(X0 u_0, P) with P the predicted steady-state covariance and
+    b ~ N(0, P0 - P) (P <= P0: the Riccati recursion from the stationary covariance
+    decreases to P). The steady-state filter (gain K, closed loop F = Phi - K C) is then
+    the optimal one for a: its innovations eps_k are white with variance S = C P C^T + R,
+    plus C F^k b. eps is a convolution of the data with C F^k (FFT). The Kalman
+    innovations of the data are those of eps, whose only unknown is the constant b:
+    recursive least squares, i.e. cumulative sums of its information and of its score and
+    a 6 x 6 Cholesky factor per sample, all vectorised. The same innovations as the
+    recursion, to rounding (tested against it and against the dense Gaussian)."""
+    nb, N = len(models), len(win)
+    Phi = np.stack([m.Phi for m in models])
+    Gam = np.stack([m.Gamma for m in models])
+    C = np.stack([m.C[0] for m in models])                     # (B, n)
+    D = np.stack([m.D[0] for m in models])                     # (B, 3)
+    R = np.array([m.R for m in models])
+    P0 = np.stack([m.P0 for m in models])
+    Pss = _steady_covariance(Phi, C, np.stack([m.Q for m in models]), R)
+    n = Phi.shape[1]
+    PC = np.einsum('bij,bj->bi', Pss, C)
+    Sss = np.einsum('bi,bi->b', C, PC) + R                     # (B,)
+    K = np.einsum('bij,bj->bi', Phi, PC) / Sss[:, None]       # (B, n)
+    F = Phi - K[:, :, None] * C[:, None, :]
+    c = np.empty((nb, N, n))                                   # c_k = C F^k
+    c[:, 0] = C
+    Fm, m = F, 1
+    while m < N:
+        L = min(m, N - m)
+        c[:, m:m + L] = c[:, :L] @ Fm
+        Fm, m = Fm @ Fm, 2 * m
+    # eps_k = d_k - c_k x_0 - sum_{j<k} c_{k-1-j} (Gamma p_j + K d_j), d = m_s - D u: the
+    # kernels c Gamma and c K, one FFT each, against the hold values and d
+    ker = np.concatenate([c @ Gam, (c @ K[:, :, None])], axis=2)    # (B, N, 7)
+    ker = np.ascontiguousarray(np.transpose(ker, (0, 2, 1)))        # (B, 7, N)
+    U = np.stack([win.x_s, win.v_s, win.q_e])                  # (3, N)
+    d = win.m_s[None] - D @ U                                  # (B, N)
+    nfft = fft.next_fast_len(2 * N - 1, real=True)
+    kf = fft.rfft(ker, nfft)
+    hf = fft.rfft(hold_values(win).T, nfft)                    # (6, nf)
+    df = fft.rfft(d, nfft)                                     # (B, nf)
+    conv = fft.irfft(np.einsum('bmf,mf->bf', kf[:, :-1], hf) + kf[:, -1] * df, nfft)
+    x0 = np.stack([m.X0 for m in models]) @ U[:, 0]
+    rows = [d - (c @ x0[:, :, None])[..., 0]]
+    rows[0][:, 1:] -= conv[:, :N - 1]
+    if offset:   # a unit step in m_s, no inputs, from rest: eps_k = 1 - sum_{j<k} c_j K
+        step = np.ones((nb, N))
+        step[:, 1:] -= np.cumsum(ker[:, -1, :-1], axis=1)
+        rows.append(step)
+    er = np.stack(rows)                                        # (r, B, N)
+    # b = V w with w ~ N(0, I); g_k = c_k V is eps's response to w
+    dP = P0 - Pss
+    lam, E = np.linalg.eigh(0.5 * (dP + np.transpose(dP, (0, 2, 1))))
+    g = c @ (E * np.sqrt(np.clip(lam, 0.0, None))[:, None, :])
+    g = np.ascontiguousarray(np.transpose(g, (2, 0, 1)))       # (n, B, N)
+    gs = g / Sss[:, None]
+    # information on w before sample k, and the score of each row (and g itself)
+    info = np.empty((n, n, nb, N))
+    info[..., 0] = 0.0
+    np.cumsum(g[:, None, :, :-1] * gs[None, :, :, :-1], axis=-1, out=info[..., 1:])
+    info[np.arange(n), np.arange(n)] += 1.0
+    rhs = np.empty((n, len(rows) + 1, nb, N))
+    rhs[:, 0] = g
+    rhs[:, 1:, :, 0] = 0.0
+    np.cumsum(gs[:, None, :, :-1] * er[None, :, :, :-1], axis=-1, out=rhs[:, 1:, :, 1:])
+    y = _cholesky_forward(info, rhs)                           # (n, r + 1, B, N)
+    gz = np.einsum('nbt,nmbt->mbt', y[:, 0], y)                # g' info^-1 [g, score]
+    S = Sss[:, None] + gz[0]
+    e = er - gz[1:]
+    return _remove_offset(e[0], e[1], S) if offset else (e[0], S)
+
+
+def _filter_recursive(Phi, d, drive, x0, C, Q, R, P, tol):
     """Innovations (nd, N) and variances of data rows d (nd, N) -- nd a multiple of the
     nb models, row i under model i % nb -- with drives (nd, N, n) and start states x0."""
     nb, n = Phi.shape[0], Phi.shape[1]
