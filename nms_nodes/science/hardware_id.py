@@ -29,11 +29,12 @@ S_k give the exact Gaussian likelihood
 convolution of the data (FFT), and the exact innovations follow from it by recursive least
 squares on the initial state's deviation from the steady prior, in cumulative sums -- the
 same as the covariance recursion (kept as the reference, ``method='recursive'``) to
-rounding, at a third of its cost. Fisher scoring with Levenberg-Marquardt step control maximises L over B_m, I_a,
-K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as its logarithm) from the generic start
-and the best point of a coarse grid, each fitted over the hardware alone first
-(:func:`identify`); the sensitivities of e_k and S_k are central differences, for all
-parameters in one batched filter pass. The Fisher information of the innovations,
+rounding, at a third of its cost. Fisher scoring with Levenberg-Marquardt step control
+maximises L over B_m, I_a, K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as its
+logarithm) from the generic start and the best point of a coarse grid, each fitted over
+the hardware alone first (:func:`identify`); the sensitivities of e_k and S_k are central
+differences, for all parameters in one batched filter pass. The Fisher information of
+the innovations,
 
     F_ij = sum_k de_k/dth_i de_k/dth_j / S_k + 1/2 dS_k/dth_i dS_k/dth_j / S_k^2,
 
