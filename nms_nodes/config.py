@@ -251,6 +251,20 @@ EXPERIMENT_KEYS = {
                'SPEC B4)'),
     'limb_subject': (str, 'limb_subject1', None, 'virtual_limb: model subject name in '
                      'config/limb_subjects or a path (SPEC B6 parameters)'),
+    **{f'calib_{k}': (float, d, (0.0, 600.0), f'virtual_limb: EMG calibration (SPEC B2) '
+                      f'{what} (s)') for k, d, what in (
+        ('settle_s', 3.0, 'rest before the first rest trial'), ('rest_s', 2.0, 'each rest '
+                                                                 'trial'),
+        ('gap_s', 5.0, 'pause between the rests and before the MVCs'), ('mvc_s', 3.0, 'each '
+                                                                       'MVC'),
+        ('mvc_rest_s', 30.0, 'rest between MVCs'))},
+    'leave_timeout_s': (float, 10.0, (0.1, 600.0), 'virtual_limb: a trial whose limb does '
+                        'not leave the start circle this long after it is freed is voided'),
+    'stop_timeout_s': (float, 10.0, (0.1, 600.0), 'virtual_limb: a trial whose limb does not '
+                       'stop this long after leaving is voided'),
+    'person': (bool, False, None, 'virtual_limb: a person is the subject (the model subject, '
+               'nms_controller, is not started; the EMG comes from the amplifier: '
+               'nodes.emg_acquisition.source=lsl, clock=realtime)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
 }
 #: Keys that belong to one experiment: set to another value in the other one's file, they
@@ -260,7 +274,13 @@ ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'dis
             **{k: 'hardware_perturbation' for k in ('offsets_n', 'signals', 'repetitions',
                                                      'calibration_moments_nm',
                                                      'calibration_hold_s', 'run_out_s')},
-            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject')}}
+            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject', 'person',
+                                            'calib_settle_s', 'calib_rest_s', 'calib_gap_s',
+                                            'calib_mvc_s', 'calib_mvc_rest_s',
+                                            'leave_timeout_s', 'stop_timeout_s')}}
+#: The virtual-limb keys every node of its graph gets (they must agree).
+LIMB_TIMING = ('calib_settle_s', 'calib_rest_s', 'calib_gap_s', 'calib_mvc_s',
+               'calib_mvc_rest_s', 'leave_timeout_s', 'stop_timeout_s')
 DEFAULTS_FOR = {'hardware_perturbation': {'run_in_s': 5.0, 'disturbance_i1': False,
                                           'disturbance_i2': False},
                 'virtual_limb': {'rate_hz': 75.0, 'runs': 1, 'run_in_s': 0.0,
@@ -285,6 +305,20 @@ class Experiment:
     def graph(self):
         """The experiment's node graph (``nms_msgs_py.GraphSpec``)."""
         return GRAPHS[self.values['experiment']]
+
+    @property
+    def absent(self) -> tuple[str, ...]:
+        """The graph's nodes a person replaces (not started)."""
+        return ('nms_controller',) if self.values.get('person') else ()
+
+    @property
+    def core_nodes(self) -> tuple[str, ...]:
+        """The core nodes this experiment starts."""
+        return tuple(n for n in self.graph.core_nodes if n not in self.absent)
+
+    @property
+    def node_names(self) -> tuple[str, ...]:
+        return self.core_nodes + ('recorder',)
 
     @property
     def n_ticks(self) -> int:
@@ -555,7 +589,8 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
         'virtual_limb_task': {**NP.own_defaults('virtual_limb_task'), 'rate_hz': v['rate_hz']},
     }
     if v['experiment'] == 'virtual_limb':
-        limb = {'group': v['group'], 'n_trials': v['trials']}
+        limb = {'group': v['group'], 'n_trials': v['trials'],
+                **{k: v[k] for k in LIMB_TIMING}}
         sub = load_limb_subject(v['limb_subject'])
         params['virtual_limb_task'].update(limb)
         params['nms_controller'].update(limb, **{f'limb_{k}': x for k, x in sub.items()})
@@ -564,15 +599,24 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             emg_gain_V=[sub['emg_gain_v']], emg_drive=[1.0], crossfeed=[0.0],
             baseline_V=sub['emg_baseline_v'], cardiac=False)
     graph = GRAPHS[v['experiment']]
-    params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment']}
-              for n in graph.node_names}
+    absent = ['nms_controller'] if v.get('person') else []
+    params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment'],
+                  'absent_nodes': absent}
+              for n in graph.node_names if n not in absent}
     for node, sec in v['nodes'].items():
+        if node in absent:
+            raise ConfigError(f'nodes.{node}: not started (person=true: a person takes its '
+                              f'role)')
         for key, value in sec['ros__parameters'].items():
             if key not in params[node]:
                 raise ConfigError(f'nodes.{node}: unknown parameter {key!r} (have: '
                                   f'{", ".join(params[node])})')
             params[node][key] = value
     e = params.get('emg_acquisition')
+    if v.get('person') and e['source'] == 'model':
+        src = str(exp.source) if exp.source else 'defaults'
+        raise ConfigError(f'{src}: person=true needs the EMG of the person: '
+                          f'nodes.emg_acquisition.source=lsl (an amplifier) or bag (a replay)')
     if e is not None and e['source'] == 'lsl' and v['clock'] != 'realtime':
         # an amplifier streams in real time: a lock-step graph would wait on it each tick
         src = '--set' if 'nodes.emg_acquisition.source' in exp.overridden else (
@@ -591,6 +635,8 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
 
 
 def write_params_file(path: Path, node: str, parameters: dict) -> None:
+    # an empty list has no type in a ROS parameter file: the node's declared default is []
+    parameters = {k: v for k, v in parameters.items() if v != []}
     with open(path, 'w') as f:
         yaml.safe_dump({node: {'ros__parameters': parameters}}, f, sort_keys=False)
 

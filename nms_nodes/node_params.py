@@ -51,11 +51,16 @@ _RATE = ('rate_hz', Spec('double', 'servo/simulation (frame) rate (Hz)', 50.0, 2
 EXPERIMENTS = ('roll_tracking', 'hardware_perturbation', 'virtual_limb')
 _EXP = ('experiment', Spec('string', 'the experiment whose graph the node joins (its topics '
                            'and its core)', choices=EXPERIMENTS, default='roll_tracking'))
+#: Nodes of the graph that do not run: a person takes their role.
+_ABSENT = ('absent_nodes', Spec('string[]', 'nodes of the graph not started (a person takes '
+                                'their role): their topics are not waited for', default=[]))
 
 
 def own_defaults(node: str) -> dict:
     """The node's own parameter defaults (the ones the table above holds)."""
     return {k: sp.default for k, sp in SPECS[node].items() if sp.default is not None}
+
+
 _ARM = ('I_a', 'B_m', 'K_pec', 'B_c', 'K_e', 'K_c')
 _STICK = {
     'mass_kg': Spec('double', 'stick mass at the grip (kg), SPEC A1', 0.05, 50.0),
@@ -99,10 +104,18 @@ _LIMB = {
                      default=0),
     'max_voided': Spec('int', 'virtual limb: voided trials (each repeated) after which the '
                        'session ends', 0, 10000, default=50),
+    **{f'calib_{k}': Spec('double', f'virtual limb: EMG calibration {k} (s), SPEC B2 '
+                          '[choice]', 0.0, 600.0, default=d)
+       for k, d in (('settle_s', 3.0), ('rest_s', 2.0), ('gap_s', 5.0), ('mvc_s', 3.0),
+                    ('mvc_rest_s', 30.0))},
+    'leave_timeout_s': Spec('double', 'virtual limb: void a trial not left within (s)', 0.1,
+                            600.0, default=10.0),
+    'stop_timeout_s': Spec('double', 'virtual limb: void a trial not stopped within (s)', 0.1,
+                           600.0, default=10.0),
 }
 
 SPECS: dict[str, dict[str, Spec]] = {
-    'stick_servo': dict([_EXP, _RATE], **{
+    'stick_servo': dict([_EXP, _ABSENT, _RATE], **{
         'mode': Spec('string', 'admittance (simulated stick) or position (follow x_cmd)',
                      choices=('admittance', 'position'), default='admittance'),
         **_STICK,
@@ -129,10 +142,11 @@ SPECS: dict[str, dict[str, Spec]] = {
                                       "force sensor's white noise v on the measured moment "
                                       '(Nm per sample), SPEC A5', 0.0, 10.0, default=0.1),
     }),
-    'arm_plant': dict([_EXP, _RATE, *(_sub(k) for k in _ARM)], **{
+    'arm_plant': dict([_EXP, _ABSENT, _RATE, *(_sub(k) for k in _ARM)], **{
         'm_max': Spec('double', 'maximum muscle moment (Nm), scales q_m', 1.0, 1000.0)}),
-    'nms_controller': dict([_EXP, _RATE, *(_sub(k) for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n',
-                                                         'tau_nL', 'tau_nI', 'dt_n')),
+    'nms_controller': dict([_EXP, _ABSENT, _RATE,
+                            *(_sub(k) for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL',
+                                                'tau_nI', 'dt_n')),
                             *(_sub(k, 'im_', 'internal model ') for k in _ARM)], **{
         'im_m_max': Spec('double', 'internal model m_max (Nm)', 1.0, 1000.0),
         **{f'im_{k}': sp for k, sp in _STICK.items()},
@@ -156,7 +170,7 @@ SPECS: dict[str, dict[str, Spec]] = {
                            'noise, SPEC A5', 0.05, 5.0, default=0.75),
         **_LIMB, **_limb_subject_specs(),
     }),
-    'pilot_display': dict([_EXP, _RATE,
+    'pilot_display': dict([_EXP, _ABSENT, _RATE,
                            *(_sub(k) for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p'))], **{
         'remnant': Spec('bool', 'remnant on'),
         'remnant_std': Spec('double', 'remnant std on x_t (rad) [choice]', 0.0, 0.5),
@@ -165,7 +179,7 @@ SPECS: dict[str, dict[str, Spec]] = {
         'tau_a': Spec('double', 'roll lag tau_a (s), SPEC A4', 0.01, 10.0),
         **_multisine('i2', 'amp_deg', 'deg'),
     }),
-    'emg_acquisition': dict([_EXP, _RATE], **{
+    'emg_acquisition': dict([_EXP, _ABSENT, _RATE], **{
         'raw_rate_hz': Spec('double', 'raw EMG rate (Hz): an integer multiple of rate_hz',
                             1000.0, 2000.0, default=1000.0),
         'channels': Spec('string[]', 'EMG channel names in slot order (at most 7; the '
@@ -207,8 +221,8 @@ SPECS: dict[str, dict[str, Spec]] = {
                               default=emg.SCORE_SLICE_S),
         **_LIMB,
     }),
-    'virtual_limb_task': dict([_EXP, _RATE], **_LIMB),
-    'recorder': {'experiment': _EXP[1],
+    'virtual_limb_task': dict([_EXP, _ABSENT, _RATE], **_LIMB),
+    'recorder': {'experiment': _EXP[1], 'absent_nodes': _ABSENT[1],
                  'storage': Spec('string', 'bag storage plugin', choices=('mcap',),
                                  default='mcap')},
 }
@@ -399,9 +413,14 @@ def limb_setup(v: dict, seed: int):
     from nms_nodes.graph.virtual_limb import LimbSetup
     from nms_nodes.science.limb.params import ExcitationParams, PlantParams
     raw = v.get('raw_rate_hz', 20 * v['rate_hz'])
-    return LimbSetup(v['group'], seed, plant=PlantParams(rate_hz=v['rate_hz']),
-                     excitation=ExcitationParams(raw_rate_hz=raw, adc_rate_hz=v['rate_hz']),
-                     n_trials=v['n_trials'] or None, max_voided=v['max_voided'])
+    from nms_nodes.science.limb.params import TaskParams
+    ex = ExcitationParams(raw_rate_hz=raw, adc_rate_hz=v['rate_hz'],
+                          settle_s=v['calib_settle_s'], rest_s=v['calib_rest_s'],
+                          gap_s=v['calib_gap_s'], mvc_s=v['calib_mvc_s'],
+                          mvc_rest_s=v['calib_mvc_rest_s'])
+    task = TaskParams(leave_timeout_s=v['leave_timeout_s'], stop_timeout_s=v['stop_timeout_s'])
+    return LimbSetup(v['group'], seed, plant=PlantParams(rate_hz=v['rate_hz']), excitation=ex,
+                     task=task, n_trials=v['n_trials'] or None, max_voided=v['max_voided'])
 
 
 def limb_subject(v: dict):

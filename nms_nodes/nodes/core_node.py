@@ -104,8 +104,9 @@ class CoreNode(StatusReporter, Node):
 
     # ------------------------------------------------------------------ status
     def _matched(self) -> bool:
-        ok = all(self.pubs[tp.name].get_subscription_count() >= len(tp.consumers) + 1
-                 for tp in self.published)
+        absent = set(self.values.get('absent_nodes', ()))
+        ok = all(self.pubs[tp.name].get_subscription_count()
+                 >= len(set(tp.consumers) - absent) + 1 for tp in self.published)
         ok = ok and all(s.get_publisher_count() >= 1 for s in self.subs)
         return ok and self.control_sub.get_publisher_count() >= 1 \
             and self.status_pub.get_subscription_count() >= 1

@@ -7,7 +7,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 
 from nms_nodes import node_params as NP
 
-__all__ = ['declare_validated', 'descriptor']
+__all__ = ['declare', 'declare_validated', 'descriptor']
 
 _TYPES = {
     'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
@@ -30,6 +30,26 @@ def descriptor(spec: NP.Spec) -> ParameterDescriptor:
     return d
 
 
+def declare(node, key: str, default, spec: NP.Spec):
+    """Declare one parameter and return its value (lists as lists). An empty array default
+    is declared by its type (rclpy would take ``[]`` for a byte array) and reads as []."""
+    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.parameter import Parameter
+    if isinstance(default, list) and not default:
+        typed = {'string[]': Parameter.Type.STRING_ARRAY, 'double[]': Parameter.Type.DOUBLE_ARRAY,
+                 'int[]': Parameter.Type.INTEGER_ARRAY}[spec.type]
+        node.declare_parameter(key, typed, descriptor=descriptor(spec))
+        try:
+            value = node.get_parameter(key).value
+        except ParameterUninitializedException:
+            return []
+    else:
+        node.declare_parameter(key, default, descriptor=descriptor(spec))
+        value = node.get_parameter(key).value
+    return list(value) if isinstance(value, (list, tuple)) or hasattr(value, 'tolist') \
+        else value
+
+
 def declare_validated(node, name: str) -> dict:
     """Declare every parameter of node ``name`` (embedded defaults: the default experiment,
     so a node started on its own runs it) and return the values, validated as a whole."""
@@ -37,8 +57,5 @@ def declare_validated(node, name: str) -> dict:
     defaults = default_node_parameters()[name]
     values = {}
     for key, spec in NP.SPECS[name].items():
-        node.declare_parameter(key, defaults[key], descriptor=descriptor(spec))
-        value = node.get_parameter(key).value
-        values[key] = list(value) if isinstance(value, (list, tuple)) \
-            or hasattr(value, 'tolist') else value
+        values[key] = declare(node, key, defaults[key], spec)
     return NP.validate(name, values)
