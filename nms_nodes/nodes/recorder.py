@@ -48,7 +48,7 @@ from nms_nodes.errors import CdrError
 from nms_nodes.nodes.core_node import for_me
 from nms_nodes.nodes.process import exit_deadline, run, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
-from nms_nodes.nodes.ros_params import descriptor
+from nms_nodes.nodes.ros_params import declare
 from nms_nodes.nodes.sched import batch_priority, LOCKSTEP_NICE
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 
@@ -153,11 +153,11 @@ class RecorderNode(StatusReporter, Node):
         super().__init__(self.NODE, context=context,
                          parameter_overrides=parameter_overrides or [])
         defaults = NP.own_defaults(self.NODE)
-        for key, spec in NP.SPECS[self.NODE].items():
-            self.declare_parameter(key, defaults[key], descriptor=descriptor(spec))
-        values = NP.validate(self.NODE, {k: self.get_parameter(k).value
-                                         for k in NP.SPECS[self.NODE]})
-        self.topics = GRAPHS[values['experiment']].topics
+        values = NP.validate(self.NODE, {k: declare(self, k, defaults[k], spec)
+                                         for k, spec in NP.SPECS[self.NODE].items()})
+        absent = set(values['absent_nodes'])  # a person in their role: no such topics
+        self.topics = tuple(tp for tp in GRAPHS[values['experiment']].topics
+                            if tp.publisher not in absent)
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._Clock = self.typestore.types[CLOCK_TYPE]
         self._Time = self.typestore.types['builtin_interfaces/msg/Time']

@@ -75,7 +75,7 @@ class Orchestrator:
         self.exp, self.out, self.echo, self.progress_mode = exp, Path(out), echo, progress
         self.warn = warn or (lambda text: print(text, file=sys.stderr, flush=True))
         self.params = C.node_parameters(exp)
-        self.core_nodes, self.node_names = exp.graph.core_nodes, exp.graph.node_names
+        self.core_nodes, self.node_names = exp.core_nodes, exp.node_names
         self.trials = exp.trials()
         self.ticks = exp.run_ticks()
         self.procs: dict[str, Proc] = {}
