@@ -59,7 +59,9 @@ FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
 PROGRESS_EVERY = 64  # ticks between progress reports (lock-step pacing)
 CLOSE_WAIT_S = 1.0   # longest wait for the records a close names
 RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
-PACE_TOPIC = '/nms/stick/state'  # the pace-maker: its latest record is the graph's time
+#: The pace-maker of each experiment: its latest record is the graph's time.
+PACE_TOPICS = {'virtual_limb': '/nms/limb/task'}
+PACE_TOPIC = '/nms/stick/state'
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 SIM_CLOCK_HZ = 100  # /clock messages per simulated second (lock-step bags)
@@ -155,6 +157,7 @@ class RecorderNode(StatusReporter, Node):
         defaults = NP.own_defaults(self.NODE)
         values = NP.validate(self.NODE, {k: declare(self, k, defaults[k], spec)
                                          for k, spec in NP.SPECS[self.NODE].items()})
+        self.pace_topic = PACE_TOPICS.get(values['experiment'], PACE_TOPIC)
         absent = set(values['absent_nodes'])  # a person in their role: no such topics
         self.topics = tuple(tp for tp in GRAPHS[values['experiment']].topics
                             if tp.publisher not in absent)
@@ -292,7 +295,7 @@ class RecorderNode(StatusReporter, Node):
         t = recs[0, 1] if recs is not None and len(recs) else math.nan
         if not (math.isfinite(t) and t >= 0.0):
             return self.epoch_ns + self.sim_ns
-        if name == PACE_TOPIC:
+        if name == self.pace_topic:
             last = recs[-1, 1]
             if math.isfinite(last) and last * 1e9 > self.sim_ns:
                 self.sim_ns = round(last * 1e9)
