@@ -298,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
                         'records per topic, loop quality or speed, how it ended')
     i.add_argument('bag', help='a run, or an experiment directory (lists its runs)')
     i.set_defaults(func=_bag_info)
+    from nms_nodes.bag_play import add_play_command
+    from nms_nodes.bag_record import add_record_command
+    add_play_command(bsub)  # play and record: as ros2 bag's
+    add_record_command(bsub)
     st = sub.add_parser('study', help='many model-subject sessions at once, then their '
                         'analysis')
     ssub = st.add_subparsers(dest='study', required=True)
