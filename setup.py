@@ -24,6 +24,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config/experiments', glob('config/experiments/*.yaml')),
         ('share/' + package_name + '/config/subjects', glob('config/subjects/*.yaml')),
+        ('share/' + package_name + '/config/limb_subjects', glob('config/limb_subjects/*.yaml')),
     ],
     install_requires=_requirements(),
     # ruff and mypy run as tests (test/test_lint.py), so the one test command covers them
