@@ -613,7 +613,7 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
                                   f'{", ".join(params[node])})')
             params[node][key] = value
     e = params.get('emg_acquisition')
-    if v.get('person') and e['source'] == 'model':
+    if v.get('person') and e is not None and e['source'] == 'model':
         src = str(exp.source) if exp.source else 'defaults'
         raise ConfigError(f'{src}: person=true needs the EMG of the person: '
                           f'nodes.emg_acquisition.source=lsl (an amplifier) or bag (a replay)')

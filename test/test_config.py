@@ -299,10 +299,14 @@ def test_node_parameters_validate_for_every_node():
     unchanged; the SPEC A6 multisines and the subject reach the nodes."""
     exp = C.load_experiment(EXPERIMENT, ['stick=3', 'subject=subject2'])
     params = C.node_parameters(exp)
-    assert set(params) == set(exp.graph.node_names) == set(NP.SPECS) - {'emg_acquisition'}
+    assert set(params) == set(exp.graph.node_names) == set(NP.SPECS) - {'emg_acquisition',
+                                                                          'virtual_limb_task'}
     hw_exp = C.load_experiment(C.config_dir() / 'experiments' / 'hardware_perturbation.yaml',
                                ['domain_id=0'])
-    for node, values in {**params, **C.node_parameters(hw_exp)}.items():
+    vl_exp = C.load_experiment(C.config_dir() / 'experiments' / 'virtual_limb.yaml',
+                               ['domain_id=0'])
+    both = {**params, **C.node_parameters(hw_exp)}
+    for node, values in list(both.items()) + list(C.node_parameters(vl_exp).items()):
         assert set(values) == set(NP.SPECS[node]), node
         assert NP.validate(node, dict(values)) == values, node
     stick, hw, sw = P.StickParams.from_table(3), P.HARDWARE[2], P.SOFTWARE[(2, 3)]

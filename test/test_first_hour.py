@@ -31,7 +31,7 @@ def one_line_exit_2(capsys, argv) -> str:
     (['--set', 'clock=fast'], "--set: clock='fast' must be one of lockstep, realtime"),
     (['--set', 'nodes.stick_servo.position_limit_deg=30'],
      '--set: stick_servo: position_limit_deg=30 is out of range'),
-    (['--set', 'nodes.stick_servo.mode=position'], 'mode=position needs the stick-perturbation'),
+    (['--set', 'nodes.stick_servo.mode=position'], 'mode=position has no command to follow'),
     (['--set', 'subject=config/subjects/subject3_stick1.yaml', '--set', 'stick=2'],
      'this subject file is for stick 1, the experiment uses stick=2'),
 ])

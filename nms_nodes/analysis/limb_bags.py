@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,7 @@ def is_limb_bag(path: Path) -> bool:
     """A run directory recorded by the virtual-limb graph."""
     from nms_nodes import bag as B
     m = B.manifest(Path(path)) if (Path(path) / 'metadata.yaml').is_file() else None
-    return bool(m) and m.get('experiment') == 'virtual_limb'
+    return m is not None and m.get('experiment') == 'virtual_limb'
 
 
 def session_from_bag(path) -> SessionData:
@@ -96,7 +97,7 @@ def session_from_records(recs: dict, *, group: str | None, subject: str,
     for r in rows:
         i = int(r[TI['trial']])
         voided = bool(r[TI['voided']])
-        s = by_tick.get(int(r[0]))
+        s: Any = by_tick.get(int(r[0]))
         corrected = bool(s is not None and s[SI['corrected']])
         if s is None:
             primary = math.nan
@@ -107,7 +108,7 @@ def session_from_records(recs: dict, *, group: str | None, subject: str,
         else:
             primary = float(r[TI['theta_end']])
         kind = LIMB_KINDS[int(r[TI['kind']])]
-        row = {'index': i, 'block': int(r[TI['block']]), 'trial': i % per_block + 1,
+        row: dict = {'index': i, 'block': int(r[TI['block']]), 'trial': i % per_block + 1,
                'kind': kind, 'target': float(r[TI['target']]),
                'actuator': LIMB_ACTUATORS[int(r[TI['actuator']])], 'switch': kind == 'switch',
                'voided': voided,
@@ -117,8 +118,8 @@ def session_from_records(recs: dict, *, group: str | None, subject: str,
                'has_record': s is not None, 'corrected': corrected,
                't_correction': float(s[SI['correction_onset']]) if corrected else math.nan,
                'theta_primary': primary}
-        for c in TRIAL_COLUMNS:
-            trials[c].append(row[c])
+        for col in TRIAL_COLUMNS:
+            trials[col].append(row[col])
     out = {c: np.asarray(v) for c, v in trials.items()}
     if not len(rows):
         out = {c: np.zeros(0) for c in TRIAL_COLUMNS}

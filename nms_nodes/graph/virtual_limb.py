@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field, replace
 import math
+from typing import Any
 
 import numpy as np
 
@@ -136,15 +137,17 @@ class LimbTaskCore:
         self.queue = setup.trials()
         self.n_cal = setup.n_calibration
         self.cal_femg: list[float] = []
-        self.calibration = None
+        self.calibration: Any = None
         self.k = 0
         self.i = 0
         self.voided = 0
         self.best = math.nan
         self.u = self.femg = 0.0
-        self.out = None
-        self.result = None
-        self.ps = self.po = None
+        # the trial's output and plant state: None until the calibration is done
+        self.out: Any = None
+        self.result: Any = None
+        self.ps: Any = None
+        self.po: Any = None
         self.ended = False
         self.end_reason = ''
 
@@ -283,11 +286,14 @@ def spec_of(rec: np.ndarray, protocol: ProtocolParams = ProtocolParams()) -> Tri
 def result_of(rec: np.ndarray, protocol: ProtocolParams = ProtocolParams()) -> T.TrialResult:
     """The trial result a task record carries (``result`` = 1)."""
     voided = bool(rec[TI['voided']])
-    return T.TrialResult(spec_of(rec, protocol), *(float(rec[TI[f]]) for f in (
-        't_free', 't_left', 't_stop', 't_detect', 'movement_time', 'theta_end',
-        'theta_detect', 'error')), bool(rec[TI['success']]), bool(rec[TI['new_best']]),
-        float(rec[TI['best_time']]), voided,
-        VOID_REASONS[int(rec[TI['void_reason']])] if voided else '')
+
+    def f(name: str) -> float:
+        return float(rec[TI[name]])
+    return T.TrialResult(spec_of(rec, protocol), f('t_free'), f('t_left'), f('t_stop'),
+                         f('t_detect'), f('movement_time'), f('theta_end'), f('theta_detect'),
+                         f('error'), bool(rec[TI['success']]), bool(rec[TI['new_best']]),
+                         f('best_time'), voided,
+                         VOID_REASONS[int(rec[TI['void_reason']])] if voided else '')
 
 
 def display_of(rec: np.ndarray, task: TaskParams = TaskParams()) -> T.DisplayState:
@@ -364,7 +370,8 @@ class LimbEmgCore:
 
     def __init__(self, setup: LimbSetup, run: rt.RunSpec, *, subject: S.SubjectParams | None,
                  source=None):
-        self.s, self.run, self.p, self.source = setup, run, subject, source
+        self.s, self.run, self.source = setup, run, source
+        self.p: Any = subject
         # a model subject's EMG follows its excitation; the task's frames end the session
         # (and pace a person's amplifier)
         self.model = source is None or source.kind == 'model'
@@ -442,7 +449,7 @@ def simulate_session_graph(setup: LimbSetup, subject: S.SubjectParams,
         recs.setdefault(topic, []).append(rec)
         for core in consumers.get(topic, ()):
             queue.extend(core.offer(topic, rec))
-    out = {tp: np.array(v) for tp, v in recs.items()}
+    out: dict[str, Any] = {tp: np.array(v) for tp, v in recs.items()}
     out['subject_records'] = sub.records
     out['end_reason'] = task.end_reason
     return out
