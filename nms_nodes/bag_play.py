@@ -189,12 +189,7 @@ def _play(path, reader, conns, rate, remap, loop, clock_hz, domain_id, wait_s, e
         types[topic] = message_type(kinds[0])
     clock_cls = message_type(CLOCK_TYPE) if clock_hz is not None else None
     stats = {'messages': {}, 'passes': 0, 'wall_s': 0.0, 'bag_s': 0.0, 'interrupted': False}
-    argv, sys.argv = sys.argv, sys.argv[:1]  # rcl would take --remap's FROM:=TO as its own
-    try:
-        session = GraphSession(domain_id)
-    finally:
-        sys.argv = argv
-    with session as g:
+    with GraphSession(domain_id) as g:
         outs = {}
         for topic, cs in by_topic.items():
             qos = qos_from_bag([q for c in cs for q in c.ext.offered_qos_profiles])

@@ -73,7 +73,8 @@ class GraphSession:
         self.rclpy = rclpy
         self.ctx = rclpy.Context()
         # no rclpy signal handler: Ctrl-C raises KeyboardInterrupt in the spin loop
-        rclpy.init(context=self.ctx, domain_id=domain_id,
+        # args=[]: the command's own arguments are not rcl's (a FROM:=TO would be a remap)
+        rclpy.init(args=[], context=self.ctx, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(f'_nms_cli_{os.getpid()}', context=self.ctx,
                                       start_parameter_services=False)
