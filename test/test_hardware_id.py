@@ -5,6 +5,7 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 from scipy.integrate import solve_ivp
+from scipy.linalg import solve_discrete_lyapunov
 
 from nms_nodes.errors import IdentificationError
 from nms_nodes.science import hardware_id as hi
@@ -89,6 +90,27 @@ def test_loop_free_filter_equals_the_recursion(offset):
     assert_allclose(S2, S1, rtol=1e-9)
     # 1e-9 is far from the filter's own scale: the two differ where the prior matters
     assert np.ptp(S1[:, :50], axis=1).min() > 1e3 * 1e-9 * S1.max()
+
+
+@pytest.mark.parametrize('offset', [False, True])
+def test_likelihoods_from_final_sums_equal_the_innovations(offset):
+    rng = np.random.default_rng(6)
+    win = random_window(500, rng)
+    ms = [hi.discretize(dict(S3, B_m=b, tau_q=t), pt.NoiseModel(), FS)
+          for b, t in [(0.15, 0.02), (0.54, 0.05), (1.2, 0.4)] * 7]     # 21: two batches
+    nll = hi.likelihoods(ms, win, offset=offset)
+    ref = hi.neg_log_likelihood(*hi.innovations(ms, win, offset=offset, method='recursive'))
+    assert nll.shape == (21,)
+    assert_allclose(nll, ref, rtol=1e-12, atol=1e-8)
+
+
+@pytest.mark.parametrize('tau_q', [0.005, 0.05, 1e3, 1e8])
+def test_prior_is_the_stationary_covariance_plus_the_prior_sd(tau_q):
+    """The doubling sum for P0 against scipy's Lyapunov solver, down to a nearly
+    integrating EMG lag (tau_q = 1e8 s: Phi's largest eigenvalue 1 - 2e-11)."""
+    m = hi.discretize(dict(S3, tau_q=tau_q), pt.NoiseModel(), FS)
+    ref = solve_discrete_lyapunov(m.Phi, m.Q) + np.diag(np.square(hi.PRIOR_SD))
+    assert_allclose(m.P0, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
 def test_innovations_rejects_an_unknown_method():

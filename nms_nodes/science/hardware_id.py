@@ -29,12 +29,13 @@ S_k give the exact Gaussian likelihood
 convolution of the data (FFT), and the exact innovations follow from it by recursive least
 squares on the initial state's deviation from the steady prior, in cumulative sums -- the
 same as the covariance recursion (kept as the reference, ``method='recursive'``) to
-rounding, at a third of its cost. Fisher scoring with Levenberg-Marquardt step control
-maximises L over B_m, I_a, K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as its
-logarithm) from the generic start and the best point of a coarse grid, each fitted over
+rounding, at a third of its cost; where only -log L is needed (ranking the grid of starts),
+:func:`likelihoods` takes it from the final sums. Fisher scoring with Levenberg-Marquardt
+step control maximises L over B_m, I_a, K_pec, B_c, K_q, tau_q (K_e, K_c fixed; tau_q as
+its logarithm) from the generic start and the best point of a coarse grid, each fitted over
 the hardware alone first (:func:`identify`); the sensitivities of e_k and S_k are central
-differences, for all parameters in one batched filter pass. The Fisher information of
-the innovations,
+differences, for all parameters in one batched filter pass. The Fisher information of the
+innovations,
 
     F_ij = sum_k de_k/dth_i de_k/dth_j / S_k + 1/2 dS_k/dth_i dS_k/dth_j / S_k^2,
 
@@ -76,7 +77,7 @@ from nms_nodes.science.perturbation import (coloured_ss, NoiseModel, poly_hold, 
 __all__ = ['AFTER_S', 'ALL', 'BEFORE_S', 'Bound', 'by_offset', 'Config', 'continuous_model',
            'data_window', 'derivative', 'design_bound', 'Discrete', 'discretize', 'Estimate',
            'expected_K_q', 'fisher_at', 'FREE', 'GRID', 'HARDWARE_FIRST', 'hold_values',
-           'identify', 'innovations', 'LOG_PARAMS', 'MEAN_S', 'MUST_BE_POSITIVE',
+           'identify', 'innovations', 'likelihoods', 'LOG_PARAMS', 'MEAN_S', 'MUST_BE_POSITIVE',
            'neg_log_likelihood', 'PRIOR_SD', 'rejection', 'scoring', 'START', 'summarize',
            'truth_values', 'UNITS', 'Window']
 
@@ -212,6 +213,23 @@ class Discrete:
 PRIOR_SD = (0.02, 0.02, 0.5, 0.02, 0.0, 0.0)
 
 
+def _stationary_covariance(Phi, Q, max_iter: int = 80):
+    """P = sum_k Phi^k Q Phi^kT (the solution of P = Phi P Phi^T + Q) by doubling: after k
+    steps the sum's first 2^k terms; a third of the Kronecker solve's cost for 6 states.
+    Raises FloatingPointError if it does not converge (Phi not stable)."""
+    P, A = Q.copy(), Phi.copy()
+    for _ in range(max_iter):
+        P = P + A @ P @ A.T
+        A = A @ A
+        A[np.abs(A) < 1e-150] = 0.0       # decayed fast modes: no denormal arithmetic
+        a = np.abs(A).max()
+        if not np.isfinite(a):
+            break
+        if a < 1e-9:                      # the next terms are below 1e-18 of P
+            return 0.5 * (P + P.T)
+    raise FloatingPointError('no stationary covariance')
+
+
 def discretize(p: dict, noise: NoiseModel, rate_hz: float, m_max: float = 40.0, *,
                prior_sd=PRIOR_SD) -> Discrete:
     """The estimation model at rate_hz; raises FloatingPointError if it is unstable (no
@@ -226,11 +244,7 @@ def discretize(p: dict, noise: NoiseModel, rate_hz: float, m_max: float = 40.0, 
     Q = van_loan(A, G, noise.w_intensity(m_max), h)
     if not np.all(np.isfinite(Phi)) or np.max(np.abs(np.linalg.eigvals(Phi))) >= 1.0:
         raise FloatingPointError('unstable model')
-    with warnings.catch_warnings():    # near tau_q -> 0 the Kronecker solve is warned of
-        warnings.simplefilter('ignore', linalg.LinAlgWarning)
-        P0 = linalg.solve_discrete_lyapunov(Phi, Q)
-    if not np.all(np.isfinite(P0)):
-        raise FloatingPointError('no stationary covariance')
+    P0 = _stationary_covariance(Phi, Q)
     P0 = 0.5 * (P0 + P0.T) + np.diag(np.square(prior_sd))
     return Discrete(Phi, Gamma, Q, C, D, noise.v_sd ** 2, P0, -np.linalg.solve(A, B))
 
@@ -284,6 +298,14 @@ def innovations(models: list[Discrete], win: Window, *, offset: bool = True,
                                  np.concatenate([x0, np.zeros_like(x0)]), C, Q, R, P, tol)
         return _remove_offset(e[:nb], e[nb:], S[:nb])
     return _filter_recursive(Phi, d, drive, x0, C, Q, R, P, tol)
+
+
+def likelihoods(models: list[Discrete], win: Window, *, offset: bool = True) -> np.ndarray:
+    """-log L (B,) of one window under several models, as
+    ``neg_log_likelihood(*innovations(models, win, offset=offset))`` but from the exact
+    filter's final sums, without its per-sample solves (for ranking many models)."""
+    return np.concatenate([_innovations_exact(models[i:i + _CHUNK], win, offset, True)
+                           for i in range(0, len(models), _CHUNK)])
 
 
 #: Models per batch of the exact filter (its arrays are 36 x N per model: beyond a few
@@ -341,7 +363,8 @@ def _cholesky_forward(A, B):
     return Y
 
 
-def _innovations_exact(models: list[Discrete], win: Window, offset: bool):
+def _innovations_exact(models: list[Discrete], win: Window, offset: bool,
+                       nll_only: bool = False):
     """Exact innovations (B, N) and variances of one window under several models, without
     a loop over time (:func:`innovations`).
 
@@ -353,7 +376,10 @@ def _innovations_exact(models: list[Discrete], win: Window, offset: bool):
     innovations of the data are those of eps, whose only unknown is the constant b:
     recursive least squares, i.e. cumulative sums of its information and of its score and
     a 6 x 6 Cholesky factor per sample, all vectorised. The same innovations as the
-    recursion, to rounding (tested against it and against the dense Gaussian)."""
+    recursion, to rounding (tested against it and against the dense Gaussian).
+
+    ``nll_only``: -log L (B,) alone, from the final sums (Woodbury: eps ~ N(g w, S I)),
+    without the per-sample solves."""
     nb, N = len(models), len(win)
     Phi = np.stack([m.Phi for m in models])
     Gam = np.stack([m.Gamma for m in models])
@@ -399,6 +425,14 @@ def _innovations_exact(models: list[Discrete], win: Window, offset: bool):
     g = c @ (E * np.sqrt(np.clip(lam, 0.0, None))[:, None, :])
     g = np.ascontiguousarray(np.transpose(g, (2, 0, 1)))       # (n, B, N)
     gs = g / Sss[:, None]
+    if nll_only:
+        info = np.eye(n) + np.einsum('ibk,jbk->bij', g, gs)                 # (B, n, n)
+        h = np.einsum('ibk,rbk->rbi', gs, er)                             # (r, B, n)
+        sol = np.linalg.solve(info[None], h[..., None])[..., 0]
+        quad = (np.einsum('rbk,qbk->rqb', er, er) / Sss
+                - np.einsum('rbi,qbi->rqb', h, sol))                      # (r, r, B)
+        fit = quad[0, 0] - (quad[0, 1] ** 2 / quad[1, 1] if offset else 0.0)
+        return 0.5 * (N * np.log(2 * np.pi * Sss) + np.linalg.slogdet(info)[1] + fit)
     # information on w before sample k, and the score of each row (and g itself)
     info = np.empty((n, n, nb, N))
     info[..., 0] = 0.0
@@ -550,6 +584,7 @@ class _Problem:
         self.log = np.array([n in LOG_PARAMS for n in self.free])
         self.scale = np.array([1.0 if lg else (abs(cfg.start.get(n, 1.0)) or 1.0)
                                for n, lg in zip(self.free, self.log)])
+        self._last = None       # (theta, e, S) of the last single evaluation
 
     def natural(self, phi) -> np.ndarray:
         return np.where(self.log, np.exp(np.where(self.log, phi, 0.0)), phi)
@@ -575,6 +610,16 @@ class _Problem:
             return None, None
         return e, S
 
+    def nlls(self, thetas):
+        """-log L of each parameter set (:func:`likelihoods`), or None if one of them is
+        impossible."""
+        try:
+            with np.errstate(over='raise', invalid='raise', divide='raise'):
+                nll = likelihoods(self.models(thetas), self.win)
+        except (FloatingPointError, np.linalg.LinAlgError, ValueError):
+            return None
+        return nll if np.all(np.isfinite(nll)) else None
+
     def evaluate(self, theta, derivatives: bool):
         """(nll, e, S, de (p, N), dS (p, N)); nll = inf for an impossible model (unstable:
         e.g. I_a, B_m or tau_q <= 0). Central differences, one-sided next to that edge."""
@@ -584,6 +629,7 @@ class _Problem:
             e, S = self._run([th])
             if e is None:
                 return np.inf, None, None, None, None
+            self._last = th.copy(), e, S
             return float(neg_log_likelihood(e[0], S[0])), e[0], S[0], None, None
         thetas = [th]
         for i, s in enumerate(steps):
@@ -591,7 +637,13 @@ class _Problem:
                 t = th.copy()
                 t[i] += sg * s
                 thetas.append(t)
-        e, S = self._run(thetas)
+        if self._last is not None and np.array_equal(self._last[0], th):
+            # the line search's accepted point: its filter pass is there already
+            e, S = self._run(thetas[1:])
+            if e is not None:
+                e, S = np.concatenate([self._last[1], e]), np.concatenate([self._last[2], S])
+        else:
+            e, S = self._run(thetas)
         if e is None:                       # some neighbour is impossible: one by one
             e0, S0 = self._run([th])
             if e0 is None:
@@ -621,9 +673,10 @@ def scoring(e, S, de, dS):
     return g, 0.5 * (F + F.T)
 
 
-def _lm(prob: _Problem, th, cfg: Config, max_iter: int):
-    """Levenberg-Marquardt on Fisher scoring from th: (th, nll, e, S, de, dS, it, ok)."""
-    nll, e, S, de, dS = prob.evaluate(th, True)
+def _lm(prob: _Problem, th, cfg: Config, max_iter: int, first=None):
+    """Levenberg-Marquardt on Fisher scoring from th: (th, nll, e, S, de, dS, it, ok);
+    ``first``: (nll, e, S, de, dS) at th if known."""
+    nll, e, S, de, dS = prob.evaluate(th, True) if first is None else first
     if not np.isfinite(nll):
         return th, np.inf, None, None, None, None, 0, False
     lam, it, converged = 1e-3, 0, False
@@ -680,9 +733,9 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
         combos = np.array(np.meshgrid(*grid.values())).reshape(len(keys), -1).T
         pts = [prob.coords([dict(zip(keys, c)).get(n, t) for n, t in zip(free, th0)])
                for c in combos]
-        e, S = prob._run(pts)
-        if e is not None:
-            order = np.argsort(neg_log_likelihood(e, S))
+        nll = prob.nlls(pts)
+        if nll is not None:
+            order = np.argsort(nll)
             starts += [pts[i] for i in order[:cfg.n_starts - 1]]
     hw = tuple(n for n in free if n in HARDWARE_FIRST)
     runs = []
@@ -703,7 +756,8 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
         raise IdentificationError(f'the start {dict(zip(free, th0))} gives no likelihood')
     th, nll, e, S, de, dS, it, converged = best
     if not converged:
-        th, nll, e, S, de, dS, it2, converged = _lm(prob, th, cfg, cfg.max_iter)
+        th, nll, e, S, de, dS, it2, converged = _lm(prob, th, cfg, cfg.max_iter,
+                                                    (nll, e, S, de, dS))
         it += it2
     g, F = scoring(e, S, de, dS)
     values = prob.natural(th)
