@@ -601,7 +601,7 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
     graph = GRAPHS[v['experiment']]
     absent = ['nms_controller'] if v.get('person') else []
     params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment'],
-                  'absent_nodes': absent}
+                  'absent_nodes': ','.join(absent)}
               for n in graph.node_names if n not in absent}
     for node, sec in v['nodes'].items():
         if node in absent:

@@ -20,7 +20,8 @@ from nms_nodes.science.emg import CHANNELS as EMG_CHANNELS
 from nms_nodes.science.models import ADMITTANCE, POSITION
 from nms_nodes.science.multisine import Multisine
 
-__all__ = ['arm_params', 'controller_params', 'delay_error', 'emg_source_args', 'emg_subject',
+__all__ = ['absent_nodes', 'arm_params', 'controller_params', 'delay_error', 'emg_source_args',
+           'emg_subject',
            'EXPERIMENTS', 'limb_setup', 'limb_subject',
            'hold_subject', 'i1_signal', 'i2_signal',
            'MIN_DELAY_SAMPLES', 'pilot_params', 'roll_params', 'servo_mode', 'Spec', 'SPECS',
@@ -52,8 +53,9 @@ EXPERIMENTS = ('roll_tracking', 'hardware_perturbation', 'virtual_limb')
 _EXP = ('experiment', Spec('string', 'the experiment whose graph the node joins (its topics '
                            'and its core)', choices=EXPERIMENTS, default='roll_tracking'))
 #: Nodes of the graph that do not run: a person takes their role.
-_ABSENT = ('absent_nodes', Spec('string[]', 'nodes of the graph not started (a person takes '
-                                'their role): their topics are not waited for', default=[]))
+_ABSENT = ('absent_nodes', Spec('string', 'nodes of the graph not started, comma-separated (a '
+                                'person takes their role): their topics are not waited for',
+                                default=''))
 
 
 def own_defaults(node: str) -> dict:
@@ -405,6 +407,11 @@ def emg_subject(v: dict) -> pt.ModelSubject:
                            emg_drive=full('emg_drive', pt.EMG_DRIVE),
                            cocontraction=v['cocontraction'], baseline_v=v['baseline_V'],
                            crossfeed=full('crossfeed', pt.CROSSFEED))
+
+
+def absent_nodes(v: dict) -> set[str]:
+    """The graph's nodes a node's ``absent_nodes`` parameter names."""
+    return {n.strip() for n in v.get('absent_nodes', '').split(',') if n.strip()}
 
 
 def limb_setup(v: dict, seed: int):

@@ -28,8 +28,8 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
-from nms_msgs_py import (CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC, STICK_STATE,
-                         topic_by_name, TOPICS)
+from nms_msgs_py import (ALL_NODE_NAMES, CONTROL_TOPIC, CORE_NODES, NODE_NAMES, STATUS_TOPIC,
+                         STICK_STATE, topic_by_name, TOPICS)
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes import node_params as NP
@@ -44,7 +44,8 @@ STICK_T = '/nms/stick/state'
 _TYPES = {'double': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
           'bool': ParameterType.PARAMETER_BOOL, 'string': ParameterType.PARAMETER_STRING,
           'double[]': ParameterType.PARAMETER_DOUBLE_ARRAY,
-          'int[]': ParameterType.PARAMETER_INTEGER_ARRAY}
+          'int[]': ParameterType.PARAMETER_INTEGER_ARRAY,
+          'string[]': ParameterType.PARAMETER_STRING_ARRAY}
 
 
 def node_class(name: str) -> type:
@@ -178,7 +179,7 @@ def _matched(graph, node):
 
 
 # ------------------------------------------------------------------------ parameters
-@pytest.mark.parametrize('name', _by_node(NODE_NAMES))
+@pytest.mark.parametrize('name', _by_node(ALL_NODE_NAMES))
 def test_parameters_declared_with_descriptors(ros, name):
     """A node declares exactly its node_params.SPECS, each read-only with its type,
     description and range (doubles and ints) or choices, at the embedded defaults (the

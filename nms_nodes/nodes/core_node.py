@@ -25,6 +25,7 @@ from nms_nodes.graph.roll_tracking import Blocker
 from nms_nodes.nodes.diagnostics import GcPauses, page_faults, Stats
 from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
+from nms_nodes.node_params import absent_nodes
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.sched import run_priority
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
@@ -104,7 +105,7 @@ class CoreNode(StatusReporter, Node):
 
     # ------------------------------------------------------------------ status
     def _matched(self) -> bool:
-        absent = set(self.values.get('absent_nodes', ()))
+        absent = absent_nodes(self.values)
         ok = all(self.pubs[tp.name].get_subscription_count()
                  >= len(set(tp.consumers) - absent) + 1 for tp in self.published)
         ok = ok and all(s.get_publisher_count() >= 1 for s in self.subs)

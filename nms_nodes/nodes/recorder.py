@@ -158,7 +158,7 @@ class RecorderNode(StatusReporter, Node):
         values = NP.validate(self.NODE, {k: declare(self, k, defaults[k], spec)
                                          for k, spec in NP.SPECS[self.NODE].items()})
         self.pace_topic = PACE_TOPICS.get(values['experiment'], PACE_TOPIC)
-        absent = set(values['absent_nodes'])  # a person in their role: no such topics
+        absent = NP.absent_nodes(values)  # a person in their role: no such topics
         self.topics = tuple(tp for tp in GRAPHS[values['experiment']].topics
                             if tp.publisher not in absent)
         self.typestore = get_typestore(Stores.ROS2_JAZZY)

@@ -31,21 +31,9 @@ def descriptor(spec: NP.Spec) -> ParameterDescriptor:
 
 
 def declare(node, key: str, default, spec: NP.Spec):
-    """Declare one parameter and return its value (lists as lists). An empty array default
-    is declared by its type (rclpy would take ``[]`` for a byte array) and reads as []."""
-    from rclpy.exceptions import ParameterUninitializedException
-    from rclpy.parameter import Parameter
-    if isinstance(default, list) and not default:
-        typed = {'string[]': Parameter.Type.STRING_ARRAY, 'double[]': Parameter.Type.DOUBLE_ARRAY,
-                 'int[]': Parameter.Type.INTEGER_ARRAY}[spec.type]
-        node.declare_parameter(key, typed, descriptor=descriptor(spec))
-        try:
-            value = node.get_parameter(key).value
-        except ParameterUninitializedException:
-            return []
-    else:
-        node.declare_parameter(key, default, descriptor=descriptor(spec))
-        value = node.get_parameter(key).value
+    """Declare one parameter with its descriptor and return its value (lists as lists)."""
+    node.declare_parameter(key, default, descriptor=descriptor(spec))
+    value = node.get_parameter(key).value
     return list(value) if isinstance(value, (list, tuple)) or hasattr(value, 'tolist') \
         else value
 
