@@ -405,14 +405,7 @@ def export(path: Path, out: Path) -> Path:
             return export_session(path, out)
         except AnalysisError as exc:
             raise BagError(str(exc))
-    recs = read_records(path)
-    if not recs:
-        raise BagError(f'{path}: no nms data topics in this bag')
-    spec = export_columns(recs)
-    try:
-        sig = signals_from_records(recs)
-    except RecordsError as exc:
-        raise BagError(f'{path}: {exc}')
+    recs, spec, sig = export_table(path)
     names = [c for c, _, _ in spec]
     units = column_units(spec)
     extra = {}
@@ -439,6 +432,19 @@ def export(path: Path, out: Path) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return out
+
+
+def export_table(path: Path) -> tuple[dict, tuple, dict]:
+    """(records by topic, export columns, {column: values}) of a bag: what ``nms bag
+    export`` and the pandas loader write; BagError (one line) if it has none."""
+    recs = read_records(Path(path))
+    if not recs:
+        raise BagError(f'{path}: no nms data topics in this bag')
+    spec = export_columns(recs)
+    try:
+        return recs, spec, signals_from_records(recs)
+    except RecordsError as exc:
+        raise BagError(f'{path}: {exc}')
 
 
 def _umask() -> int:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nms_nodes.errors import BagError, RecordsError
+from nms_nodes.errors import BagError
 
 __all__ = ['to_dataframe']
 
@@ -31,18 +31,9 @@ def to_dataframe(path):
     except ImportError:
         raise BagError('to_dataframe needs pandas, which is not installed (pip install '
                        'pandas; or use nms bag export to .npz/.csv)')
-    from nms_msgs_py import export_columns
-    from nms_msgs_py.convert import signals_from_records
-    from nms_nodes.bag import column_units, read_records
+    from nms_nodes.bag import column_units, export_table
     path = Path(path)
-    recs = read_records(path)
-    if not recs:
-        raise BagError(f'{path}: no nms data topics in this bag')
-    spec = export_columns(recs)
-    try:
-        sig = signals_from_records(recs)
-    except RecordsError as exc:
-        raise BagError(f'{path}: {exc}')
+    _, spec, sig = export_table(path)
     names = [c for c, _, _ in spec]
     df = pd.DataFrame({c: sig[c] for c in names}, columns=names)
     df.attrs['units'] = column_units(spec)
