@@ -347,19 +347,24 @@ def _steady_covariance(Phi, C, Q, R, max_iter: int = 80):
 
 def _cholesky_forward(A, B):
     """L^-1 B for the Cholesky factor L (L L^T = A) of symmetric positive definite
-    A (n, n, b, t) and B (n, m, b, t): vectorised over the trailing axes (a loop over n
-    only; LAPACK would cost microseconds per 6 x 6 system)."""
+    A (n, n, b, t) (its lower triangle is read) and B (n, m, b, t): vectorised over the
+    trailing axes (a loop over n only; LAPACK would cost microseconds per 6 x 6 system)."""
     n = A.shape[0]
-    L = np.zeros_like(A)
+    L = np.empty(A.shape)
     Y = np.empty(B.shape)
+    tmp = np.empty(A.shape[:1] + A.shape[2:])
     for j in range(n):
-        piv = A[j, j] - np.einsum('kbt,kbt->bt', L[j, :j], L[j, :j])
-        L[j, j] = np.sqrt(piv)
+        col = A[j:, j].copy()                 # left-looking: column j less the earlier ones
+        for k in range(j):
+            np.multiply(L[j:, k], L[j, k], out=tmp[:n - j])
+            col -= tmp[:n - j]
+        L[j, j] = np.sqrt(col[0])
         inv = 1.0 / L[j, j]
-        if j + 1 < n:
-            L[j + 1:, j] = (A[j + 1:, j] - np.einsum('ikbt,kbt->ibt', L[j + 1:, :j],
-                                                     L[j, :j])) * inv
-        Y[j] = (B[j] - np.einsum('kbt,kmbt->mbt', L[j, :j], Y[:j])) * inv
+        L[j + 1:, j] = col[1:] * inv
+        y = B[j].copy()
+        for k in range(j):
+            y -= L[j, k] * Y[k]
+        Y[j] = y * inv
     return Y
 
 
@@ -434,10 +439,13 @@ def _innovations_exact(models: list[Discrete], win: Window, offset: bool,
         fit = quad[0, 0] - (quad[0, 1] ** 2 / quad[1, 1] if offset else 0.0)
         return 0.5 * (N * np.log(2 * np.pi * Sss) + np.linalg.slogdet(info)[1] + fit)
     # information on w before sample k, and the score of each row (and g itself)
-    info = np.empty((n, n, nb, N))
-    info[..., 0] = 0.0
-    np.cumsum(g[:, None, :, :-1] * gs[None, :, :, :-1], axis=-1, out=info[..., 1:])
-    info[np.arange(n), np.arange(n)] += 1.0
+    info = np.empty((n, n, nb, N))                             # lower triangle only
+    for i in range(n):
+        for j in range(i + 1):
+            info[i, j, :, 0] = float(i == j)
+            np.cumsum(g[i, :, :-1] * gs[j, :, :-1], axis=-1, out=info[i, j, :, 1:])
+            if i == j:
+                info[i, i, :, 1:] += 1.0
     rhs = np.empty((n, len(rows) + 1, nb, N))
     rhs[:, 0] = g
     rhs[:, 1:, :, 0] = 0.0
