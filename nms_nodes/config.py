@@ -23,9 +23,9 @@ from nms_nodes.science import params as P
 from nms_nodes.science.multisine import SPEC_A6, WINDOW_S
 from nms_nodes.science.perturbation import OFFSET_FORCES_N
 
-__all__ = ['config_dir', 'default_node_parameters', 'Experiment', 'EXPERIMENT_KEYS',
-           'load_experiment', 'load_subject', 'load_yaml', 'node_parameters', 'parse_override',
-           'pick_domain_id', 'resolve_subject_path', 'write_params_file']
+__all__ = ['config_dir', 'default_node_parameters', 'Experiment', 'EXPERIMENT_KEYS', 'Host',
+           'load_experiment', 'load_subject', 'load_yaml', 'node_parameters', 'parse_host',
+           'parse_override', 'pick_domain_id', 'resolve_subject_path', 'write_params_file']
 
 
 def config_dir() -> Path:
@@ -266,6 +266,9 @@ EXPERIMENT_KEYS = {
                'nms_controller, is not started; the EMG comes from the amplifier: '
                'nodes.emg_acquisition.source=lsl, clock=realtime)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
+    'hosts': (dict, {}, None, 'where each node runs (node: local, netns:NAME or '
+              'ssh:[USER@]HOST; default local); any node off this host makes the '
+              'experiment discover on the subnet (docs/multihost.md)'),
 }
 #: Keys that belong to one experiment: set to another value in the other one's file, they
 #: are refused (they would be silently ignored); the defaults that differ.
@@ -373,8 +376,11 @@ def describe_keys() -> str:
         if typ is dict:
             continue
         allowed = (f'[{", ".join(map(str, rng))}]' if typ in (int, float) and rng
+                   else f'each in [{rng[0]}, {rng[1]}]' if typ is list and rng
                    else f'one of {", ".join(map(str, rng))}' if rng else 'any')
         lines.append(f'  {key} ({typ.__name__}, {allowed}, default {default!r}): {doc}')
+    lines.append(f'  hosts (mapping, node: host, or --set hosts.NODE=HOST; default {{}}): '
+                 f'{EXPERIMENT_KEYS["hosts"][3]}')
     lines.append('')
     lines.append('Node parameters (nodes: NODE: ros__parameters: KEY, or --set '
                  'nodes.NODE.KEY=VALUE); defaults of the default experiment:')
@@ -415,8 +421,15 @@ def _apply_override(values: dict, key: str, value) -> None:
             value = str(value)
         values[key] = value
         return
+    if parts[0] == 'hosts' and len(parts) == 2:
+        hosts = values.setdefault('hosts', {})
+        if not isinstance(hosts, dict):
+            raise ConfigError(f'--set {key}: hosts must be a mapping, got {hosts!r}')
+        hosts[parts[1]] = value
+        return
     if parts[0] != 'nodes' or len(parts) != 3:
-        raise ConfigError(f'--set {key}: nested keys are nodes.<node>.<parameter>')
+        raise ConfigError(f'--set {key}: nested keys are nodes.<node>.<parameter> and '
+                          f'hosts.<node>')
     nodes = values.setdefault('nodes', {})
     if not isinstance(nodes, dict):
         raise ConfigError(f'--set {key}: nodes must be a mapping, got {nodes!r}')
@@ -475,6 +488,7 @@ def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
                 or not isinstance(sec['ros__parameters'], dict):
             raise ConfigError(f'{where}: nodes.{node} must be a mapping with only '
                               f'ros__parameters:')
+    _validate_hosts(source, out, overridden)
     if 0 in out['signals'] or len(set(out['signals'])) != len(out['signals']):
         where = '--set' if 'signals' in overridden else source
         raise ConfigError(f'{where}: signals={out["signals"]} must be 1 and/or -1, each once')
@@ -486,6 +500,65 @@ def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
             raise ConfigError(f'{where}: {key}={out[key]} is not a whole number of '
                               f'{rate:g} Hz samples')
     return out
+
+
+# -------------------------------------------------------------------------- hosts
+LOCAL = 'local'
+# a namespace name as `ip netns add` takes it; a host as ssh takes it (no option, no space)
+_NETNS = re.compile(r'[A-Za-z0-9_.-]{1,64}')
+_SSH = re.compile(r'([A-Za-z0-9_.-]+@)?[A-Za-z0-9_.:\[\]-]+')
+
+
+@dataclass(frozen=True)
+class Host:
+    """A parsed host spec: ``kind`` 'local' | 'netns' | 'ssh', ``target`` the namespace
+    or ``[user@]host``."""
+
+    kind: str
+    target: str = ''
+
+    @property
+    def spec(self) -> str:
+        return LOCAL if self.kind == LOCAL else f'{self.kind}:{self.target}'
+
+    @property
+    def same_kernel(self) -> bool:
+        """The node's pid is the one this machine sees (signals, CPU placement, pdeathsig)."""
+        return self.kind != 'ssh'
+
+
+def parse_host(spec) -> Host:
+    """A node's host spec in ``hosts:``: ``local``, ``netns:NAME`` (a network namespace on
+    this machine) or ``ssh:[USER@]HOST`` (docs/multihost.md); ValueError saying why."""
+    if not isinstance(spec, str):
+        raise ValueError(f'must be a string (local, netns:NAME or ssh:[USER@]HOST), '
+                         f'got {spec!r}')
+    if spec == LOCAL:
+        return Host(LOCAL)
+    kind, _, target = spec.partition(':')
+    if kind == 'netns' and _NETNS.fullmatch(target):
+        return Host('netns', target)
+    if kind == 'ssh' and _SSH.fullmatch(target) and not target.startswith('-'):
+        return Host('ssh', target)
+    raise ValueError(f'{spec!r} is not local, netns:NAME or ssh:[USER@]HOST')
+
+
+def _validate_hosts(source: str, out: dict, overridden) -> None:
+    """``hosts``: known nodes, valid specs; the recorder writes the bag the orchestrator
+    reads, so it stays on this machine's file system (a namespace is fine)."""
+    names = GRAPHS[out['experiment']].node_names
+    for node, spec in out['hosts'].items():
+        where = '--set' if f'hosts.{node}' in overridden else source
+        if node not in names:
+            raise ConfigError(f'{where}: hosts: unknown node {node!r} (nodes of '
+                              f'{out["experiment"]}: {", ".join(names)})')
+        try:
+            host = parse_host(spec)
+        except ValueError as exc:
+            raise ConfigError(f'{where}: hosts.{node}: {exc}')
+        if node == 'recorder' and host.kind == 'ssh':
+            raise ConfigError(f'{where}: hosts.recorder={spec!r}: the recorder writes the '
+                              f'bags here, so it runs on this machine (local or netns:NAME)')
 
 
 def load_experiment(path: Path | str | None, overrides=()) -> Experiment:

@@ -8,6 +8,11 @@ Two paths, tried in this order:
 2. ROS: ``/nms/estop`` (JSON request) for a stick servo on another host, acknowledged by
    the stick's status on ``/nms/status``. A new DDS participant needs discovery first
    (0.25 s or 2.3 s measured on these machines), which is why the local port comes first.
+   This participant discovers on the subnet (``SUBNET``) whatever the experiment's own
+   range: it reaches a stick of this host's LOCALHOST experiments (on this host, both
+   ranges meet) and one on another host (or network namespace) of a multi-host experiment,
+   whose participants all discover on the subnet (docs/multihost.md). It never reaches an
+   experiment confined to another host's localhost.
 
 A long-lived client (``nms estop --watch``, the experimenter's view) holds both open, so a
 stop costs no start-up and no discovery. Importing this module loads no numpy and no rclpy:
@@ -91,7 +96,7 @@ class _RosPath:
 
     def __init__(self, domain_id: int):
         from nms_nodes.orchestrator.processes import ros_env
-        os.environ.update({k: v for k, v in ros_env(domain_id).items()
+        os.environ.update({k: v for k, v in ros_env(domain_id, discovery='SUBNET').items()
                            if k.startswith(('ROS_', 'RMW_'))})
         import rclpy
         from rclpy.experimental import EventsExecutor

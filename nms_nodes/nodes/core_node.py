@@ -152,6 +152,8 @@ class CoreNode(StatusReporter, Node):
             self._check_done()
         elif op == 'stop':
             self.stop_run(cmd)
+        elif op == 'ping':
+            self.answer_ping(cmd)
         elif op == 'shutdown':
             self.finished = True
             exit_deadline(self, TEARDOWN_S)

@@ -351,6 +351,8 @@ class RecorderNode(StatusReporter, Node):
             self.status('armed')
         elif op == 'go':
             self.status('running')
+        elif op == 'ping':
+            self.answer_ping(cmd)
         elif op == 'close':
             for tp, n in (cmd.get('planned') or {}).items():
                 if tp in self.logs:  # a session whose length was known only at its end

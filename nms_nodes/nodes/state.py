@@ -9,6 +9,7 @@ import time
 from std_msgs.msg import String
 
 from nms_msgs_py import STATUS_TOPIC
+from nms_nodes.nodes.process import EXPERIMENT_ENV
 from nms_nodes.nodes.qos import qos_profile
 
 __all__ = ['HEARTBEAT_S', 'StatusReporter']
@@ -41,7 +42,9 @@ class StatusReporter:
             self.state = state
         if state == 'error' and 'reason' in extra:
             self.reason = extra['reason']
+        # the experiment names this node's orchestrator where the pid cannot (another host)
         body = {'node': self.NODE, 'state': self.state, 'pid': os.getpid(),
+                'experiment': os.environ.get(EXPERIMENT_ENV),
                 'run': self.run['run'] if self.run else None, 'tick': self.status_tick(),
                 **extra}
         if self.state == 'error':
@@ -53,3 +56,10 @@ class StatusReporter:
             self._logged_state = body['state']
         self.status_pub.publish(String(data=json.dumps(body)))
         self._last_status = time.monotonic()
+
+    def answer_ping(self, cmd: dict):
+        """A clock probe (``ping``): the next status carries this host's wall-clock stamps
+        of its arrival and of the answer (ns) with the probe's own, for the orchestrator's
+        offset estimate (NTP-style, see ``orchestrator.experiment``)."""
+        t1 = time.time_ns()
+        self.status(pong={'t0': cmd.get('t0'), 't1': t1, 't2': time.time_ns()})

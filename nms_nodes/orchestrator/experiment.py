@@ -1,7 +1,8 @@
 """The orchestrator: starts, supervises and stops the node processes of an experiment.
 
 It replaces launch files (not available from PyPI). One experiment = one ROS domain with
-discovery limited to this host; every node is its own process with a generated
+discovery limited to this host, or to the subnet when a node runs on another host
+(``hosts``, docs/multihost.md); every node is its own process with a generated
 ``--params-file``; the orchestrator talks to them over ``/nms/control`` and ``/nms/status``.
 
 Every way a run can end early (a node's fault, a crash, a hang, Ctrl-C, SIGTERM, SIGHUP)
@@ -23,6 +24,7 @@ from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC
 from nms_nodes import config as C
 from nms_nodes import graph as G
 from nms_nodes.errors import ConfigError, ExperimentError
+from nms_nodes.orchestrator.hosts import host_clocks, multihost
 from nms_nodes.orchestrator.manifest import finalise_manifests, write_manifest
 from nms_nodes.orchestrator.placement import place, restore
 from nms_nodes.orchestrator.processes import (FASTDDS_PROFILE, kill_all, Proc, PROFILE_VARS,
@@ -35,6 +37,8 @@ SAFE_WAIT_S = 4.0    # longest wait for the stick to report itself braked to res
 LIMB_STOP_WAIT_S = 0.3  # the virtual limb's voided-trial record reaches the recorder
 LIMB_TRIAL_S = 4.5   # a virtual-limb trial's typical length (s), for the progress estimate
 CLOSE_WAIT_S = 5.0   # longest wait for the recorder to close the bag
+CLOCK_PROBES = 5     # clock probes per node before each run of a multi-host experiment
+PROBE_WAIT_S = 1.0   # longest wait for one probe's answers
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
@@ -84,6 +88,10 @@ class Orchestrator:
         self.executor = None
         self.cpus: dict = {}
         self._own_cpus: dict = {}
+        self.hosts: dict = {}
+        self.multihost = False
+        self.clocks: dict = {}  # host spec -> its clock against ours (manifest 'hosts')
+        self._probe = None      # the clock probe whose answers count (its t0)
 
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
@@ -95,7 +103,10 @@ class Orchestrator:
         self._check_sources()
         profile = self.out / 'params' / 'fastdds.xml'
         profile.write_text(FASTDDS_PROFILE)
-        env = ros_env(self.exp.values['domain_id'], profile)
+        self.hosts = self.exp.values['hosts']
+        self.multihost = multihost(self.hosts)
+        env = ros_env(self.exp.values['domain_id'], profile,
+                      'SUBNET' if self.multihost else 'LOCALHOST')
         os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                                'RMW_IMPLEMENTATION', *PROFILE_VARS)
                            if k in env})
@@ -104,9 +115,11 @@ class Orchestrator:
         old = {sig: signal.signal(sig, _interrupted) for sig in SIGNALS}
         try:
             self._start_ros()
-            self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id)
+            self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id,
+                               self.hosts)
             self._wait_ready()
-            pids = {n: p.popen.pid for n, p in self.procs.items()}
+            # a node over ssh runs on another machine's CPUs (its local pid is ssh's)
+            pids = {n: p.popen.pid for n, p in self.procs.items() if p.host.same_kernel}
             self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
                                               self.exp.values['clock'], pids)
             for r in range(1, len(self.ticks) + 1):
@@ -155,14 +168,21 @@ class Orchestrator:
             self.node = None
 
     def _on_status(self, msg):
+        t3 = time.time_ns()  # a clock probe's answer: its arrival, first
         try:
             st = json.loads(msg.data)
         except ValueError:
             return
         name = st.get('node')
-        # a node of that name but another process: another experiment on this domain
-        if name in self.procs and st.get('pid') == self.procs[name].popen.pid:
+        p = self.procs.get(name)
+        # a node of that name but another process: another experiment on this domain (a
+        # node over ssh has a pid of its host's: its experiment id says it is ours)
+        if p is not None and (st.get('pid') == p.popen.pid if p.host.same_kernel
+                              else st.get('experiment') == self.exp_id):
             st['received'] = time.monotonic()
+            pong = st.get('pong')
+            if isinstance(pong, dict) and pong.get('t0') == self._probe:
+                p.pongs.append((pong['t0'], pong['t1'], pong['t2'], t3))
             self.procs[name].status = st
             if 'safe' in st:
                 self.procs[name].safe = st['safe']
@@ -258,6 +278,7 @@ class Orchestrator:
             sim_total = setup.n_calibration / v['rate_hz'] + LIMB_TRIAL_S * len(setup.trials())
         bar = RunProgress(self.progress_mode, sim_total, f'run {r}/{total}')
         self.run_id, self.started_at = uuid.uuid4().hex, None
+        self.clocks = self._measure_clocks()
 
         def progress():
             tick = min((self.procs[c].status.get('tick') or 0) for c in self.core_nodes)
@@ -305,6 +326,26 @@ class Orchestrator:
                                      if len(lost) > 1 else ''))
         self.echo(self._run_line(r, m, bag, n, trial))
         return bag
+
+    def _measure_clocks(self) -> dict:
+        """Every host's clock against this one's (``hosts.host_clocks``), from
+        ``CLOCK_PROBES`` probes between runs (the recorder has no bag open: they are not
+        recorded). Hosts on one machine share its clock: not probed."""
+        if not self.multihost:
+            return {'local': {'nodes': list(self.procs), 'offset_ms': 0.0,
+                              'note': 'one machine: one clock'}}
+        for p in self.procs.values():
+            p.pongs = []
+        for _ in range(CLOCK_PROBES):
+            self._probe = t0 = time.time_ns()  # the probe's id: a late answer is not its
+            self._send(cmd='ping', t0=t0)
+            end = time.monotonic() + PROBE_WAIT_S
+            while time.monotonic() < end and any(not p.pongs or p.pongs[-1][0] != t0
+                                                 for p in self.procs.values()):
+                self._check_procs()
+                self._spin(0.005)
+        self._probe = None
+        return host_clocks(self.procs.values())
 
     def _blocks(self, n: int) -> tuple[dict, dict]:
         """Message blocks and planned records by topic of a run of ``n`` ticks."""
@@ -416,7 +457,7 @@ class Orchestrator:
     def _write(self, bag, r, seed, wall, **kw) -> dict:
         return write_manifest(bag, exp=self.exp, params=self.params, procs=self.procs, run=r,
                               seed=seed, wall=wall, cpus=self.cpus, run_id=self.run_id,
-                              started_at=self.started_at, **kw)
+                              started_at=self.started_at, hosts=self.clocks, **kw)
 
     def _spin_until_exited(self, timeout: float):
         end = time.monotonic() + timeout

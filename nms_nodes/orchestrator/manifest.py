@@ -38,12 +38,17 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
                    wall: float, cpus: dict, aborted: str | None = None,
                    aborted_at: float | None = None, run_id: str | None = None,
                    started_at: float | None = None, n_ticks: int | None = None,
-                   trial: dict | None = None) -> dict:
+                   trial: dict | None = None, hosts: dict | None = None) -> dict:
     v = exp.values
     n_ticks = exp.n_ticks if n_ticks is None else n_ticks
     rec = procs['recorder'].report
     nodes = {n: {'name': n, 'pid': p.popen.pid, 'exit_code': p.popen.poll(),
                  'stats': p.report.get('stats')} for n, p in procs.items()}
+    for n, p in procs.items():
+        host = getattr(p, 'host', None)  # an in-process stand-in (nms study) has none
+        nodes[n]['host'] = host.spec if host is not None else 'local'
+        if host is not None and not host.same_kernel:  # 'pid' is the local ssh's
+            nodes[n]['remote_pid'] = p.status.get('pid')
     topics = rec.get('topics', {}) if rec.get('run') == run else {}
     sim_s = n_ticks / v['rate_hz']
     for st in topics.values():
@@ -76,6 +81,9 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         'loop_timing': ((nodes['stick_servo']['stats'] or {}).get('period')
                         if 'stick_servo' in nodes else None),
         'cpus': cpus,
+        # where the nodes ran; each host's clock minus this one's (ms), measured before
+        # the run by the probe with the shortest round trip (docs/multihost.md)
+        'hosts': hosts or {},
         'aborted': aborted,
         'aborted_at': aborted_at,  # Unix time of the abort decision
         'faults': faults,

@@ -13,6 +13,7 @@ import time
 from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC
 from nms_nodes import config as C
 from nms_nodes.nodes.process import EXPERIMENT_ENV, PARENT_ENV
+from nms_nodes.orchestrator.hosts import Host, launcher, LOCAL, parse_host
 
 __all__ = ['FASTDDS_PROFILE', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'spawn']
 
@@ -36,11 +37,12 @@ FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
-def ros_env(domain_id: int, profile: Path | None = None) -> dict:
-    """Environment of the experiment's processes: its domain, localhost discovery, Fast DDS,
-    and nms' Fast DDS profile unless the user names one."""
+def ros_env(domain_id: int, profile: Path | None = None, discovery: str = 'LOCALHOST') -> dict:
+    """Environment of the experiment's processes: its domain, its discovery range
+    (LOCALHOST; SUBNET when a node runs on another host, see ``hosts``), Fast DDS, and nms'
+    Fast DDS profile unless the user names one."""
     env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE=discovery,
                RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
     env.pop('ROS_STATIC_PEERS', None)
     if profile is not None and not any(env.get(k) for k in PROFILE_VARS):
@@ -57,6 +59,8 @@ class Proc:
     report: dict = field(default_factory=dict)  # last end-of-run status (stats, topics)
     fault: dict = field(default_factory=dict)   # the status that reported an error
     safe: dict = field(default_factory=dict)    # the stick's latest safe-state report
+    host: Host = Host(LOCAL)
+    pongs: list = field(default_factory=list)   # clock probes: (t0, t1, t2, t3) ns
 
     def tail(self, n: int = 3) -> str:
         try:
@@ -66,23 +70,32 @@ class Proc:
         return ' | '.join(lines[-n:])
 
 
-def spawn(out: Path, names, params: dict, env: dict, experiment: str) -> dict[str, Proc]:
-    """Start one process per node with its generated ``--params-file`` and log; the node
-    follows this process' death and takes only commands of ``experiment``."""
-    env = {**env, PARENT_ENV: str(os.getpid()), EXPERIMENT_ENV: experiment}
+def spawn(out: Path, names, params: dict, env: dict, experiment: str,
+          hosts: dict | None = None) -> dict[str, Proc]:
+    """Start one process per node with its generated ``--params-file`` and log, on its host
+    (``hosts``: node -> spec, default local); the node takes only commands of
+    ``experiment`` and follows this process' death (over ssh: the end of its session)."""
+    base = {**env, EXPERIMENT_ENV: experiment}
+    profiles = {v for k, v in env.items() if k in PROFILE_VARS and Path(v).is_file()}
     procs = {}
     for name in names:
+        host = parse_host((hosts or {}).get(name, LOCAL))
         pfile = out / 'params' / f'{name}.yaml'
         C.write_params_file(pfile, name, params.get(name, {}))
         log = out / 'logs' / f'{name}.log'
         cmd = [sys.executable, '-m', f'nms_nodes.nodes.{name}', '--ros-args',
                '--params-file', str(pfile)]
+        # a node over ssh has another parent: it ends with its session instead
+        node_env = {**base, PARENT_ENV: str(os.getpid())} if host.same_kernel else base
+        files = {str(f): Path(f).read_text() for f in (pfile, *profiles)} \
+            if host.kind == 'ssh' else None
+        argv, node_env = launcher(host, cmd, node_env, files, f'/tmp/nms-{experiment}')
         with open(log, 'w') as f:
             # own session: a Ctrl-C at the terminal reaches the orchestrator only, which
             # then stops the nodes in order (the stick braked to rest first)
-            popen = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT,
+            popen = subprocess.Popen(argv, env=node_env, stdout=f, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, start_new_session=True)
-        procs[name] = Proc(name, popen, log)
+        procs[name] = Proc(name, popen, log, host=host)
     return procs
 
 

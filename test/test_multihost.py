@@ -1,0 +1,305 @@
+"""One experiment's nodes on several hosts (``hosts:``), the hosts stood in for by network
+namespaces joined by a veth pair: the stick servo and the arm plant in namespace A, the rest
+and the orchestrator in namespace B, one graph over UDP on the veth. The command lines of a
+node over ssh are checked by running their remote part here (ssh itself is not available
+to a test)."""
+
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from nms_msgs_py import TOPICS
+from nms_msgs_py import topic_by_name
+from nms_nodes import bag as B
+from nms_nodes import config as C
+from nms_nodes.errors import ConfigError
+from nms_nodes.graph import reference_simulation
+from nms_nodes.orchestrator.experiment import CLOCK_PROBES
+from nms_nodes.orchestrator.hosts import clock_sample, launcher, multihost, parse_host
+from nms_nodes.orchestrator.processes import spawn
+
+from test_estop import RELAXED, react_ns, safe_tail
+from test_safety import assert_no_orphans, finish, LONG, node_pids, wait_for
+
+SHORT = ('runs=1', 'run_in_s=0.5', 'measure_s=2.0')
+ON_A = ('stick_servo', 'arm_plant')
+# a new participant's discovery across the namespaces, on this loaded 2-CPU machine: up to
+# Fast DDS's 3 s announcement period (a LOCALHOST one finds its peers by unicast at once)
+ESTOP_TIMEOUT_S = 10.0
+
+
+# ------------------------------------------------------------------ host specs and launchers
+def test_host_specs_parse_and_bad_ones_are_refused():
+    assert parse_host('local').spec == 'local'
+    assert (parse_host('netns:lab_a').kind, parse_host('netns:lab_a').target) == \
+        ('netns', 'lab_a')
+    h = parse_host('ssh:pilot@display-pc.lab')
+    assert (h.kind, h.target, h.same_kernel) == ('ssh', 'pilot@display-pc.lab', False)
+    assert parse_host('netns:a').same_kernel
+    for bad in ('', 'netns:', 'netns:a b', 'ssh:-oProxyCommand=x', 'ssh:', 'docker:x', 3,
+                'ssh:a;rm'):
+        with pytest.raises(ValueError):
+            parse_host(bad)
+    assert not multihost({}) and not multihost({'arm_plant': 'local'})
+    assert multihost({'arm_plant': 'local', 'stick_servo': 'netns:a'})
+
+
+def test_hosts_key_is_validated_with_one_line_errors():
+    exp = C.load_experiment(None, ['hosts.stick_servo=netns:lab_a', 'hosts.recorder=local',
+                                   'domain_id=3'])
+    assert exp.values['hosts'] == {'stick_servo': 'netns:lab_a', 'recorder': 'local'}
+    assert C.load_experiment(None, ['domain_id=3']).values['hosts'] == {}
+    cases = {('hosts.stick=netns:a',): "--set: hosts: unknown node 'stick' (nodes of "
+             'roll_tracking: stick_servo, arm_plant, nms_controller, pilot_display, recorder)',
+             ('hosts.arm_plant=docker:a',): "--set: hosts.arm_plant: 'docker:a' is not local, "
+             'netns:NAME or ssh:[USER@]HOST',
+             ('hosts.recorder=ssh:lab',): "--set: hosts.recorder='ssh:lab': the recorder "
+             'writes the bags here, so it runs on this machine (local or netns:NAME)',
+             ('hosts.a.b=local',): '--set hosts.a.b: nested keys are '
+             'nodes.<node>.<parameter> and hosts.<node>',
+             ('hosts=3',): '--set: hosts must be a mapping, got 3'}
+    for sets, msg in cases.items():
+        with pytest.raises(ConfigError) as err:
+            C.load_experiment(None, [*sets, 'domain_id=3'])
+        assert str(err.value) == msg
+        assert '\n' not in str(err.value)
+    assert 'hosts (mapping, node: host' in C.describe_keys()
+
+
+def test_launchers_local_and_netns():
+    cmd, env = ['python', '-m', 'x'], {'A': '1'}
+    assert launcher(parse_host('local'), cmd, env) == (cmd, env)
+    assert launcher(parse_host('netns:lab_a'), cmd, env) == (
+        ['ip', 'netns', 'exec', 'lab_a', 'python', '-m', 'x'], env)
+
+
+def test_ssh_command_runs_the_node_with_its_files_and_environment(tmp_path):
+    """The remote half of an ssh launch (the one string ssh hands to the remote shell), run
+    by sh here: it writes the node's files under the remote directory and starts the
+    command there with the experiment's environment, odd characters intact."""
+    params = tmp_path / 'params' / 'arm_plant.yaml'
+    params.parent.mkdir()
+    text = "arm_plant:\n  ros__parameters:\n    note: \"it's $HOME; `x` \\\\ %s\"\n"
+    params.write_text(text)
+    profile = tmp_path / 'params' / 'fastdds.xml'
+    profile.write_text('<profiles/>\n')
+    probe = ('import os, sys; print(repr(open(sys.argv[1]).read())); '
+             'print(os.environ["ROS_DOMAIN_ID"], os.environ["NMS_EXPERIMENT"], '
+             'open(os.environ["FASTDDS_DEFAULT_PROFILES_FILE"]).read().strip(), '
+             'os.environ.get("NMS_PARENT_PID"), os.environ.get("SECRET"))')
+    cmd = [sys.executable, '-c', probe, str(params)]
+    env = {'ROS_DOMAIN_ID': '7', 'NMS_EXPERIMENT': 'e1', 'SECRET': 'local only',
+           'FASTDDS_DEFAULT_PROFILES_FILE': str(profile), 'NMS_PARENT_PID': '1'}
+    remote = tmp_path / 'remote'
+    argv, _ = launcher(parse_host('ssh:pilot@display-pc'), cmd, env,
+                       {str(params): text, str(profile): profile.read_text()}, str(remote))
+    assert argv[:-2] == ['ssh', '-tt', '-e', 'none', '-o', 'BatchMode=yes', '-o',
+                         'ServerAliveInterval=1', '-o', 'ServerAliveCountMax=3']
+    assert argv[-2] == 'pilot@display-pc'
+    res = subprocess.run(['sh', '-c', argv[-1]], capture_output=True, text=True, timeout=30,
+                         env={'PATH': os.environ['PATH']})
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert lines[0] == repr(text)            # the parameters, byte for byte, read there
+    # the experiment's variables, the profile written there; nothing else of this process
+    assert lines[1] == '7 e1 <profiles/> None None'
+    assert (remote / 'arm_plant.yaml').read_text() == text
+
+
+def test_spawn_leaves_a_node_over_ssh_no_parent_pid(tmp_path, monkeypatch):
+    """spawn starts ssh for a node over ssh (its parameters inside the command) and hands
+    it no NMS_PARENT_PID: that pid means nothing on another host, where the node would stop
+    at once (``die_with_parent``); it ends with its ssh session instead."""
+    started = []
+
+    class Popen:
+        def __init__(self, argv, env, **kw):
+            started.append((argv, env))
+            self.pid = 1
+    monkeypatch.setattr(subprocess, 'Popen', Popen)
+    (tmp_path / 'params').mkdir()
+    (tmp_path / 'logs').mkdir()
+    procs = spawn(tmp_path, ['arm_plant', 'recorder'], {'arm_plant': {'experiment':
+                                                                      'roll_tracking'}},
+                  {'ROS_DOMAIN_ID': '5'}, 'e9', {'arm_plant': 'ssh:lab-pc'})
+    (ssh, ssh_env), (local, local_env) = started
+    assert ssh[0] == 'ssh' and ssh[-2] == 'lab-pc' and 'NMS_PARENT_PID' not in ssh[-1]
+    assert 'NMS_EXPERIMENT=e9' in ssh[-1] and '/tmp/nms-e9/arm_plant.yaml' in ssh[-1]
+    assert 'ros__parameters' in ssh[-1]  # the parameters travel in the command
+    assert local[0] == sys.executable and local_env['NMS_PARENT_PID'] == str(os.getpid())
+    assert procs['arm_plant'].host.kind == 'ssh' and procs['recorder'].host.kind == 'local'
+
+
+def test_clock_sample_is_ntp_exact_for_symmetric_legs():
+    """offset = other clock - ours exactly when both legs take as long; otherwise its error
+    is half their difference, never more than half the round trip."""
+    offset, leg, hold = 3_000_000, 400_000, 50_000  # ns
+    t0 = 10 ** 18
+    t1 = t0 + leg + offset
+    t2 = t1 + hold
+    t3 = t2 - offset + leg
+    assert clock_sample(t0, t1, t2, t3) == (2 * leg, offset)
+    slow_back = 900_000
+    rtt, est = clock_sample(t0, t1, t2, t2 - offset + slow_back)
+    assert rtt == leg + slow_back
+    assert est == offset - (slow_back - leg) / 2 and abs(est - offset) <= rtt / 2
+
+
+# ------------------------------------------------------------------ two namespaces
+def _ip(*args, check=True):
+    return subprocess.run(['ip', *args], capture_output=True, text=True, timeout=10,
+                          check=check)
+
+
+@pytest.fixture
+def two_hosts():
+    """Namespaces A and B joined by a veth pair (names and subnet unique to this test
+    run), loopback up, multicast routed over the veth; every process left in them and
+    the namespaces themselves removed at the end."""
+    if os.geteuid() != 0:
+        pytest.skip('multi-host test: needs root for ip netns (CI runs as root)')
+    tag = f'{os.getpid() % 100000}{int(time.monotonic() * 1000) % 1000:03d}'
+    a, b = f'nmsA{tag}', f'nmsB{tag}'
+    va, vb = f'nv{tag}a', f'nv{tag}b'
+    net = f'10.{200 + os.getpid() % 50}.{int(tag) % 250}'
+    made = []
+    try:
+        for ns in (a, b):
+            res = _ip('netns', 'add', ns, check=False)
+            if res.returncode:
+                pytest.skip(f'multi-host test: ip netns add not permitted here '
+                            f'({res.stderr.strip()})')
+            made.append(ns)
+        _ip('link', 'add', va, 'type', 'veth', 'peer', 'name', vb)
+        for ns, dev, ip in ((a, va, 1), (b, vb, 2)):
+            _ip('link', 'set', dev, 'netns', ns)
+            _ip('-n', ns, 'addr', 'add', f'{net}.{ip}/24', 'dev', dev)
+            _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            _ip('-n', ns, 'link', 'set', dev, 'up')
+            # DDS discovery is multicast (239.255.0.1): routed over the veth
+            _ip('-n', ns, 'route', 'add', '224.0.0.0/4', 'dev', dev)
+        yield {'A': a, 'B': b, 'veth_a': va}
+    finally:
+        for ns in made:
+            pids = _ip('netns', 'pids', ns, check=False).stdout.split()
+            for pid in pids:  # only processes this test started live in its namespaces
+                try:
+                    os.kill(int(pid), 9)
+                except (ProcessLookupError, ValueError):
+                    pass
+            _ip('netns', 'del', ns, check=False)
+
+
+def _tx_bytes(ns: str, dev: str) -> int:
+    stats = json.loads(_ip('-n', ns, '-j', '-s', 'link', 'show', dev).stdout)
+    return int(stats[0]['stats64']['tx']['bytes'])
+
+
+def _in(ns: str, *cmd) -> list:
+    return ['ip', 'netns', 'exec', ns, *cmd]
+
+
+def _experiment(out: Path, domain_id: int, hosts: dict, *sets) -> list:
+    args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(out),
+            '--set', f'domain_id={domain_id}']
+    for s in (*sets, *(f'hosts.{n}=netns:{h}' for n, h in hosts.items())):
+        args += ['--set', s]
+    return args
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_two_host_experiment_records_one_bag(two_hosts, tmp_path, domain_id):
+    """The orchestrator in B, the stick and the arm in A: one bag with every topic, no
+    record lost, each topic's planned count, the data bit for bit the in-process
+    reference's; host A's clock measured against B's (the same kernel clock here: its
+    offset within the probes' error); the stick's and the arm's data crossed the veth."""
+    tx0 = _tx_bytes(two_hosts['A'], two_hosts['veth_a'])
+    cmd = _in(two_hosts['B'], *_experiment(tmp_path, domain_id,
+                                           {n: two_hosts['A'] for n in ON_A}, *SHORT))
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in tmp_path.glob('run*')) == ['run01']
+    bag = tmp_path / 'run01'
+    m = B.manifest(bag)
+    assert m['records_lost'] == 0 and not m['aborted']
+    for tp in TOPICS:
+        st = m['topics'][tp.name]
+        assert st['count'] == st['expected'] == tp.records_per_run(m['n_ticks']), tp.name
+    assert {n: v['host'] for n, v in m['nodes'].items()} == {
+        **{n: f'netns:{two_hosts["A"]}' for n in ON_A},
+        **{n: 'local' for n in ('nms_controller', 'pilot_display', 'recorder')}}
+    assert all(v['exit_code'] == 0 for v in m['nodes'].values()), m['nodes']
+    a = m['hosts'][f'netns:{two_hosts["A"]}']
+    assert a['nodes'] == list(ON_A) and a['samples'] >= CLOCK_PROBES
+    assert abs(a['offset_ms']) < 5.0 and 0.0 < a['round_trip_ms'] < 100.0, a
+    assert abs(a['offset_ms']) <= a['round_trip_ms'] / 2  # the same clock: within its bound
+    local = m['hosts']['local']
+    assert local['samples'] >= CLOCK_PROBES and abs(local['offset_ms']) < 5.0
+    ref = reference_simulation(m['config']['node_parameters'], m['n_ticks'], m['seed'],
+                               m['config']['experiment']['block_ticks'])
+    got = B.read_records(bag)
+    assert set(ref) == set(got) == {tp.name for tp in TOPICS}
+    for topic, r in ref.items():
+        assert r.shape == (topic_by_name(topic).records_per_run(m['n_ticks']),
+                           topic_by_name(topic).layout.size), topic
+        np.testing.assert_array_equal(got[topic], r, err_msg=topic)
+    # over the network, not shared memory: A sent at least what the recorder got from it
+    from_a = sum(m['topics'][t]['bytes'] for t in ('/nms/stick/state', '/nms/arm/state'))
+    assert _tx_bytes(two_hosts['A'], two_hosts['veth_a']) - tx0 >= from_a
+    print(f'host A clock offset {a["offset_ms"] * 1e3:.1f} us, round trip '
+          f'{a["round_trip_ms"]:.3f} ms ({a["samples"]} probes)')
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_estop_from_the_orchestrators_host_stops_a_stick_on_another(two_hosts, tmp_path,
+                                                                    domain_id):
+    """nms estop in B, the stick servo in A (its local port, a socket of A's namespace, is
+    out of reach): the stop goes over /nms/estop, the stick acknowledges, brakes to rest on
+    the wire, and the run ends with the reason, the braking in the bag.
+
+    The loop nodes run at normal priority (rt_priority=0): with four SCHED_FIFO loop nodes
+    on the two CPUs that both "hosts" share here, the new participant's discovery took ~10 s
+    (docs/multihost.md); separate hosts do not share their CPUs."""
+    cmd = _in(two_hosts['B'], *_experiment(tmp_path, domain_id,
+                                           {n: two_hosts['A'] for n in ON_A}, *LONG,
+                                           'clock=realtime', 'rt_priority=0', *RELAXED))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        def recording():
+            assert proc.poll() is None, proc.communicate()
+            return len(node_pids(tmp_path)) == 5 and sum(
+                f.stat().st_size for f in (tmp_path / 'run01').glob('*.mcap')) >= 300_000
+        wait_for(recording, 90, 'the run to be recording')
+        reason = 'multi-host stop'
+        res = subprocess.run(_in(two_hosts['B'], sys.executable, '-m', 'nms_nodes.cli',
+                                 'estop', '--domain-id', str(domain_id), '--reason', reason,
+                                 '--timeout', str(ESTOP_TIMEOUT_S)),
+                             capture_output=True, text=True, timeout=30)
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert 'acknowledged' in res.stdout and 'via /nms/estop' in res.stdout, res.stdout
+        print(res.stdout.strip())
+        rc, err = finish(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 1 and f'emergency stop: {reason}' in err, err
+    bag = tmp_path / 'run01'
+    m = B.manifest(bag)
+    assert m['estop']['request_reason'] == reason and m['safe_state']['at_rest']
+    # normal scheduling (see above): the braking's pace is not this test's subject
+    safe_tail(bag, 'realtime', paced=False)
+    # the request is stamped before the new participant's discovery, which is most of this
+    after = react_ns(bag, m['estop']['request_stamp_ns'], paced=False)
+    assert 0 < after < ESTOP_TIMEOUT_S * 1e9, f'{after / 1e6:.1f} ms to the safe state'
+    assert_no_orphans(tmp_path)
+    print(f'e-stop across hosts: {after / 1e6:.1f} ms from the request (discovery '
+          f'included) to the first safe sample')
