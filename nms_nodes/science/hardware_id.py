@@ -65,10 +65,9 @@ without Fisher scoring, and brings pandas and patsy; it is not a dependency.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-import warnings
 
 import numpy as np
-from scipy import fft, linalg, signal
+from scipy import fft, signal
 
 from nms_nodes.errors import IdentificationError
 from nms_nodes.science.params import ArmParams, RATE_HZ
