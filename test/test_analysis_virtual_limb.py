@@ -339,7 +339,7 @@ def test_cli_writes_results_figures_and_summaries(tmp_path, study, capsys):
 
 @pytest.mark.parametrize('case,msg', [
     ('missing', 'no such file or directory'),
-    ('empty', 'no .npz session file'),
+    ('empty', 'no session (.npz file or virtual-limb bag)'),
     ('all bad', 'no session could be analysed: 1 skipped'),
 ])
 def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, study, case, msg):
