@@ -178,7 +178,37 @@ def table(key: str, exp, res: dict, sim: dict, wall_id: float) -> tuple[list[str
                      f'{t["cr_sd"]:.3g} | {ratio:.2f} | {lo:.2f}-{hi_:.2f} |')
         verdict[p] = {'rel': rel, 'ratio': ratio, 'truth': tv[p], 'mean': t['mean'],
                       'sigma': t['sigma'], 'cr_sd': t['cr_sd'], 'n': t['n']}
+    lines += per_recording(res, tv)
     return lines, verdict
+
+
+def per_recording(res: dict, tv: dict, names=('K_q', 'tau_q')) -> list[str]:
+    """What one recording says of K_q and tau_q: the median estimate and the median of
+    each recording's own Cramer-Rao sd against the truth (a bound near or above the value:
+    the parameter is not determined by one recording, the estimates are heavy-tailed and
+    their mean and sigma say nothing)."""
+    acc = [r for r in res['recordings'] if r['status'] == 'accepted']
+    out = []
+    for p in names:
+        v = np.array([r['estimates'][p]['value'] for r in acc])
+        sd = np.array([r['estimates'][p]['cramer_rao_sd'] for r in acc])
+        q1, q3 = np.percentile(v, [25, 75])
+        out.append(f'{p} per recording: median {np.median(v):.3g} (truth {tv[p]:.3g}, '
+                   f'quartiles {q1:.3g}-{q3:.3g}); its own CR sd: median {np.median(sd):.3g} '
+                   f'= {np.median(sd) / tv[p]:.2g} x the truth, above half the truth in '
+                   f'{np.mean(sd > 0.5 * tv[p]):.0%} of the recordings')
+    return out
+
+
+def tabulate(base: Path, keys) -> None:
+    """The per-recording lines again from a kept run's results (``--keep DIR``)."""
+    for i, key in enumerate(keys):
+        res = base / f'session_{key}.json'
+        if not res.exists():
+            continue
+        exp, _ = experiment(key, 1, 0, base)
+        print(f'subject {key}:')
+        print('\n'.join(per_recording(json.loads(res.read_text()), truth(exp))))
 
 
 def main():
@@ -190,7 +220,12 @@ def main():
     ap.add_argument('--tests', type=int, default=130)
     ap.add_argument('--keep', help='write the sessions here (kept) instead of a temporary '
                     'directory')
+    ap.add_argument('--tabulate', metavar='DIR', help="no simulation: the per-recording "
+                    "K_q and tau_q lines from a kept run's results in DIR")
     a = ap.parse_args()
+    if a.tabulate:
+        tabulate(Path(a.tabulate), a.subjects)
+        return
     print(f'{time.strftime("%Y-%m-%d %H:%M")}, load average '
           f'{" ".join(f"{x:.2f}" for x in os.getloadavg())}, {os.cpu_count()} cores')
     misses = []
