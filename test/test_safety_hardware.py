@@ -207,3 +207,30 @@ def test_ctrl_c_during_the_test_signal_brings_the_stick_to_rest(tmp_path, domain
         assert 'Traceback' not in text and 'FATAL' not in text, (log.name, text[-2000:])
     assert 'ABORTED' in B.info(bag)
     assert_no_orphans(tmp_path)
+
+
+def test_an_estop_with_no_run_going_ends_the_session(tmp_path, domain_id, stick_status):
+    """An e-stop right after a run has ended (the stick braked and holding, the next run
+    about to start) is latched: no further run starts, the session ends with its reason
+    (exit 1), the run's manifest records the request, and nms estop says no run was going.
+    (It used to be acknowledged while the session went on.)"""
+    from nms_nodes.estop import send_estop
+    proc = start_hw(tmp_path, domain_id, 'calibration_moments_nm=[0.0, 0.0]',
+                    'calibration_hold_s=1.0')
+    try:
+        stick_status.wait(proc, lambda st: st.get('run') == 1 and st.get('state') == 'done',
+                          'run 1 done')
+    except BaseException:
+        stop(proc)
+        raise
+    res = send_estop(domain_id, 'between runs')
+    assert 'no run going' in res.text(), res.text()
+    rc, err = finish(proc)
+    assert rc == 1 and 'emergency stop: between runs (no run going)' in err, err
+    assert err.count('\n') == 1, err
+    runs = sorted(p.name for p in tmp_path.glob('run*'))
+    assert 'run03' not in runs, runs        # the test never started
+    m = B.manifest(tmp_path / runs[-1])
+    assert 'between runs' in m['aborted']
+    assert m['estop']['no_run_going'] and 'between runs' in m['estop']['request_reason']
+    assert_no_orphans(tmp_path)

@@ -154,10 +154,12 @@ class PerturbationStickCore(rt.StickCore):
             self.x_cmd[:] = 0.0
         self.test_signal = pt.spec_test_signal(self.sign) if not hold else None
 
-    def _switch(self):
-        """Before tick k's record: the mode of step k."""
+    def _switch(self) -> bool:
+        """At a switch tick k (the test signal's first and last): the servo of step k, which
+        record k advertises (the arm integrates step k with it). Returns whether it
+        switched."""
         if self.trial.kind == 'calibration' or self.safe_state:
-            return
+            return False
         k, h = self.k, self.run.h
         if k == self.start_tick:
             x0, t0, sig = float(self.x[0]), k * h, self.test_signal
@@ -168,6 +170,9 @@ class PerturbationStickCore(rt.StickCore):
         elif k == self.stop_tick:
             self.servo, self.step_map, self.u = self.admittance
             self.mode = ADMITTANCE
+        else:
+            return False
+        return True
 
     def start(self):
         self._switch()
@@ -176,7 +181,8 @@ class PerturbationStickCore(rt.StickCore):
     def offer(self, topic: str, rec: np.ndarray):
         k = self.k
         out = super().offer(topic, rec)
-        self._switch()
+        if self._switch():  # record k + 1 goes out with the servo of its step
+            out = [(STICK_T, self._record())]
         t = self.trial
         pstate = np.array([k, k * self.run.h, self.phase[k],
                            self.x_cmd[k] if self.phase[k] in (1, 3) else np.nan,

@@ -38,7 +38,7 @@ from std_msgs.msg import Int64, String
 from std_srvs.srv import Trigger
 
 from nms_msgs_py import ESTOP_TOPIC, estop_socket, LOCKSTEP_WINDOW, RECORDER_PROGRESS_TOPIC
-from nms_nodes.nodes.core_node import CoreNode
+from nms_nodes.nodes.core_node import CoreNode, for_me
 from nms_nodes.nodes.process import run
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.sched import batch_priority
@@ -96,6 +96,7 @@ class StickServoNode(CoreNode):
         self.gate = False
         self.recorded = 0
         self.tail: SafeTail | None = None
+        self.latched: dict | None = None  # an e-stop with no run going: no run starts
         self.run_core = None
         self.last_input = time.monotonic()
         self.last_input_ns = time.time_ns()
@@ -133,6 +134,20 @@ class StickServoNode(CoreNode):
         return super()._matched() and self.progress_sub.get_publisher_count() >= 1
 
     # ----------------------------------------------------------------- run
+    def _control(self, msg):
+        # a latched stop refuses every new run (the orchestrator ends the session on it)
+        if self.latched is not None:
+            try:
+                cmd = json.loads(msg.data)
+            except ValueError:
+                cmd = None
+            if isinstance(cmd, dict) and cmd.get('cmd') == 'prepare' \
+                    and for_me(cmd, self.NODE):
+                self.status('error', reason=f'stick_servo: {self.latched["reason"]} '
+                            f'(latched: no run starts)', estop=self.latched)
+                return
+        super()._control(msg)
+
     def prepare(self, cmd):
         self.realtime = cmd.get('clock') == 'realtime'
         self.gate = bool(cmd.get('pace_by_recorder')) and not self.realtime
@@ -340,7 +355,7 @@ class StickServoNode(CoreNode):
                        'was_running': was_running,
                        'run': self.run['run'] if self.run else None,
                        'first_safe_ns': (self.tail.info.get('first_safe_ns')
-                                         if self.tail else None)}
+                                         if self.tail and was_running else None)}
                 try:
                     self.estop_port.sendto(json.dumps(ack).encode(), addr)
                 except OSError:  # the client has gone
@@ -352,13 +367,18 @@ class StickServoNode(CoreNode):
         stopped."""
         request = {'received_ns': time.time_ns(), **(request or {})}
         request['stamp_ns'] = request.get('stamp_ns') or request['received_ns']
-        if self.tail is not None:
-            return True  # already safe
+        if self.tail is not None and self.tail.reason is not None:
+            return True  # a stop in force: already safe
         core = self.core
-        if core is None:
-            self.status(self.state, event='estop-idle', reason=reason,
-                        estop={'request_stamp_ns': request['stamp_ns'],
-                               'source': request.get('source')})
+        if core is None or self.tail is not None:
+            # no run going (before the first, between runs, or braking after a run's
+            # normal end): the stick holds already; the stop is latched, so that the
+            # orchestrator ends the session instead of starting the next run
+            self.latched = {'reason': reason, 'request_stamp_ns': request['stamp_ns'],
+                            'source': request.get('source')}
+            self.get_logger().error(f'{reason} (no run going): latched, no run starts')
+            self.status('error', reason=f'stick_servo: {reason} (no run going)',
+                        event='estop-idle', estop=self.latched)
             return False
         self._start_tail(core, reason, request)
         self.get_logger().error(f'{reason}: first safe sample '

@@ -88,7 +88,7 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         'aborted_at': aborted_at,  # Unix time of the abort decision
         'faults': faults,
         'safe_state': safe,        # the stick's safe state on the wire, if it entered it
-        'estop': _estop(safe),
+        'estop': _estop(safe) or _latched(stick),
         'config': {'experiment': v, 'subject': exp.subject_values,
                    'subject_file': str(exp.subject_path),
                    'experiment_file': str(exp.source) if exp.source else None,
@@ -108,6 +108,17 @@ def _measurement(v: dict, trial: dict | None) -> dict:
         return {'start_s': 0.0, 'duration_s': trial['hold_s']}
     from nms_nodes.science.perturbation import TEST_S
     return {'start_s': trial['run_in_s'], 'duration_s': TEST_S}
+
+
+def _latched(stick) -> dict | None:
+    """An emergency stop that came with no run going (the stick held already): its
+    record, from the stick's fault report."""
+    est = (getattr(stick, 'fault', None) or {}).get('estop') if stick is not None else None
+    if not est:
+        return None
+    return {'request_reason': est.get('reason'), 'source': est.get('source'),
+            'request_stamp_ns': est.get('request_stamp_ns'), 'first_safe_ns': None,
+            'react_ms': None, 'no_run_going': True}
 
 
 def _estop(safe: dict | None) -> dict | None:
