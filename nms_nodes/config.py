@@ -7,6 +7,7 @@ the value; nothing is started before the whole configuration has been validated.
 from __future__ import annotations
 
 import copy
+import json
 from dataclasses import dataclass
 import math
 import os
@@ -262,6 +263,10 @@ EXPERIMENT_KEYS = {
                         'not leave the start circle this long after it is freed is voided'),
     'stop_timeout_s': (float, 10.0, (0.1, 600.0), 'virtual_limb: a trial whose limb does not '
                        'stop this long after leaving is voided'),
+    'replay': (str, '', None, 'roll_tracking: a recorded run (DIR/runNN) whose pilot moments '
+               '(/nms/arm/state) are played into the stick servo instead of running the arm, '
+               'controller and pilot (DUECA-style replay: one run, as long as the recorded '
+               'one)'),
     'person': (bool, False, None, 'virtual_limb: a person is the subject (the model subject, '
                'nms_controller, is not started; the EMG comes from the amplifier: '
                'nodes.emg_acquisition.source=lsl, clock=realtime)'),
@@ -273,7 +278,7 @@ EXPERIMENT_KEYS = {
 #: Keys that belong to one experiment: set to another value in the other one's file, they
 #: are refused (they would be silently ignored); the defaults that differ.
 ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'disturbance_i1',
-                                             'disturbance_i2')},
+                                             'disturbance_i2', 'replay')},
             **{k: 'hardware_perturbation' for k in ('offsets_n', 'signals', 'repetitions',
                                                      'calibration_moments_nm',
                                                      'calibration_hold_s', 'run_out_s')},
@@ -281,6 +286,23 @@ ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'dis
                                             'calib_settle_s', 'calib_rest_s', 'calib_gap_s',
                                             'calib_mvc_s', 'calib_mvc_rest_s',
                                             'leave_timeout_s', 'stop_timeout_s')}}
+#: A replay runs the stick servo (and the recorder) only.
+REPLAY_ABSENT = ('arm_plant', 'nms_controller', 'pilot_display')
+REPLAY_WATCHDOG_S = 30.0  # lock-step watchdog of a replay's stick (the player's discovery)
+
+
+def replay_ticks(bag: str) -> int:
+    """Ticks of the recorded run a replay plays (ConfigError: not a roll-tracking run)."""
+    m = Path(bag) / 'manifest.json'
+    try:
+        data = json.loads(m.read_text())
+        if data.get('experiment') != 'roll_tracking':
+            raise ValueError(f'a {data.get("experiment")} run')
+        return int(data['n_ticks'])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f'replay={bag}: not a recorded roll-tracking run ({exc})')
+
+
 #: The virtual-limb keys every node of its graph gets (they must agree).
 LIMB_TIMING = ('calib_settle_s', 'calib_rest_s', 'calib_gap_s', 'calib_mvc_s',
                'calib_mvc_rest_s', 'leave_timeout_s', 'stop_timeout_s')
@@ -311,7 +333,10 @@ class Experiment:
 
     @property
     def absent(self) -> tuple[str, ...]:
-        """The graph's nodes a person replaces (not started)."""
+        """The graph's nodes not started: a person takes the model subject's role, or a
+        replay's recorded pilot moments stand in for the arm, controller and pilot."""
+        if self.values.get('replay'):
+            return REPLAY_ABSENT
         return ('nms_controller',) if self.values.get('person') else ()
 
     @property
@@ -325,7 +350,10 @@ class Experiment:
 
     @property
     def n_ticks(self) -> int:
-        """Ticks of a roll-tracking run (a stick-perturbation run's: ``trials()``)."""
+        """Ticks of a roll-tracking run (a stick-perturbation run's: ``trials()``; a
+        replay's: the recorded run's)."""
+        if self.values.get('replay'):
+            return replay_ticks(self.values['replay'])
         return int(round((self.values['run_in_s'] + self.values['measure_s'])
                          * self.values['rate_hz']))
 
@@ -571,6 +599,9 @@ def load_experiment(path: Path | str | None, overrides=()) -> Experiment:
         _apply_override(data, key, value)
         overridden.add(key)
     values = _validate_values(where, data, frozenset(overridden))
+    if values['replay']:
+        replay_ticks(values['replay'])  # a recorded roll-tracking run, or one line
+        values['runs'] = 1  # one recorded run, replayed once
     if values['domain_id'] < 0:
         values['domain_id'] = pick_domain_id()
     stick = P.StickParams.from_table(values['stick'], lever=values['lever_m'])
@@ -672,7 +703,8 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             emg_gain_V=[sub['emg_gain_v']], emg_drive=[1.0], crossfeed=[0.0],
             baseline_V=sub['emg_baseline_v'], cardiac=False)
     graph = GRAPHS[v['experiment']]
-    absent = ['nms_controller'] if v.get('person') else []
+    absent = list(REPLAY_ABSENT) if v.get('replay') else \
+        ['nms_controller'] if v.get('person') else []
     params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment'],
                   'absent_nodes': ','.join(absent)}
               for n in graph.node_names if n not in absent}
@@ -686,6 +718,10 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
                                   f'{", ".join(params[node])})')
             params[node][key] = value
     e = params.get('emg_acquisition')
+    if v.get('replay') and 'lockstep_watchdog_s' not in v['nodes'].get(
+            'stick_servo', {}).get('ros__parameters', {}):
+        # the player is a new participant: its discovery takes seconds, not a fault
+        params['stick_servo']['lockstep_watchdog_s'] = REPLAY_WATCHDOG_S
     if v.get('person') and e is not None and e['source'] == 'model':
         src = str(exp.source) if exp.source else 'defaults'
         raise ConfigError(f'{src}: person=true needs the EMG of the person: '

@@ -108,7 +108,9 @@ class CoreNode(StatusReporter, Node):
         absent = absent_nodes(self.values)
         ok = all(self.pubs[tp.name].get_subscription_count()
                  >= len(set(tp.consumers) - absent) + 1 for tp in self.published)
-        ok = ok and all(s.get_publisher_count() >= 1 for s in self.subs)
+        # an absent node's topic has no publisher yet (a replay's player starts with the run)
+        ok = ok and all(s.get_publisher_count() >= 1 for s, tp in zip(self.subs, self.inputs)
+                        if tp.publisher not in absent)
         return ok and self.control_sub.get_publisher_count() >= 1 \
             and self.status_pub.get_subscription_count() >= 1
 

@@ -96,7 +96,7 @@ class Orchestrator:
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
         check_out_dir(self.out)
-        if self.exp.values['experiment'] == 'roll_tracking':
+        if self.exp.values['experiment'] == 'roll_tracking' and not self.exp.values['replay']:
             from nms_nodes.design import identifiability_problems
             for text in identifiability_problems(self.exp):  # say so before the run
                 self.warn(f'warning: {text}')
@@ -304,7 +304,12 @@ class Orchestrator:
             t0 = time.monotonic()
             self.started_at = time.time()
             self._send(cmd='go', run=r)
-            self._wait(f'run {r}', finished, v['stall_timeout_s'], progress)
+            player = self._start_replay() if v.get('replay') else None
+            try:
+                self._wait(f'run {r}', lambda: self._replay_ok(player) and finished(),
+                           v['stall_timeout_s'], progress)
+            finally:
+                self._stop_replay()
             wall = time.monotonic() - t0
             self._close_bag(r, None)
         except ExperimentError as exc:
@@ -347,12 +352,53 @@ class Orchestrator:
         self._probe = None
         return host_clocks(self.procs.values())
 
+    def _start_replay(self):
+        """DUECA-style replay: the recorded run's pilot moments (/nms/arm/state) played
+        into the stick servo as fast as it takes them (the stick paces the graph), by
+        ``nms bag play`` in a process of its own (a player thread would hold this process'
+        interpreter, and supervision with it)."""
+        import subprocess
+        log = open(self.out / 'logs' / 'replay.log', 'w')
+        cmd = [sys.executable, '-m', 'nms_nodes.cli', 'bag', 'play', self.exp.values['replay'],
+               '--rate', '0', '--topics', '/nms/arm/state', '--domain-id',
+               str(self.exp.values['domain_id'])]
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        self._replayer = (proc, log)
+        return proc
+
+    def _replay_ok(self, player) -> bool:
+        """A player that failed ends the run with its last line."""
+        if player is None:
+            return True
+        rc = player.poll()
+        if rc:
+            log = self.out / 'logs' / 'replay.log'
+            lines = [ln for ln in log.read_text(errors='replace').splitlines() if ln.strip()]
+            raise ExperimentError(f'replay: nms bag play exited with code {rc}'
+                                  + (f': {lines[-1]}' if lines else ''))
+        return True
+
+    def _stop_replay(self):
+        proc, log = getattr(self, '_replayer', (None, None))
+        if proc is not None:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(5.0)
+                except Exception:
+                    proc.kill()
+            log.close()
+            self._replayer = (None, None)
+
     def _blocks(self, n: int) -> tuple[dict, dict]:
         """Message blocks and planned records by topic of a run of ``n`` ticks."""
         v = self.exp.values
         if self.exp.dynamic:
             from nms_nodes.graph import virtual_limb as vl
             return vl.block_sizes(v['block_ticks']), vl.planned_records(n)
+        if v.get('replay'):  # the stick alone: one state per message
+            return {'/nms/stick/state': 1}, {}
         if self.trials is None:
             return G.message_blocks(self.params, v['block_ticks']), {}
         from nms_nodes.graph import hardware as hw
