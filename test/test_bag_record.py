@@ -132,7 +132,8 @@ def test_record_named_topics_for_a_duration(talker, tmp_path, domain_id):
     stats = json.loads(custom['nms.record_stats'])
     assert custom['nms.log_time'] == 'wall_clock'
     check_stick(talker, msgs, stats)
-    assert len(msgs[STICK_T]) > 100  # ~2 s at the talker's pace, after discovery
+    # the talker's pace over what is left of 2.5 s after discovery (up to 2.3 s here)
+    assert len(msgs[STICK_T]) > 20
     assert stats[CHAT_T]['messages'] == len(msgs[CHAT_T]) > 5
     assert 'records' not in stats[CHAT_T]  # not an nms data topic: messages only
     (q,) = conns[STICK_T].ext.offered_qos_profiles

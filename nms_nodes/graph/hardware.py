@@ -152,7 +152,7 @@ class PerturbationStickCore(rt.StickCore):
         self.x_cmd = np.full(run.n_ticks + 1, np.nan)
         if hold:
             self.x_cmd[:] = 0.0
-        self.test_signal = pt.spec_test_signal(self.sign) if not hold else None
+        self.test_signal = pt.spec_test_signal(self.sign if self.sign else 1)
 
     def _switch(self) -> bool:
         """At a switch tick k (the test signal's first and last): the servo of step k, which

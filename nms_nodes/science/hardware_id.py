@@ -591,7 +591,7 @@ class _Problem:
         self.log = np.array([n in LOG_PARAMS for n in self.free])
         self.scale = np.array([1.0 if lg else (abs(cfg.start.get(n, 1.0)) or 1.0)
                                for n, lg in zip(self.free, self.log)])
-        self._last = None       # (theta, e, S) of the last single evaluation
+        self._last: tuple | None = None  # (theta, e, S) of the last single evaluation
 
     def natural(self, phi) -> np.ndarray:
         return np.where(self.log, np.exp(np.where(self.log, phi, 0.0)), phi)
