@@ -34,8 +34,11 @@ pytestmark = pytest.mark.ros
 
 HW_FILE = C.config_dir() / 'experiments' / 'hardware_perturbation.yaml'
 #: One calibration hold (0.5 s), then one test: 5 s of run-in, the 2.9 s test signal.
+#: Normal scheduling: with SCHED_FIFO for the loop nodes, this graph's five processes on the
+#: 2-CPU VM once left the arm silent for 200 ms a second into a run (the watchdog stopped
+#: it; docs/safety.md). What these tests measure is the stop path, not the scheduling.
 ONE_TEST = ('clock=realtime', 'calibration_moments_nm=[0.0]', 'calibration_hold_s=0.5',
-            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', *RELAXED)
+            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', 'rt_priority=0', *RELAXED)
 #: The stop goes out this far into the test signal (it lasts 2.9 s).
 INTO_SIGNAL_S = 0.6
 
