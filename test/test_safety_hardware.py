@@ -217,11 +217,21 @@ def test_an_estop_with_no_run_going_ends_the_session(tmp_path, domain_id, stick_
     about to start) is latched: no further run starts, the session ends with its reason
     (exit 1), the run's manifest records the request, and nms estop says no run was going.
     (It used to be acknowledged while the session went on.)"""
+    from std_msgs.msg import String
     from nms_nodes.estop import send_estop
+    from nms_nodes.nodes.qos import qos_profile
+    done = []   # every 'done' event of the stick (the state lasts ~0.1-0.5 s between runs)
+
+    def on(msg):
+        st = json.loads(msg.data)
+        if st.get('node') == 'stick_servo' and st.get('state') == 'done':
+            done.append(st)
+    stick_status.session.node.create_subscription(String, STATUS_TOPIC.name, on,
+                                                  qos_profile(STATUS_TOPIC.qos))
     proc = start_hw(tmp_path, domain_id, 'calibration_moments_nm=[0.0, 0.0]',
                     'calibration_hold_s=1.0')
     try:
-        stick_status.wait(proc, lambda st: st.get('run') == 1 and st.get('state') == 'done',
+        stick_status.wait(proc, lambda st: any(d.get('run') == 1 for d in done),
                           'run 1 done')
     except BaseException:
         stop(proc)
