@@ -350,6 +350,12 @@ class GraphSpec:
     topics: tuple[Topic, ...]
 
     @property
+    def pace_topic(self) -> str:
+        """The pace-maker's topic (the first): its latest record is the graph's time, and
+        it paces a real EMG source."""
+        return self.topics[0].name
+
+    @property
     def node_names(self) -> tuple[str, ...]:
         return self.core_nodes + ('recorder',)
 

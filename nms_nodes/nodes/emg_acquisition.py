@@ -24,9 +24,6 @@ __all__ = ['EmgAcquisitionNode', 'main']
 class EmgAcquisitionNode(CoreNode):
     NODE = 'emg_acquisition'
 
-    #: What paces a real source (an amplifier, a replay) in each experiment.
-    PACE = {'hardware_perturbation': '/nms/stick/state', 'virtual_limb': '/nms/limb/task'}
-
     def __init__(self, **kw):
         super().__init__(**kw)
         self.source = None
@@ -40,7 +37,8 @@ class EmgAcquisitionNode(CoreNode):
     def input_topics(self) -> list:
         if self.values['source'] == 'model':
             return super().input_topics()
-        return [self.graph.topic(self.PACE[self.values['experiment']])]
+        # a real source (an amplifier, a replay) is paced by the graph's pace-maker
+        return [self.graph.topic(self.graph.pace_topic)]
 
     def core_kw(self) -> dict:
         return {'source': self.source}

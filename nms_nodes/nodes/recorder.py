@@ -59,9 +59,6 @@ FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
 PROGRESS_EVERY = 64  # ticks between progress reports (lock-step pacing)
 CLOSE_WAIT_S = 1.0   # longest wait for the records a close names
 RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
-#: The pace-maker of each experiment: its latest record is the graph's time.
-PACE_TOPICS = {'virtual_limb': '/nms/limb/task'}
-PACE_TOPIC = '/nms/stick/state'
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 SIM_CLOCK_HZ = 100  # /clock messages per simulated second (lock-step bags)
@@ -157,7 +154,7 @@ class RecorderNode(StatusReporter, Node):
         defaults = NP.own_defaults(self.NODE)
         values = NP.validate(self.NODE, {k: declare(self, k, defaults[k], spec)
                                          for k, spec in NP.SPECS[self.NODE].items()})
-        self.pace_topic = PACE_TOPICS.get(values['experiment'], PACE_TOPIC)
+        self.pace_topic = GRAPHS[values['experiment']].pace_topic
         absent = NP.absent_nodes(values)  # a person in their role: no such topics
         self.topics = tuple(tp for tp in GRAPHS[values['experiment']].topics
                             if tp.publisher not in absent)
