@@ -236,9 +236,10 @@ class WebServer:
         app = web.Application()
         app.router.add_route('GET', '/{tail:.*}', self._handle)
         app.on_shutdown.append(self._close_sockets)
-        self._runner = web.AppRunner(app, handle_signals=False, access_log=None)
+        self._runner = web.AppRunner(app, handle_signals=False, access_log=None,
+                                     shutdown_timeout=0.5)
         await self._runner.setup()
-        await web.SockSite(self._runner, sock, shutdown_timeout=0.5).start()
+        await web.SockSite(self._runner, sock).start()
 
     async def _close_sockets(self, app: web.Application) -> None:
         clients = [c for ch in self._channels.values() for c in ch.clients.values()]
