@@ -258,6 +258,8 @@ class _Feed:
                 continue
             except OSError:
                 return  # closed
+            if self._stop.is_set():
+                return  # close()'s wake-up call
             parsed = _parse(data, self._naxes, self._nbuttons)
             with self._lock:
                 if parsed is None:
@@ -281,6 +283,10 @@ class _Feed:
 
     def close(self):
         self._stop.set()
+        try:  # wake the thread now rather than at its next receive timeout
+            self._sock.sendto(b'', ('127.0.0.1', self.port))
+        except OSError:
+            pass
         self._thread.join(timeout=5 * _RECV_TIMEOUT_S)
         self._sock.close()
 
@@ -428,6 +434,8 @@ class Device:
         self.port = 0
         self.virtual = False
         self._feed: _Feed | None = None
+        self._applied_axes = [1 << 16] * self.axes  # not an int16: unknown, set them all
+        self._applied_buttons = (1 << self.buttons) - 1  # unknown: set them all
         self._closed = False
 
     @property
@@ -459,11 +467,16 @@ class Device:
             js = self._js
             if self._feed is not None:
                 new = self._feed.take()
-                if new is not None:
-                    for k, v in enumerate(new[0]):
-                        sdl.SDL_JoystickSetVirtualAxis(js, k, v)
+                if new is not None:  # set only what changed: each SDL call costs ~2 us
+                    axes, buttons = new
+                    for k, v in enumerate(axes):
+                        if v != self._applied_axes[k]:
+                            sdl.SDL_JoystickSetVirtualAxis(js, k, v)
+                    changed = buttons ^ self._applied_buttons
                     for b in range(self.buttons):
-                        sdl.SDL_JoystickSetVirtualButton(js, b, (new[1] >> b) & 1)
+                        if changed >> b & 1:
+                            sdl.SDL_JoystickSetVirtualButton(js, b, buttons >> b & 1)
+                    self._applied_axes, self._applied_buttons = axes, buttons
             sdl.SDL_JoystickUpdate()
             if not sdl.SDL_JoystickGetAttached(js):
                 raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): '

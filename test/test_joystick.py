@@ -280,7 +280,10 @@ def test_close_detaches_stops_the_feed_and_is_idempotent():
     assert dev.index in _virtual_indices()
     feeds = [t for t in threading.enumerate() if t.name == f'joystick-feed-{port}']
     assert len(feeds) == 1 and feeds[0].is_alive()
+    t0 = time.monotonic()
     dev.close()
+    assert time.monotonic() - t0 < 0.09  # woken, not left to its 0.1 s receive timeout
+    assert dev.bad_datagrams == 0  # the wake-up datagram is not counted
     assert js.VIRTUAL_NAME not in [d['name'] for d in js.list_devices()
                                    if d['guid'] == dev.guid and d['index'] == dev.index]
     assert not feeds[0].is_alive()
