@@ -435,7 +435,7 @@ class Device:
         self.virtual = False
         self._feed: _Feed | None = None
         self._applied_axes = [1 << 16] * self.axes  # not an int16: unknown, set them all
-        self._applied_buttons = (1 << self.buttons) - 1  # unknown: set them all
+        self._applied_buttons: int | None = None  # unknown: set them all
         self._closed = False
 
     @property
@@ -472,7 +472,8 @@ class Device:
                     for k, v in enumerate(axes):
                         if v != self._applied_axes[k]:
                             sdl.SDL_JoystickSetVirtualAxis(js, k, v)
-                    changed = buttons ^ self._applied_buttons
+                    changed = (1 << self.buttons) - 1 if self._applied_buttons is None \
+                        else buttons ^ self._applied_buttons
                     for b in range(self.buttons):
                         if changed >> b & 1:
                             sdl.SDL_JoystickSetVirtualButton(js, b, buttons >> b & 1)

@@ -126,6 +126,14 @@ def test_virtual_device_buttons_are_a_bit_mask(vdev):
     assert _wait_read(vdev, lambda s: s[2] != 1 << 7)[2] == 0
 
 
+def test_virtual_values_that_arrive_before_the_first_read_are_all_applied(vdev):
+    mask = (1 << 0) | (1 << 1) | (1 << 9)
+    js.send_virtual(vdev.port, [0.25], buttons=mask)
+    _wait(lambda: vdev.datagrams == 1, what='datagram received')
+    raw, _, buttons = vdev.read()  # the first read applies the rest state and this at once
+    assert buttons == mask and raw == pytest.approx(0.25, abs=Q)
+
+
 def test_virtual_device_applies_the_axis_map_to_the_mapped_axis():
     amap = js.AxisMap(axis=4, gain=12.0, dead_band=0.1, invert=True)
     with js.open_device('virtual', amap) as dev:
