@@ -18,7 +18,7 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(include=[package_name, package_name + '.*', 'nms_msgs_py']),
-    package_data={package_name: ['py.typed'], 'nms_msgs_py': ['py.typed']},
+    package_data={package_name: ['py.typed', 'web/static/*'], 'nms_msgs_py': ['py.typed']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -43,6 +43,8 @@ setup(
             'pilot_display = nms_nodes.nodes.pilot_display:main',
             'emg_acquisition = nms_nodes.nodes.emg_acquisition:main',
             'virtual_limb_task = nms_nodes.nodes.virtual_limb_task:main',
+            'joystick = nms_nodes.nodes.joystick:main',
+            'display = nms_nodes.nodes.display:main',
             'recorder = nms_nodes.nodes.recorder:main',
             'identification = nms_nodes.nodes.identification:main',
             'nms = nms_nodes.cli:entry',

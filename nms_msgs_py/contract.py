@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 __all__ = ['ALL_DATA_TOPICS', 'ALL_NODE_NAMES', 'ARM_STATE', 'CONTROL_TOPIC', 'CONTROLLER_STATE',
-           'CORE_NODES', 'DATA_QOS', 'DATA_TOPICS', 'DISPLAY_STATE', 'EMG_ENVELOPE', 'EMG_RAW',
+           'CORE_NODES', 'DATA_QOS', 'DATA_TOPICS', 'DISPLAY_FRAMES', 'DISPLAY_FRAMES_TOPIC',
+           'DISPLAY_STATE', 'EXPERIMENTER_TOPIC', 'graph_for', 'PERSON_INPUT',
+           'PERSON_INPUT_TOPIC', 'PersonRole', 'EMG_ENVELOPE', 'EMG_RAW',
            'EMG_SLOTS', 'estop_socket', 'ESTOP_TOPIC', 'export_columns', 'EXPORT_COLUMNS', 'Field',
            'FLOAT64_MULTI_ARRAY', 'GRAPHS', 'GraphSpec', 'HW_CORE_NODES', 'HW_EXPORT_COLUMNS',
            'HW_TOPICS', 'LIMB_ACTUATORS', 'LIMB_CORE_NODES', 'LIMB_DECIMATION', 'LIMB_EMG_ADC',
@@ -250,10 +252,37 @@ LIMB_EMG_ADC = Layout('nms/limb_emg_adc/1', _head() + (
     Field('femg', 'V', 'ADC sample of the EMG envelope at the end of frame k (SPEC B2)'),
 ), doc='Published by emg_acquisition in the virtual-limb study once per frame.')
 
+# --- a person in the loop ------------------------------------------------------------------
+PERSON_INPUT = Layout('nms/person_input/1', _head() + (
+    Field('raw', '1', 'device axis deflection read for step k, -1 ... 1'),
+    Field('value', 'Nm | rad', 'after dead band, gain and sign: the moment (moment mode) or '
+                               'the commanded stick position (position mode)'),
+    Field('m_s', 'Nm', 'pilot moment put on the simulated stick for step k'),
+    Field('x_dev', 'rad', 'commanded stick position (position mode; NaN in moment mode)'),
+    Field('buttons', '1', 'device buttons, bit mask'),
+    Field('read_s', 's', 'time the device read took'),
+), doc='Published by joystick for tick k, with the arm state it stands in for.')
+
+DISPLAY_FRAMES = Layout('nms/display_frames/1', _head() + (
+    Field('t_present', 's', "frame's presentation (the vsync after it was drawn), Unix time "
+                            "on the display node's clock"),
+    Field('t_draw', 's', 'start of the animation frame that drew it (Unix, node clock)'),
+    Field('interval', 's', 'time since the previous frame was drawn'),
+    Field('dropped', '1', 'frames missed before this one (interval / period - 1, rounded)'),
+    Field('period', 's', 'frame period of the display'),
+    Field('sample_tick', '1', 'tick of the newest topic sample the frame shows'),
+    Field('stamp', 's', "that sample's time on the wall clock (Unix)"),
+    Field('latency', 's', 't_present - stamp of the newest sample shown'),
+    Field('latency_oldest', 's', 't_present - stamp of the oldest sample first shown now'),
+    Field('n_new', '1', 'samples first on screen in this frame'),
+    Field('n_late', '1', 'of them, later than two frame periods after their stamp'),
+), doc='Published by display for every frame the subject display drew in a run '
+       "(tick: the frame number in the run; t: t_present on the run's time axis).")
+
 LAYOUTS = {lay.label: lay for lay in
            (STICK_STATE, ARM_STATE, CONTROLLER_STATE, PILOT_COMMAND, DISPLAY_STATE,
             SUBJECT_STATE, PERTURBATION_STATE, EMG_RAW, EMG_ENVELOPE, LIMB_TASK_STATE,
-            LIMB_SUBJECT_STATE, LIMB_EMG_ADC)}
+            LIMB_SUBJECT_STATE, LIMB_EMG_ADC, PERSON_INPUT, DISPLAY_FRAMES)}
 
 
 @dataclass(frozen=True)
@@ -340,14 +369,40 @@ LIMB_TOPICS = (
 )
 
 
+#: The topics of a person's nodes: the joystick stands in for the arm (and the pilot model
+#: and controller behind it); the display node reports every frame it drew.
+PERSON_INPUT_TOPIC = Topic('/nms/person/input', FLOAT64_MULTI_ARRAY, PERSON_INPUT, DATA_QOS,
+                           'joystick', (), 'servo rate', PERSON_INPUT.doc)
+DISPLAY_FRAMES_TOPIC = Topic('/nms/display/frames', FLOAT64_MULTI_ARRAY, DISPLAY_FRAMES,
+                             DATA_QOS, 'display', (), 'display refresh (60 Hz)',
+                             DISPLAY_FRAMES.doc)
+
+
+@dataclass(frozen=True)
+class PersonRole:
+    """What a person takes over in an experiment: the nodes not started, the node that
+    brings the person's input in their place (None: the EMG amplifier, through the EMG node),
+    the topics that go with the replaced nodes, and the subject display's view."""
+
+    replaces: tuple[str, ...]
+    input_node: str | None
+    drops: tuple[str, ...]
+    view: str
+    role: str
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     """One experiment's node graph: the nodes that run a core each (in start order) and the
-    data topics between them; the recorder records them all."""
+    data topics between them; the recorder records them all. ``person``: the experiment with
+    a person (``for_person``); ``display``: with the display node (``with_display``)."""
 
     experiment: str
     core_nodes: tuple[str, ...]
     topics: tuple[Topic, ...]
+    person_role: PersonRole | None = None
+    person: bool = False
+    display: bool = False
 
     @property
     def pace_topic(self) -> str:
@@ -357,7 +412,7 @@ class GraphSpec:
 
     @property
     def node_names(self) -> tuple[str, ...]:
-        return self.core_nodes + ('recorder',)
+        return self.core_nodes + (('display',) if self.display else ()) + ('recorder',)
 
     def topic(self, name: str) -> Topic:
         for tp in self.topics:
@@ -365,17 +420,68 @@ class GraphSpec:
                 return tp
         raise KeyError(name)
 
+    def for_person(self) -> GraphSpec:
+        """The graph with a person in the role ``person_role`` names: its nodes replaced by
+        the input node, whose topics take the replaced ones' place."""
+        role = self.person_role
+        if role is None or self.person:
+            return self
+        out = role.replaces
+        nodes, topics = [], []
+        for n in self.core_nodes:
+            if n not in out:
+                nodes.append(n)
+            elif role.input_node and role.input_node not in nodes:
+                nodes.append(role.input_node)
+        for tp in self.topics:
+            if tp.name in role.drops:
+                continue
+            # the input node publishes what the replaced nodes did and reads what they read
+            pub = role.input_node if tp.publisher in out else tp.publisher
+            cons = (role.input_node if c in out else c for c in tp.consumers)
+            topics.append(replace(tp, publisher=pub or tp.publisher, consumers=tuple(
+                dict.fromkeys(c for c in cons if c and c != pub))))
+        if role.input_node:
+            topics.append(PERSON_INPUT_TOPIC)
+        return replace(self, core_nodes=tuple(nodes), topics=tuple(topics), person=True)
+
+    def with_display(self) -> GraphSpec:
+        """The graph with the subject display node (and its frame reports, recorded)."""
+        if self.display:
+            return self
+        return replace(self, topics=self.topics + (DISPLAY_FRAMES_TOPIC,), display=True)
+
 
 GRAPHS = {g.experiment: g for g in (
-    GraphSpec('roll_tracking', CORE_NODES, TOPICS),
-    GraphSpec('hardware_perturbation', HW_CORE_NODES, HW_TOPICS),
-    GraphSpec('virtual_limb', LIMB_CORE_NODES, LIMB_TOPICS),
+    GraphSpec('roll_tracking', CORE_NODES, TOPICS, PersonRole(
+        ('arm_plant', 'nms_controller'), 'joystick',
+        ('/nms/controller/state', '/nms/pilot/command'), 'pilot',
+        'the pilot: the joystick is the side stick (the arm, the controller and the pilot '
+        'model are not run; the roll system and the display are)')),
+    GraphSpec('hardware_perturbation', HW_CORE_NODES, HW_TOPICS, PersonRole(
+        ('arm_plant', 'nms_controller'), 'joystick', ('/nms/subject/state',), 'error_bar',
+        'the subject at the stick: the joystick gives the moment on the stick, the EMG '
+        'comes from the amplifier (LSL)')),
+    GraphSpec('virtual_limb', LIMB_CORE_NODES, LIMB_TOPICS, PersonRole(
+        ('nms_controller',), None, ('/nms/limb/subject',), 'limb',
+        'the subject: the EMG from the amplifier (LSL) drives the virtual limb')),
 )}
+
+
+def graph_for(experiment: str, person: bool = False, display: bool = False) -> GraphSpec:
+    """The graph an experiment runs: with a person in their role, with the display node."""
+    g = GRAPHS[experiment]
+    g = g.for_person() if person else g
+    return g.with_display() if display else g
+
+
+_VARIANTS = tuple(graph_for(e, p, d) for e in GRAPHS for p in (False, True)
+                  for d in (False, True))
 #: Every node any experiment runs (config sections, introspection).
-ALL_NODE_NAMES = tuple(dict.fromkeys(n for g in GRAPHS.values() for n in g.node_names))
+ALL_NODE_NAMES = tuple(dict.fromkeys(n for g in _VARIANTS for n in g.node_names))
 #: Every data topic of any experiment, first definition by name (bag tools, introspection).
 _ALL: dict[str, Topic] = {}
-for _g in GRAPHS.values():
+for _g in _VARIANTS:
     for _tp in _g.topics:
         _ALL.setdefault(_tp.name, _tp)
 ALL_DATA_TOPICS = tuple(_ALL.values())
@@ -394,6 +500,11 @@ ESTOP_TOPIC = Topic(
     'on demand', 'emergency stop from any node or the experimenter: data = JSON {"reason", '
     '"stamp_ns" (Unix time of the request), "source"}, or plain text (the reason); also a '
     'std_srvs/srv/Trigger service of the same name on stick_servo')
+EXPERIMENTER_TOPIC = Topic(
+    '/nms/experimenter', STRING, None, QosSpec('reliable', 'volatile', 10), 'display',
+    ('orchestrator',), 'on demand', "the experimenter's commands from their view: JSON "
+    '{"cmd": "start"|"pause"|"resume"|"abort", "reason", "stamp_ns"} (e-stop goes to the '
+    'stick directly, as nms estop)')
 RECORDER_PROGRESS_TOPIC = Topic(
     '/nms/recorder/progress', 'std_msgs/msg/Int64', None, QosSpec('reliable', 'volatile', 10),
     'recorder', ('stick_servo',), 'every 64 ticks', 'ticks recorded on every data topic: in '
@@ -412,8 +523,9 @@ def estop_socket(domain_id: int) -> bytes:
 
 
 def topic_by_name(name: str) -> Topic:
-    for tp in TOPICS + HW_TOPICS + LIMB_TOPICS + (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC,
-                                    RECORDER_PROGRESS_TOPIC):
+    for tp in TOPICS + HW_TOPICS + LIMB_TOPICS + (PERSON_INPUT_TOPIC, DISPLAY_FRAMES_TOPIC,
+                                                  CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC,
+                                                  RECORDER_PROGRESS_TOPIC, EXPERIMENTER_TOPIC):
         if tp.name == name:
             return tp
     raise KeyError(name)

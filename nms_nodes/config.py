@@ -18,7 +18,7 @@ import sys
 
 import yaml
 
-from nms_msgs_py import GRAPHS
+from nms_msgs_py import graph_for
 from nms_nodes.errors import ConfigError
 from nms_nodes.science import params as P
 from nms_nodes.science.multisine import SPEC_A6, WINDOW_S
@@ -267,9 +267,13 @@ EXPERIMENT_KEYS = {
                '(/nms/arm/state) are played into the stick servo instead of running the arm, '
                'controller and pilot (DUECA-style replay: one run, as long as the recorded '
                'one)'),
-    'person': (bool, False, None, 'virtual_limb: a person is the subject (the model subject, '
-               'nms_controller, is not started; the EMG comes from the amplifier: '
-               'nodes.emg_acquisition.source=lsl, clock=realtime)'),
+    'person': (bool, False, None, 'a person is the subject: the nodes of the role they take '
+               'are not started (roll tracking and stick perturbation: arm, controller and '
+               'pilot model, a joystick in their place; virtual limb: the model subject, the '
+               'EMG from the amplifier); needs clock=realtime'),
+    'display': (bool, False, None, "the display node runs: the subject's display and the "
+                "experimenter's view as web pages, frame timing in the bag (default: with "
+                'a person)'),
     'nodes': (dict, {}, None, 'per-node ROS parameter overrides (node: ros__parameters:)'),
     'hosts': (dict, {}, None, 'where each node runs (node: local, netns:NAME or '
               'ssh:[USER@]HOST; default local); any node off this host makes the '
@@ -282,7 +286,7 @@ ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'dis
             **{k: 'hardware_perturbation' for k in ('offsets_n', 'signals', 'repetitions',
                                                      'calibration_moments_nm',
                                                      'calibration_hold_s', 'run_out_s')},
-            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject', 'person',
+            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject',
                                             'calib_settle_s', 'calib_rest_s', 'calib_gap_s',
                                             'calib_mvc_s', 'calib_mvc_rest_s',
                                             'leave_timeout_s', 'stop_timeout_s')}}
@@ -328,16 +332,16 @@ class Experiment:
 
     @property
     def graph(self):
-        """The experiment's node graph (``nms_msgs_py.GraphSpec``)."""
-        return GRAPHS[self.values['experiment']]
+        """The experiment's node graph (``nms_msgs_py.GraphSpec``): with a person in their
+        role, with the display node."""
+        return graph_for(self.values['experiment'], bool(self.values.get('person')),
+                         bool(self.values.get('display')))
 
     @property
     def absent(self) -> tuple[str, ...]:
-        """The graph's nodes not started: a person takes the model subject's role, or a
-        replay's recorded pilot moments stand in for the arm, controller and pilot."""
-        if self.values.get('replay'):
-            return REPLAY_ABSENT
-        return ('nms_controller',) if self.values.get('person') else ()
+        """The graph's nodes not started: a replay's recorded pilot moments stand in for the
+        arm, controller and pilot (a person's graph has no nodes of their role at all)."""
+        return REPLAY_ABSENT if self.values.get('replay') else ()
 
     @property
     def core_nodes(self) -> tuple[str, ...]:
@@ -346,7 +350,7 @@ class Experiment:
 
     @property
     def node_names(self) -> tuple[str, ...]:
-        return self.core_nodes + ('recorder',)
+        return self.core_nodes + (('display',) if self.graph.display else ()) + ('recorder',)
 
     @property
     def n_ticks(self) -> int:
@@ -507,7 +511,16 @@ def _validate_values(source: str, data: dict, overridden=frozenset()) -> dict:
                 raise ConfigError(f'{where}: {key} must be a mapping, got {value!r}')
         out[key] = value
     where = source
-    names = GRAPHS[out['experiment']].node_names
+    if 'display' not in data:
+        out['display'] = out['person']  # a person sees the display; a model subject needs none
+    if out['person']:
+        for key, bad, why in (('clock', out['clock'] != 'realtime', 'a person runs on the wall '
+                               'clock: clock=realtime'),
+                              ('replay', bool(out['replay']), 'a replay has no subject')):
+            if bad:
+                where = '--set' if key in overridden or 'person' in overridden else source
+                raise ConfigError(f'{where}: person=true with {key}={out[key]!r}: {why}')
+    names = graph_for(out['experiment'], out['person'], out['display']).node_names
     for node, sec in out['nodes'].items():
         if node not in names:
             raise ConfigError(f'{where}: nodes: unknown node {node!r} (nodes of '
@@ -574,7 +587,7 @@ def parse_host(spec) -> Host:
 def _validate_hosts(source: str, out: dict, overridden) -> None:
     """``hosts``: known nodes, valid specs; the recorder writes the bag the orchestrator
     reads, so it stays on this machine's file system (a namespace is fine)."""
-    names = GRAPHS[out['experiment']].node_names
+    names = graph_for(out['experiment'], out['person'], out['display']).node_names
     for node, spec in out['hosts'].items():
         where = '--set' if f'hosts.{node}' in overridden else source
         if node not in names:
@@ -702,16 +715,21 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             limb, raw_rate_hz=20 * v['rate_hz'], channels=['muscle'],
             emg_gain_V=[sub['emg_gain_v']], emg_drive=[1.0], crossfeed=[0.0],
             baseline_V=sub['emg_baseline_v'], cardiac=False)
-    graph = GRAPHS[v['experiment']]
-    absent = list(REPLAY_ABSENT) if v.get('replay') else \
-        ['nms_controller'] if v.get('person') else []
+    absent = list(REPLAY_ABSENT) if v.get('replay') else []
+    graph = exp.graph
+    params.setdefault('joystick', {})['rate_hz'] = v['rate_hz']
+    params.setdefault('display', {})
     params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment'],
-                  'absent_nodes': ','.join(absent)}
+                  'absent_nodes': ','.join(absent), 'person': bool(v['person']),
+                  'display': bool(v['display'])}
               for n in graph.node_names if n not in absent}
     for node, sec in v['nodes'].items():
-        if node in absent:
-            raise ConfigError(f'nodes.{node}: not started (person=true: a person takes its '
-                              f'role)')
+        if node not in params:
+            why = ('a replay plays its role' if node in absent else
+                   'person=true: a person takes its role' if v['person'] else
+                   'it runs with a person only' if node == 'joystick' else
+                   'display=false')
+            raise ConfigError(f'nodes.{node}: not started ({why})')
         for key, value in sec['ros__parameters'].items():
             if key not in params[node]:
                 raise ConfigError(f'nodes.{node}: unknown parameter {key!r} (have: '
@@ -760,10 +778,13 @@ def default_node_parameters() -> dict[str, dict]:
     subject = P.subject_from_values('subject3', sv)
     exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1), None)
     params = node_parameters(exp)
-    # the nodes of the other experiments, with their experiment's defaults
-    for kind in ('virtual_limb', 'hardware_perturbation'):
-        values = _validate_values('defaults', {'domain_id': 0, 'experiment': kind})
+    # the nodes of the other experiments, with their experiment's defaults; a person's
+    # (the joystick, the display) with roll tracking's
+    for kind, extra in (('virtual_limb', {}), ('hardware_perturbation', {}),
+                        ('roll_tracking', {'person': True, 'clock': 'realtime'})):
+        values = _validate_values('defaults', {'domain_id': 0, 'experiment': kind, **extra})
         exp = Experiment(values, subject, sv, Path('<builtin>'), P.StickParams.from_table(1),
                          None)
-        params = {**node_parameters(exp), **params}
+        params = {**{n: p for n, p in node_parameters(exp).items() if n not in params},
+                  **params}
     return params

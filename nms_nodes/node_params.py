@@ -22,7 +22,7 @@ from nms_nodes.science.multisine import Multisine
 
 __all__ = ['absent_nodes', 'arm_params', 'controller_params', 'delay_error', 'emg_source_args',
            'emg_subject',
-           'EXPERIMENTS', 'limb_setup', 'limb_subject',
+           'EXPERIMENTS', 'graph_of', 'limb_setup', 'limb_subject',
            'hold_subject', 'i1_signal', 'i2_signal',
            'MIN_DELAY_SAMPLES', 'pilot_params', 'roll_params', 'servo_mode', 'Spec', 'SPECS',
            'stick_params', 'validate']
@@ -56,6 +56,20 @@ _EXP = ('experiment', Spec('string', 'the experiment whose graph the node joins 
 _ABSENT = ('absent_nodes', Spec('string', 'nodes of the graph not started, comma-separated (a '
                                 'person takes their role): their topics are not waited for',
                                 default=''))
+
+#: A person takes a role in the graph (``nms_msgs_py.GraphSpec.for_person``).
+_PERSON = ('person', Spec('bool', 'a person takes part: the graph without the nodes they '
+                          'replace, with the joystick where the experiment has one',
+                          default=False))
+#: The subject display node runs (its frame reports are part of the graph).
+_DISPLAY = ('display', Spec('bool', 'the display node runs (subject display, experimenter '
+                            'view; its frame reports recorded)', default=False))
+
+
+def graph_of(v: dict):
+    """The graph a node with parameters ``v`` joins."""
+    from nms_msgs_py import graph_for
+    return graph_for(v['experiment'], bool(v.get('person')), bool(v.get('display')))
 
 
 def own_defaults(node: str) -> dict:
@@ -117,7 +131,7 @@ _LIMB = {
 }
 
 SPECS: dict[str, dict[str, Spec]] = {
-    'stick_servo': dict([_EXP, _ABSENT, _RATE], **{
+    'stick_servo': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE], **{
         'mode': Spec('string', 'admittance (simulated stick) or position (follow x_cmd)',
                      choices=('admittance', 'position'), default='admittance'),
         **_STICK,
@@ -144,9 +158,9 @@ SPECS: dict[str, dict[str, Spec]] = {
                                       "force sensor's white noise v on the measured moment "
                                       '(Nm per sample), SPEC A5', 0.0, 10.0, default=0.1),
     }),
-    'arm_plant': dict([_EXP, _ABSENT, _RATE, *(_sub(k) for k in _ARM)], **{
+    'arm_plant': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE, *(_sub(k) for k in _ARM)], **{
         'm_max': Spec('double', 'maximum muscle moment (Nm), scales q_m', 1.0, 1000.0)}),
-    'nms_controller': dict([_EXP, _ABSENT, _RATE,
+    'nms_controller': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE,
                             *(_sub(k) for k in ('K_f', 'tau_fL', 'tau_fI', 'K_n', 'tau_nL',
                                                 'tau_nI', 'dt_n')),
                             *(_sub(k, 'im_', 'internal model ') for k in _ARM)], **{
@@ -172,7 +186,7 @@ SPECS: dict[str, dict[str, Spec]] = {
                            'noise, SPEC A5', 0.05, 5.0, default=0.75),
         **_LIMB, **_limb_subject_specs(),
     }),
-    'pilot_display': dict([_EXP, _ABSENT, _RATE,
+    'pilot_display': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE,
                            *(_sub(k) for k in ('K_p', 'tau_pL', 'tau_pI', 'dt_p'))], **{
         'remnant': Spec('bool', 'remnant on'),
         'remnant_std': Spec('double', 'remnant std on x_t (rad) [choice]', 0.0, 0.5),
@@ -181,7 +195,7 @@ SPECS: dict[str, dict[str, Spec]] = {
         'tau_a': Spec('double', 'roll lag tau_a (s), SPEC A4', 0.01, 10.0),
         **_multisine('i2', 'amp_deg', 'deg'),
     }),
-    'emg_acquisition': dict([_EXP, _ABSENT, _RATE], **{
+    'emg_acquisition': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE], **{
         'raw_rate_hz': Spec('double', 'raw EMG rate (Hz): an integer multiple of rate_hz',
                             1000.0, 2000.0, default=1000.0),
         'channels': Spec('string[]', 'EMG channel names in slot order (at most 7; the '
@@ -223,8 +237,52 @@ SPECS: dict[str, dict[str, Spec]] = {
                               default=emg.SCORE_SLICE_S),
         **_LIMB,
     }),
-    'virtual_limb_task': dict([_EXP, _ABSENT, _RATE], **_LIMB),
-    'recorder': {'experiment': _EXP[1], 'absent_nodes': _ABSENT[1],
+    'virtual_limb_task': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE], **_LIMB),
+    'joystick': dict([_EXP, _ABSENT, _PERSON, _DISPLAY, _RATE], **{
+        'device': Spec('string', "the joystick: '' (the first), an SDL index, a part of its "
+                       "name, its GUID, or 'virtual' (an SDL virtual gamepad fed over UDP: "
+                       'tests, demos)', default=''),
+        'axis': Spec('int', 'the axis read (SDL axis index)', 0, 63, default=0),
+        'input_mode': Spec('string', 'moment: the deflection is the pilot moment on the '
+                           'simulated stick (an isometric force stick); position: it is a '
+                           'stick position the simulated stick is coupled to',
+                           choices=('moment', 'position'), default='moment'),
+        'gain': Spec('double', 'full deflection: moment (Nm) or position (rad)', 0.0, 100.0,
+                     default=5.0),
+        'dead_band': Spec('double', 'fraction of full deflection read as 0', 0.0, 0.5,
+                          default=0.05),
+        'invert': Spec('bool', 'reverse the axis (SDL axes are + right / + back)',
+                       default=False),
+        'coupling_stiffness_Nm_rad': Spec('double', 'position mode: stiffness of the '
+                                          'coupling to the stick (Nm/rad)', 0.0, 10000.0,
+                                          default=60.0),
+        'coupling_damping_Nms_rad': Spec('double', 'position mode: damping of the coupling '
+                                         '(Nm s/rad)', 0.0, 1000.0, default=3.0),
+        'virtual_port': Spec('int', "device='virtual': UDP port of its feed on 127.0.0.1",
+                             1, 65535, default=47611),
+    }),
+    'display': {'experiment': _EXP[1], 'absent_nodes': _ABSENT[1], 'person': _PERSON[1],
+                'display': _DISPLAY[1],
+                'host': Spec('string', 'address the pages are served on (0.0.0.0: every '
+                             'interface, for a display on another machine)',
+                             default='127.0.0.1'),
+                'port': Spec('int', "the subject display's port (its page is /; 0: a free "
+                             'one, printed)', 0, 65535, default=8760),
+                'experimenter_port': Spec('int', "the experimenter's view's port "
+                                          '(/experimenter; 0: a free one)', 0, 65535,
+                                          default=8761),
+                'refresh_hz': Spec('double', "the display's refresh rate (0: measured by the "
+                                   'page)', 0.0, 500.0, default=0.0),
+                'plot_signals': Spec('string[]', "experimenter's live plots, 'topic field' "
+                                     "entries ([]: the experiment's default)", default=[]),
+                'wait_for_start': Spec('bool', "a session waits for the experimenter's start",
+                                       default=False),
+                'max_roll_deg': Spec('double', 'pilot display: roll at the scale end (deg)',
+                                     5.0, 180.0, default=90.0),
+                'full_scale_Nm': Spec('double', 'error-bar display: the force gauge full '
+                                      'scale (Nm)', 0.1, 100.0, default=20.0)},
+    'recorder': {'experiment': _EXP[1], 'absent_nodes': _ABSENT[1], 'person': _PERSON[1],
+                 'display': _DISPLAY[1],
                  'storage': Spec('string', 'bag storage plugin', choices=('mcap',),
                                  default='mcap')},
 }

@@ -299,8 +299,8 @@ def test_node_parameters_validate_for_every_node():
     unchanged; the SPEC A6 multisines and the subject reach the nodes."""
     exp = C.load_experiment(EXPERIMENT, ['stick=3', 'subject=subject2'])
     params = C.node_parameters(exp)
-    assert set(params) == set(exp.graph.node_names) == set(NP.SPECS) - {'emg_acquisition',
-                                                                          'virtual_limb_task'}
+    assert set(params) == set(exp.graph.node_names) == set(NP.SPECS) - {
+        'emg_acquisition', 'virtual_limb_task', 'joystick', 'display'}
     hw_exp = C.load_experiment(C.config_dir() / 'experiments' / 'hardware_perturbation.yaml',
                                ['domain_id=0'])
     vl_exp = C.load_experiment(C.config_dir() / 'experiments' / 'virtual_limb.yaml',

@@ -10,7 +10,7 @@ import pytest
 from rclpy.node import Node
 
 from nms_msgs_py import (ALL_NODE_NAMES, CONTROL_TOPIC, CORE_NODES, ESTOP_TOPIC, GRAPHS,
-                         LOOP_NODES, NODE_NAMES,
+                         graph_for, LOOP_NODES, NODE_NAMES,
                          RECORDER_PROGRESS_TOPIC, STATUS_TOPIC, TOPICS)
 from nms_nodes import graph as G
 from nms_nodes import nodes as node_pkg
@@ -125,10 +125,12 @@ def test_core_nodes_are_the_node_modules_that_run_cores():
     """CORE_NODES are exactly the node modules whose node class is a CoreNode (runs a core);
     NODE_NAMES are CORE_NODES and the recorder, each a node module (the orchestrator starts
     ``python -m nms_nodes.nodes.<name>``); a node module outside the graph (identification)
-    runs no core."""
+    runs no core; with a person, the joystick is a core node and the display is not."""
     modules = _node_modules()
     runs_core = {n for n, cls in modules.items() if issubclass(cls, CoreNode)}
-    assert runs_core == {n for g in GRAPHS.values() for n in g.core_nodes}
+    graphs = [graph_for(e, p, d) for e in GRAPHS for p in (0, 1) for d in (0, 1)]
+    assert runs_core == {n for g in graphs for n in g.core_nodes}
+    assert 'joystick' in runs_core and not issubclass(modules['display'], CoreNode)
     assert GRAPHS['roll_tracking'].core_nodes == CORE_NODES
     assert NODE_NAMES == CORE_NODES + ('recorder',)
     assert set(ALL_NODE_NAMES) <= set(modules)

@@ -22,6 +22,9 @@ def make_core(node: str, v: dict, n_ticks: int, seed: int, trial: dict | None = 
     run also needs its ``trial`` (``hardware.Trial.as_dict()``), and the EMG core its
     ``source`` (``nms_nodes.emg_sources``)."""
     h = 1.0 / v['rate_hz']
+    if node == 'joystick':  # the person's device in the arm's place, any experiment
+        from nms_nodes.graph.person import JoystickCore
+        return JoystickCore(source, v, rt.RunSpec(n_ticks, h, seed))
     if v.get('experiment') == 'hardware_perturbation':
         return _hardware_core(node, v, rt.RunSpec(n_ticks, h, seed), trial, source)
     if v.get('experiment') == 'virtual_limb':
@@ -36,7 +39,7 @@ def make_core(node: str, v: dict, n_ticks: int, seed: int, trial: dict | None = 
                                  stick_params(v, 'im_'), rt.RunSpec(n_ticks, h, seed),
                                  v['motor_noise_std'])
     if node == 'pilot_display':
-        return rt.PilotCore(pilot_params(v), roll_params(v),
+        return rt.PilotCore(None if v.get('person') else pilot_params(v), roll_params(v),
                             rt.RunSpec(n_ticks, h, seed, i_2=i2_signal(v)))
     raise KeyError(node)
 

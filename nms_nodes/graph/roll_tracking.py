@@ -394,23 +394,29 @@ class ControllerCore:
 
 
 class PilotCore:
-    """Pilot (McRuer-Jex, remnant) and the controlled roll system with its display error."""
+    """Pilot (McRuer-Jex, remnant) and the controlled roll system with its display error.
+
+    ``pilot=None``: a person is the pilot (they see the display and move the stick): the
+    roll system and its display state only, no pilot command."""
 
     inputs = (STICK_T,)
 
-    def __init__(self, pilot: PilotParams, roll: RollParams, run: RunSpec):
+    def __init__(self, pilot: PilotParams | None, roll: RollParams, run: RunSpec):
         self.p, self.run = pilot, run
-        self.pilot_map = Rk4Map(pilot_ss(pilot, run.h), run.h)
         self.roll_map = Rk4Map(roll_ss(roll), run.h)
         n, h = run.n_ticks + 1, run.h
         self.i2 = StageSignal(run.i_2, h)
+        self.j = 0              # next display tick
+        self.k = 0              # next command tick
+        self.xr = np.zeros(2)   # roll [phi, phid]
+        if pilot is None:
+            self.k = run.n_ticks
+            return
+        self.pilot_map = Rk4Map(pilot_ss(pilot, run.h), run.h)
         self.noise = run.rng(1).standard_normal(n)
         self.e_hist = HermiteHistory(n, 1, h)
         self.lag = pilot.dt_p / h
-        self.xr = np.zeros(2)   # roll [phi, phid]
         self.xp = np.zeros(2)   # pilot [z_p, r]
-        self.j = 0              # next display tick
-        self.k = 0              # next command tick
 
     @property
     def done(self) -> bool:
@@ -425,13 +431,15 @@ class PilotCore:
             u = np.column_stack((rec[STICK_STATE.slice('xs')], self.i2[j - 1]))
             self.xr, _ = self.roll_map(self.xr, u)
         phi, phid = self.xr
-        self.e_hist.push(j, -phi, -phid)
         self.j += 1
+        if self.p is None:
+            return [(DISP_T, np.array([j, j * self.run.h, phi, phid, -phi, self.i2[j][0]]))]
+        self.e_hist.push(j, -phi, -phid)
         out = [(DISP_T, np.array([j, j * self.run.h, phi, phid, -phi, self.i2[j][0]]))]
         return out + self._commands()
 
     def _commands(self):
-        out = []
+        out: list = []
         while (self.k < self.run.n_ticks
                and self.e_hist.count > HermiteHistory.needed(self.k + 1 - self.lag)):
             k = self.k

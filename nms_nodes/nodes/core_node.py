@@ -18,14 +18,14 @@ import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-from nms_msgs_py import CONTROL_TOPIC, GRAPHS
+from nms_msgs_py import CONTROL_TOPIC
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes.graph.roll_tracking import Blocker
 from nms_nodes.nodes.diagnostics import GcPauses, page_faults, Stats
 from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
-from nms_nodes.node_params import absent_nodes
+from nms_nodes.node_params import absent_nodes, graph_of
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.sched import run_priority
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
@@ -55,7 +55,7 @@ class CoreNode(StatusReporter, Node):
         super().__init__(self.NODE, context=context,
                          parameter_overrides=parameter_overrides or [])
         self.values = declare_validated(self, self.NODE)
-        self.graph = GRAPHS[self.values['experiment']]
+        self.graph = graph_of(self.values)
         self.published = [tp for tp in self.graph.topics if tp.publisher == self.NODE]
         self.inputs = self.input_topics()
         self.pubs = {tp.name: self.create_publisher(Float64MultiArray, tp.name,

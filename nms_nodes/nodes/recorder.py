@@ -39,7 +39,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Float64MultiArray, Int64, String
 
-from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, GRAPHS, RECORDER_PROGRESS_TOPIC,
+from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, EXPERIMENTER_TOPIC, RECORDER_PROGRESS_TOPIC,
                          STATUS_TOPIC)
 from nms_msgs_py.cdr import records
 from nms_msgs_py.contract import QosSpec
@@ -58,7 +58,7 @@ __all__ = ['CLOCK_QOS', 'CLOCK_TOPIC', 'flush_bag', 'offered_qos', 'open_bag', '
 FLUSH_S = 0.25  # MCAP chunk period: what a SIGKILL can lose
 PROGRESS_EVERY = 64  # ticks between progress reports (lock-step pacing)
 CLOSE_WAIT_S = 1.0   # longest wait for the records a close names
-RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC)  # besides the data topics
+RECORDED = (CONTROL_TOPIC, STATUS_TOPIC, ESTOP_TOPIC, EXPERIMENTER_TOPIC)  # and the data
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 SIM_CLOCK_HZ = 100  # /clock messages per simulated second (lock-step bags)
@@ -154,10 +154,10 @@ class RecorderNode(StatusReporter, Node):
         defaults = NP.own_defaults(self.NODE)
         values = NP.validate(self.NODE, {k: declare(self, k, defaults[k], spec)
                                          for k, spec in NP.SPECS[self.NODE].items()})
-        self.pace_topic = GRAPHS[values['experiment']].pace_topic
-        absent = NP.absent_nodes(values)  # a person in their role: no such topics
-        self.topics = tuple(tp for tp in GRAPHS[values['experiment']].topics
-                            if tp.publisher not in absent)
+        graph = NP.graph_of(values)
+        self.pace_topic = graph.pace_topic
+        absent = NP.absent_nodes(values)  # a replay's: no such topics
+        self.topics = tuple(tp for tp in graph.topics if tp.publisher not in absent)
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._Clock = self.typestore.types[CLOCK_TYPE]
         self._Time = self.typestore.types['builtin_interfaces/msg/Time']

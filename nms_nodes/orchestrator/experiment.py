@@ -20,7 +20,7 @@ import sys
 import time
 import uuid
 
-from nms_msgs_py import CONTROL_TOPIC, STATUS_TOPIC
+from nms_msgs_py import CONTROL_TOPIC, DISPLAY_FRAMES_TOPIC, EXPERIMENTER_TOPIC, STATUS_TOPIC
 from nms_nodes import config as C
 from nms_nodes import graph as G
 from nms_nodes.errors import ConfigError, ExperimentError
@@ -37,9 +37,20 @@ SAFE_WAIT_S = 4.0    # longest wait for the stick to report itself braked to res
 LIMB_STOP_WAIT_S = 0.3  # the virtual limb's voided-trial record reaches the recorder
 LIMB_TRIAL_S = 4.5   # a virtual-limb trial's typical length (s), for the progress estimate
 CLOSE_WAIT_S = 5.0   # longest wait for the recorder to close the bag
+DISPLAY_WAIT_S = 2.0  # longest wait for the display's last frame reports of a run
 CLOCK_PROBES = 5     # clock probes per node before each run of a multi-host experiment
 PROBE_WAIT_S = 1.0   # longest wait for one probe's answers
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Aborted(ExperimentError):
+    """The experimenter aborted the run from their view (the path of Ctrl-C)."""
+
+    def __init__(self, cmd: dict):
+        super().__init__("aborted from the experimenter's view"
+                         + (f' ({cmd["reason"]})' if cmd.get('reason') and 'view' not in
+                            str(cmd['reason']) else ''))
+        self.stamp_ns = int(cmd.get('stamp_ns') or time.time_ns())
 
 
 class Interrupted(ExperimentError):
@@ -54,6 +65,20 @@ class Interrupted(ExperimentError):
 
 def _interrupted(signum, frame):
     raise Interrupted(signum)
+
+
+def _check_port(host: str, port: int, key: str) -> None:
+    """The display can serve on ``host:port`` (ConfigError naming ``key`` if not)."""
+    import socket
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ConfigError(f'{key}={port}: cannot serve on {host}:{port} '
+                              f'({exc.strerror or exc}); choose another port')
 
 
 def check_out_dir(out: Path) -> None:
@@ -92,11 +117,15 @@ class Orchestrator:
         self.multihost = False
         self.clocks: dict = {}  # host spec -> its clock against ours (manifest 'hosts')
         self._probe = None      # the clock probe whose answers count (its t0)
+        self.commands: list = []  # the experimenter's, from their view (/nms/experimenter)
+        self.paused = False
+        self.started = not (self.params.get('display', {}).get('wait_for_start'))
 
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
         check_out_dir(self.out)
-        if self.exp.values['experiment'] == 'roll_tracking' and not self.exp.values['replay']:
+        v = self.exp.values
+        if v['experiment'] == 'roll_tracking' and not v['replay'] and not v['person']:
             from nms_nodes.design import identifiability_problems
             for text in identifiability_problems(self.exp):  # say so before the run
                 self.warn(f'warning: {text}')
@@ -118,12 +147,18 @@ class Orchestrator:
             self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id,
                                self.hosts)
             self._wait_ready()
+            urls = self.procs['display'].status.get('urls') if 'display' in self.procs else None
+            if urls:
+                self.echo(f"subject display: {urls['display']}  experimenter's view: "
+                          f"{urls['experimenter']}")
             # a node over ssh runs on another machine's CPUs (its local pid is ssh's)
             pids = {n: p.popen.pid for n, p in self.procs.items() if p.host.same_kernel}
             self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
                                               self.exp.values['clock'], pids)
             for r in range(1, len(self.ticks) + 1):
+                self._hold(r)
                 bags.append(self._run_one(r))
+            self._session('done', len(self.ticks), 'session complete')
             self._shutdown()
         except BaseException:
             # the nodes are asked to end first (a signal would shut rclpy down under a
@@ -157,6 +192,8 @@ class Orchestrator:
                                                   qos_profile(CONTROL_TOPIC.qos))
         self.node.create_subscription(String, STATUS_TOPIC.name, self._on_status,
                                       qos_profile(STATUS_TOPIC.qos))
+        self.node.create_subscription(String, EXPERIMENTER_TOPIC.name, self._on_command,
+                                      qos_profile(EXPERIMENTER_TOPIC.qos))
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
 
@@ -193,6 +230,45 @@ class Orchestrator:
                 # afterwards do not, so keep it apart
                 self.procs[name].report = st
 
+    def _on_command(self, msg):
+        try:
+            cmd = json.loads(msg.data)
+        except ValueError:
+            return
+        if isinstance(cmd, dict) and 'display' in self.procs:
+            self.commands.append(cmd)
+
+    def _check_commands(self):
+        """The experimenter's commands: abort ends the run by the path of Ctrl-C; pause
+        holds the session before its next run; start and resume let it go on."""
+        while self.commands:
+            cmd = self.commands.pop(0)
+            op = cmd.get('cmd')
+            if op == 'abort':
+                raise Aborted(cmd)
+            if op == 'pause':
+                self.paused = True
+            elif op in ('start', 'resume'):
+                self.paused, self.started = False, True
+
+    def _session(self, state: str, run: int, message: str = ''):
+        """The session's state, for the experimenter's view."""
+        if 'display' in self.procs:
+            self._send(cmd='session', state=state, run=run, runs=len(self.ticks),
+                       message=message, nodes=['display'])
+
+    def _hold(self, r: int):
+        """Before run ``r``: wait for the experimenter's start (the first) or resume."""
+        if self.started and not self.paused:
+            return
+        what = 'start' if not self.started else 'resume'
+        self._session('waiting' if not self.started else 'paused', r,
+                      f'press {what} to begin run {r}')
+        self.echo(f"waiting for the experimenter's {what} (run {r}/{len(self.ticks)})")
+        while not self.started or self.paused:
+            self._check_procs()
+            self._spin(0.05)
+
     def _spin(self, seconds: float):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
@@ -200,6 +276,7 @@ class Orchestrator:
 
     # --------------------------------------------------------------- supervision
     def _check_procs(self):
+        self._check_commands()
         now = time.monotonic()
         # nodes report at 10 Hz, also from their data path when busy; in real time the
         # stick's own watchdog (a few cycles) is what protects the person
@@ -295,6 +372,8 @@ class Orchestrator:
 
         try:
             blocks, planned = self._blocks(n)
+            if 'display' in self.procs:  # known at the run's end (_close_bag)
+                planned = {**planned, DISPLAY_FRAMES_TOPIC.name: 0}
             self._send(cmd='prepare', run=r, n_ticks=n, seed=seed, clock=v['clock'],
                        bag=str(bag), blocks=blocks, planned=planned, trial=trial,
                        rt_priority=v['rt_priority'], pace_by_recorder=v['clock'] == 'lockstep')
@@ -304,6 +383,7 @@ class Orchestrator:
             t0 = time.monotonic()
             self.started_at = time.time()
             self._send(cmd='go', run=r)
+            self._session('running', r)
             player = self._start_replay() if v.get('replay') else None
             try:
                 self._wait(f'run {r}', lambda: self._replay_ok(player) and finished(),
@@ -311,6 +391,7 @@ class Orchestrator:
             finally:
                 self._stop_replay()
             wall = time.monotonic() - t0
+            self._end_display(r, 'flush')
             self._close_bag(r, None)
         except ExperimentError as exc:
             bar.close()
@@ -323,6 +404,7 @@ class Orchestrator:
         if self.exp.dynamic:  # the frames the session took
             n = self._published().get('/nms/limb/task', n + 1) - 1
         m = self._write(bag, r, seed, wall, n_ticks=n, trial=trial)
+        self._session('between', r, f'run {r} done')
         lost = {tp: st['lost'] for tp, st in m['topics'].items() if st.get('lost')}
         if lost:  # never in lock-step (paced by the recorder); in real time, a starved one
             tp, k = max(lost.items(), key=lambda kv: kv[1])
@@ -399,16 +481,28 @@ class Orchestrator:
             return vl.block_sizes(v['block_ticks']), vl.planned_records(n)
         if v.get('replay'):  # the stick alone: one state per message
             return {'/nms/stick/state': 1}, {}
+        if v['person'] and self.trials is None:  # what a person sees goes out at once
+            return {}, {}
         if self.trials is None:
             return G.message_blocks(self.params, v['block_ticks']), {}
         from nms_nodes.graph import hardware as hw
         e = self.params['emg_acquisition']
         ratio = int(round(e['raw_rate_hz'] / e['rate_hz']))
-        return hw.block_sizes(v['block_ticks'], ratio), hw.planned_records(n, ratio)
+        return (hw.block_sizes(1 if v['person'] else v['block_ticks'], ratio),
+                hw.planned_records(n, ratio))
 
     def _check_sources(self):
-        """A real EMG source (an LSL stream, a bag) is opened once before any process
-        starts: a missing one is a one-line ConfigError, never a half-run experiment."""
+        """A real EMG source (an LSL stream, a bag), a person's joystick and the display's
+        ports are opened once before any process starts: a missing one is a one-line
+        ConfigError, never a half-run experiment."""
+        j = self.params.get('joystick')
+        if j is not None and j['device'] != 'virtual':
+            from nms_nodes.nodes.joystick import open_joystick
+            open_joystick(j).close()
+        d = self.params.get('display')
+        if d is not None:
+            for key in ('port', 'experimenter_port'):
+                _check_port(d['host'], d[key], f'nodes.display.{key}')
         e = self.params.get('emg_acquisition')
         if e is None or e['source'] == 'model':
             return
@@ -456,6 +550,7 @@ class Orchestrator:
         try:
             self._send(cmd='stop', run=r, reason=str(exc), stamp_ns=stamp,
                        nodes=list(self.core_nodes))
+            self._session('aborted', r, str(exc))
             stick = self.procs.get('stick_servo')
 
             def braked():
@@ -467,6 +562,7 @@ class Orchestrator:
             end = time.monotonic() + SAFE_WAIT_S
             while time.monotonic() < end and not braked():
                 self._spin(0.02)
+            self._end_display(r, 'stop')
             self._close_bag(r, str(exc), strict=False)
         finally:
             for sig, handler in old.items():
@@ -479,6 +575,24 @@ class Orchestrator:
             out.update((self.procs[c].report.get('stats') or {}).get('published') or {})
         return out
 
+    def _end_display(self, r: int, op: str):
+        """The display's run is over: its last frame reports go to the bag, and the number
+        it published is the recorder's plan for them (``_close_bag``)."""
+        d = self.procs.get('display')
+        if d is None:
+            return
+        self._send(cmd=op, run=r, nodes=['display'])
+        end = time.monotonic() + DISPLAY_WAIT_S
+        while time.monotonic() < end and d.report.get('run') != r and d.popen.poll() is None:
+            self._spin(0.02)
+
+    def _display_frames(self, r: int) -> int | None:
+        d = self.procs.get('display')
+        if d is None or d.report.get('run') != r:
+            return None
+        return ((d.report.get('stats') or {}).get('published') or {}).get(
+            DISPLAY_FRAMES_TOPIC.name)
+
     def _close_bag(self, r: int, reason: str | None, strict: bool = True):
         rec = self.procs['recorder']
         stick = self.procs.get('stick_servo')
@@ -488,6 +602,11 @@ class Orchestrator:
             # the session's length is known now: every record published must be in the bag
             planned = self._published()
             wait_for = {tp: n - 1 for tp, n in planned.items() if n}
+        frames = self._display_frames(r)
+        if frames is not None:  # as many as the display drew and reported
+            planned[DISPLAY_FRAMES_TOPIC.name] = frames
+            if frames:
+                wait_for[DISPLAY_FRAMES_TOPIC.name] = frames - 1
         self._send(cmd='close', run=r, reason=reason, nodes=['recorder'], wait_for=wait_for,
                    planned=planned)
 

@@ -6,6 +6,9 @@ import json
 from pathlib import Path
 import platform
 
+import numpy as np
+
+from nms_msgs_py import DISPLAY_FRAMES_TOPIC
 from nms_nodes import __version__
 
 __all__ = ['finalise_manifests', 'run_summary', 'write_manifest']
@@ -94,10 +97,28 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
                    'experiment_file': str(exp.source) if exp.source else None,
                    'node_parameters': params},
     }
+    if DISPLAY_FRAMES_TOPIC.name in topics:
+        manifest['display'] = display_summary(bag)
     bag.mkdir(parents=True, exist_ok=True)
     with open(bag / 'manifest.json', 'w') as f:
         json.dump(manifest, f, indent=1, default=str)
     return manifest
+
+
+def display_summary(bag: Path) -> dict:
+    """The subject display's frame timing in a run, from its frame reports in the bag
+    (``nms_nodes.web.frames.summarise``: frames, dropped, latency, the 95 %/1 % target)."""
+    from nms_nodes.bag import read_records
+    from nms_nodes.errors import NmsError
+    from nms_nodes.web.frames import summarise
+    try:
+        recs = read_records(bag, [DISPLAY_FRAMES_TOPIC.name]).get(DISPLAY_FRAMES_TOPIC.name)
+    except NmsError as exc:
+        return {'error': str(exc)}
+    if recs is None or not len(recs):
+        return summarise(np.zeros((0, 12)))
+    # the bag's layout (tick, t first) to the page's report row
+    return summarise(recs[:, [0, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]])
 
 
 def _measurement(v: dict, trial: dict | None) -> dict:

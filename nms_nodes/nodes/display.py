@@ -1,0 +1,325 @@
+"""``display``: the subject's display and the experimenter's view, served as web pages.
+
+One process serves the pages and their WebSockets (``nms_nodes.web.server``): the subject
+display (``http://HOST:port/``, the experiment's view: the pilot display of SPEC A4, the
+error bar of SPEC A5, the virtual limb of SPEC B4) and the experimenter's view
+(``http://HOST:experimenter_port/experimenter``). A browser on any machine that reaches the
+host draws them at its display's refresh rate.
+
+Data in: the experiment's display topics, forwarded to the subject display as they arrive
+(each with its stamp, ``nms_nodes.web.views.StampClock``); ``/nms/status`` and
+``/nms/control`` for the experimenter's view; its plotted topics. Out: every frame the
+subject display drew in a run (``/nms/display/frames``: presentation time, latency from the
+stamp of each sample to the frame that shows it, dropped frames), recorded in the bag; the
+experimenter's commands (``/nms/experimenter``: start, pause, resume, abort, for the
+orchestrator); an e-stop goes to the stick servo by the path of ``nms estop``.
+
+The node never holds the loop up: it consumes, it is not waited for (no topic of the
+graph's loop is its), and a slow browser is skipped, not waited on.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+import json
+import os
+import threading
+import time
+
+import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from nms_msgs_py import (CONTROL_TOPIC, DISPLAY_FRAMES, DISPLAY_FRAMES_TOPIC, EXPERIMENTER_TOPIC,
+                         STATUS_TOPIC)
+from nms_msgs_py.cdr import MultiArrayEncoder, records
+from nms_nodes import node_params as NP
+from nms_nodes.nodes.core_node import for_me
+from nms_nodes.nodes.process import exit_deadline, run, TEARDOWN_S
+from nms_nodes.nodes.qos import qos_profile
+from nms_nodes.nodes.ros_params import declare_validated
+from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
+
+__all__ = ['DisplayNode', 'frame_record', 'main', 'STATIC']
+
+STATIC = __import__('pathlib').Path(__file__).resolve().parents[1] / 'web' / 'static'
+PUMP_S = 0.05       # frames to the bag, commands out, plots to the experimenter
+SNAPSHOT_S = 0.25   # the experimenter's snapshot
+
+
+def frame_record(n: int, row, epoch: float) -> np.ndarray:
+    """A page's frame report row (``nms_nodes.web.frames.FRAME_FIELDS``) as the ``n``-th
+    record of ``/nms/display/frames``; ``epoch``: Unix time of the run's t = 0."""
+    (_, t_present, t_draw, interval, dropped, period, tick, stamp, latency, lat_old, n_new,
+     n_late) = (float(x) if x is not None else np.nan for x in row)
+    return np.array([n, t_present - epoch, t_present, t_draw, interval, dropped, period,
+                     tick, stamp, latency, lat_old, n_new, n_late])
+
+
+class DisplayNode(StatusReporter, Node):
+    NODE = 'display'
+
+    def __init__(self, *, context=None, parameter_overrides=None):
+        super().__init__(self.NODE, context=context,
+                         parameter_overrides=parameter_overrides or [])
+        from nms_nodes.web.experimenter import ExperimenterModel
+        from nms_nodes.web.server import WebServer
+        from nms_nodes.web.views import DEFAULT_PLOTS, SampleMapper, SOURCES, StampClock, VIEWS
+        v = self.values = declare_validated(self, self.NODE)
+        exp = v['experiment']
+        self.graph = NP.graph_of(v)
+        self.mapper, self.clock = SampleMapper(exp), StampClock()
+        self.view = VIEWS[exp]
+        self._init_status()
+        self.finished, self.exit_code = False, 0
+        self.lock = threading.Lock()
+        self.frames_in: deque = deque()       # page reports, from the server thread
+        self.recording = False
+        self.n_frames = 0
+        self.epoch = 0.0
+        self.sounds: list = []
+        names = {tp.name for tp in self.graph.topics}
+        plots = [tuple(s.split()) for s in v['plot_signals']] or [
+            (tp, f) for tp, f, _ in DEFAULT_PLOTS[exp]]
+        units = {(tp, f): u for tp, f, u in DEFAULT_PLOTS[exp]}
+        self.plots = [(tp, f) for tp, f in plots if tp in names]
+        self.model = ExperimenterModel(
+            exp, [n for n in self.graph.node_names], [
+                (tp, f, units.get((tp, f), self._unit(tp, f))) for tp, f in self.plots],
+            runs=1, person=bool(v['person']), wait_for_start=v['wait_for_start'])
+        # the subject display
+        self.web = WebServer(v['host'], v['port'])
+        self.web.add_page('/', STATIC / 'display.html')
+        self.web.add_static('/static', STATIC)
+        self.web.add_channel('display', on_message=self._page_message,
+                             on_connect=lambda cid: [self._hello()])
+        # the experimenter's view
+        self.xweb = WebServer(v['host'], v['experimenter_port'])
+        self.xweb.add_page('/experimenter', STATIC / 'experimenter.html')
+        self.xweb.add_page('/', STATIC / 'experimenter.html')
+        self.xweb.add_static('/static', STATIC)
+        self.xweb.add_channel('experimenter', on_message=self._command,
+                              on_connect=lambda cid: [self.model.snapshot(time.time())])
+        self.web.start()
+        self.xweb.start()
+        self.urls = {'display': self.web.url('/'),
+                     'experimenter': self.xweb.url('/experimenter')}
+        self.get_logger().info(f'subject display {self.web.url("/")}; experimenter\'s view '
+                               f'{self.xweb.url("/experimenter")}')
+        # topics
+        self.encode = MultiArrayEncoder(DISPLAY_FRAMES.label, DISPLAY_FRAMES.size)
+        self.frames_pub = self.create_publisher(Float64MultiArray, DISPLAY_FRAMES_TOPIC.name,
+                                                qos_profile(DISPLAY_FRAMES_TOPIC.qos))
+        self.cmd_pub = self.create_publisher(String, EXPERIMENTER_TOPIC.name,
+                                             qos_profile(EXPERIMENTER_TOPIC.qos))
+        self.sources = [tp for tp in self.graph.topics if tp.name in SOURCES[exp]]
+        plotted = {tp for tp, _ in self.plots} | ({'/nms/limb/task'} & names)
+        self.subs = [self.create_subscription(
+            Float64MultiArray, tp.name, self._data_cb(tp), qos_profile(tp.qos), raw=True)
+            for tp in self.graph.topics if tp in self.sources or tp.name in plotted]
+        self.create_subscription(String, STATUS_TOPIC.name, self._on_status,
+                                 qos_profile(STATUS_TOPIC.qos))
+        self.control_sub = self.create_subscription(String, CONTROL_TOPIC.name, self._control,
+                                                    qos_profile(CONTROL_TOPIC.qos))
+        self.estop = None  # opened on first use or in the background (DDS discovery)
+        threading.Thread(target=self._open_estop, daemon=True).start()
+        self.create_timer(HEARTBEAT_S, self._heartbeat)
+        self.create_timer(PUMP_S, self._pump)
+        self.create_timer(SNAPSHOT_S, self._snapshot)
+        self.status()
+
+    def _unit(self, topic: str, field: str) -> str:
+        for tp in self.graph.topics:
+            if tp.name == topic and tp.layout is not None:
+                for f in tp.layout.fields:
+                    if f.name == field:
+                        return f.unit
+        return ''
+
+    def _open_estop(self):
+        from nms_nodes.estop import EstopClient
+        try:
+            client = EstopClient(int(os.environ.get('ROS_DOMAIN_ID', '0')),
+                                 source="the experimenter's view")
+        except Exception as exc:  # the local port still works through send_estop
+            self.get_logger().warning(f'e-stop client: {exc}')
+            return
+        self.estop = client
+
+    # ------------------------------------------------------------------ pages
+    def _hello(self) -> dict:
+        v = self.values
+        return {'type': 'hello', 'view': self.view,
+                'refresh_hz': v['refresh_hz'] or None,
+                'config': {'max_roll_deg': v['max_roll_deg'],
+                           'full_scale_nm': v['full_scale_Nm']}}
+
+    def _page_message(self, cid: int, msg: dict):
+        """Server thread: a page's frame reports and sounds."""
+        kind = msg.get('type')
+        if kind == 'frames' and isinstance(msg.get('frames'), list):
+            with self.lock:
+                if self.recording:
+                    self.frames_in.extend(msg['frames'])
+        elif kind == 'sound':
+            with self.lock:
+                self.sounds.append(msg)
+
+    def _command(self, cid: int, msg: dict):
+        """Server thread: a command from the experimenter's page."""
+        with self.lock:
+            ack = self.model.command(msg, time.time())
+        self.xweb.send('experimenter', cid, ack)
+
+    # ------------------------------------------------------------------ data
+    def _data_cb(self, tp):
+        layout, name = tp.layout, tp.name
+        source = tp in self.sources
+        fields = [(f, layout.index[f]) for t, f in self.plots if t == name
+                  and f in layout.index]
+        limb = name == '/nms/limb/task'
+
+        def cb(raw: bytes):
+            arrival = time.time()
+            try:
+                recs = records(raw, layout.label, layout.size)
+            except Exception:
+                return
+            for rec in recs:
+                if source:
+                    data = self.mapper.sample(name, rec)
+                    if data is not None:
+                        self.web.broadcast('display', {
+                            'type': 'sample', 'tick': int(rec[0]),
+                            'stamp': self.clock.stamp(float(rec[1]), arrival), 'data': data})
+                if fields or limb:
+                    values = {f: float(rec[i]) for f, i in fields}
+                    if limb:
+                        L = layout.index
+                        values.update({k: float(rec[L[k]]) for k in ('trial', 'block', 'kind',
+                                                                       'phase')})
+                    with self.lock:
+                        self.model.on_sample(name, float(rec[1]), values, arrival)
+        return cb
+
+    def _on_status(self, msg: String):
+        try:
+            st = json.loads(msg.data)
+        except ValueError:
+            return
+        if isinstance(st, dict) and st.get('node') != self.NODE:
+            with self.lock:
+                self.model.on_status(st, time.time())
+
+    def _control(self, msg: String):
+        try:
+            cmd = json.loads(msg.data)
+        except ValueError:
+            return
+        if not isinstance(cmd, dict) or not for_me(cmd, self.NODE):
+            return
+        op = cmd.get('cmd')
+        with self.lock:
+            if op == 'session':
+                self.model.on_session(cmd, time.time())
+            else:
+                self.model.on_control(cmd, time.time())
+        if op == 'prepare':
+            self.run = cmd
+            self.mapper.reset()
+            self.clock.reset(cmd.get('clock') != 'lockstep')
+            with self.lock:
+                self.frames_in.clear()
+                self.n_frames, self.recording = 0, False
+            self.status('armed')
+        elif op == 'go' and self.run and cmd.get('run') == self.run['run']:
+            self.epoch = time.time()
+            with self.lock:
+                self.recording = True
+            self.web.broadcast('display', {'type': 'run', 'state': 'running',
+                                           'run': self.run['run']})
+            self.status('running')
+        elif op in ('flush', 'stop') and self.run and cmd.get('run') == self.run['run']:
+            self._end_run()
+        elif op == 'ping':
+            self.answer_ping(cmd)
+        elif op == 'shutdown':
+            self.finished = True
+            exit_deadline(self, TEARDOWN_S)
+
+    def _end_run(self):
+        """The run is over: the frames reported so far go to the bag, the count to the
+        orchestrator (the recorder's plan for the topic)."""
+        with self.lock:
+            self.recording = False
+        self._pump()
+        self.web.broadcast('display', {'type': 'run', 'state': 'idle', 'run': self.run['run']})
+        with self.lock:
+            sounds, self.sounds = self.sounds, []
+        self.status('done', stats={'published': {DISPLAY_FRAMES_TOPIC.name: self.n_frames},
+                                   'clients': self.web.clients('display'),
+                                   'skipped': dict(self.web.skipped), 'sounds': len(sounds)})
+        self.run = None
+        self.status('ready')
+
+    def _pump(self):
+        with self.lock:
+            rows = list(self.frames_in)
+            self.frames_in.clear()
+            cmds = self.model.pop_commands()
+            batch = self.model.plot_batch()
+        if rows:
+            t0 = (self.clock.epoch if self.clock.realtime and self.clock.epoch is not None
+                  else self.epoch)
+            recs = np.stack([frame_record(self.n_frames + i, r, t0) for i, r in enumerate(rows)])
+            self.frames_pub.publish(self.encode(recs if len(recs) > 1 else recs[0]))
+            self.n_frames += len(recs)
+        if batch:
+            self.xweb.broadcast('experimenter', batch)
+        for c in cmds:
+            self._carry_out(c)
+
+    def _carry_out(self, cmd: dict):
+        op = cmd.get('cmd')
+        reason = cmd.get('reason') or "from the experimenter's view"
+        if op == 'estop':
+            from nms_nodes.estop import send_estop
+            if self.estop is not None:
+                res = self.estop.stop(reason)
+            else:
+                res = send_estop(int(os.environ.get('ROS_DOMAIN_ID', '0')), reason,
+                                 timeout=3.0)
+            self.get_logger().warning(f'e-stop: {res.text()}')
+            with self.lock:
+                self.model.on_session({'message': res.text()}, time.time())
+        self.cmd_pub.publish(String(data=json.dumps({
+            'cmd': op, 'reason': reason, 'stamp_ns': time.time_ns()})))
+
+    def _snapshot(self):
+        with self.lock:
+            snap = self.model.snapshot(time.time())
+        self.xweb.broadcast('experimenter', snap)
+
+    # ------------------------------------------------------------------ status
+    def _heartbeat(self):
+        if self.state == 'connecting' and self.control_sub.get_publisher_count() >= 1 \
+                and self.status_pub.get_subscription_count() >= 1 \
+                and self.frames_pub.get_subscription_count() >= 1:
+            self.state = 'ready'
+        self.status(urls=self.urls)
+
+    def destroy_node(self):
+        for w in (self.web, self.xweb):
+            w.stop()
+        if self.estop is not None:
+            self.estop.close()
+        super().destroy_node()
+
+
+def main(args=None):
+    import sys
+    sys.exit(run(DisplayNode, args))
+
+
+if __name__ == '__main__':
+    main()
