@@ -2,9 +2,12 @@
 progress and condition of the three experiments, decimation of the plotted signals, the
 buttons per session state and the validation of the page's commands."""
 
+import time
+
 import pytest
 
-from nms_nodes.web.experimenter import COMMANDS, ExperimenterModel, PLOT_RATE_HZ
+from nms_nodes.web.experimenter import (CHANNEL, COMMANDS, ExperimenterChannel,
+                                        ExperimenterModel, PLOT_RATE_HZ)
 
 NODES = ['stick_servo', 'arm_plant', 'nms_controller', 'pilot_display']
 SIGNALS = [('/nms/stick/state', 'x_s', 'rad'), ('/nms/arm/state', 'm_s', 'Nm')]
@@ -276,3 +279,60 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match='twice'):
         ExperimenterModel('x', [], SIGNALS + SIGNALS[:1], runs=1, person=True,
                           wait_for_start=True)
+
+
+class _Server:
+    """The part of WebServer the channel uses, recording what it is given."""
+
+    def __init__(self):
+        self.sent, self.broadcasts, self.cb, self.n_clients = [], [], {}, 1
+
+    def add_channel(self, name, on_message=None, on_connect=None):
+        self.cb[name] = (on_message, on_connect)
+
+    def send(self, channel, client_id, msg):
+        self.sent.append((channel, client_id, msg))
+
+    def broadcast(self, channel, msg):
+        self.broadcasts.append((channel, msg))
+
+    def clients(self, channel):
+        return self.n_clients
+
+
+def test_channel_acks_commands_and_wakes_the_node():
+    server, woken = _Server(), []
+    m = _model()
+    ExperimenterChannel(server, m, on_command=lambda: woken.append(1), clock=lambda: 5.0)
+    on_message, on_connect = server.cb[CHANNEL]
+    first = on_connect(7)
+    assert len(first) == 1 and first[0]['type'] == 'snapshot' and first[0]['state'] == 'waiting'
+    on_message(7, {'type': 'command', 'cmd': 'pause'})  # refused: no wake-up
+    assert woken == [] and server.sent[0][:2] == (CHANNEL, 7)
+    assert server.sent[0][2]['type'] == 'ack' and not server.sent[0][2]['ok']
+    on_message(7, {'type': 'command', 'cmd': 'estop', 'reason': 'r'})
+    assert woken == [1]
+    ack, snap = server.sent[2][2], server.sent[3][2]
+    assert ack == {'type': 'ack', 'cmd': 'estop', 'ok': True,
+                   'message': 'e-stop sent: the stick goes to its safe state'}
+    assert snap['type'] == 'snapshot'
+    assert [(c['cmd'], c['at']) for c in m.pop_commands()] == [('estop', 5.0)]
+
+
+def test_channel_pump_sends_plots_and_snapshots():
+    server = _Server()
+    m = _model()
+    ch = ExperimenterChannel(server, m).start()
+    try:
+        for k in range(20):
+            m.on_sample('/nms/stick/state', k * 0.002, {'x_s': 1.0}, k * 0.1)
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and not (
+                any(msg['type'] == 'plot' for _, msg in server.broadcasts)
+                and sum(msg['type'] == 'snapshot' for _, msg in server.broadcasts) >= 2):
+            time.sleep(0.01)  # polling interval
+    finally:
+        ch.stop()
+    plots = [msg for _, msg in server.broadcasts if msg['type'] == 'plot']
+    assert sum(len(p['series']['/nms/stick/state x_s']) for p in plots) == 20
+    assert sum(msg['type'] == 'snapshot' for _, msg in server.broadcasts) >= 2
