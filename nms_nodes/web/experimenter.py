@@ -222,7 +222,12 @@ class ExperimenterModel:
 
     # ------------------------------------------------------------------ outputs
     def snapshot(self, now: float) -> dict:
-        """The page's state (see the module docstring of the page for the keys)."""
+        """The page's state: ``type`` ('snapshot'), ``experiment``, ``person``, ``state``,
+        ``run``, ``runs``, ``progress`` ({'label', 'fraction': 0..1 or None}),
+        ``condition``, ``phase`` (the limb task's, else None), ``nodes`` ([{'name',
+        'state', 'run', 'tick', 'rate_hz', 'age_s', 'healthy', 'reason'}], in the order
+        given, then the others as they appear), ``signals`` ([{'name', 'unit'}]),
+        ``window_s``, ``message`` and ``buttons`` ({command: enabled})."""
         with self._lock:
             label, fraction = self._progress()
             return {
