@@ -273,6 +273,9 @@ SPECS: dict[str, dict[str, Spec]] = {
                                           default=8761),
                 'refresh_hz': Spec('double', "the display's refresh rate (0: measured by the "
                                    'page)', 0.0, 500.0, default=0.0),
+                'forward_hz': Spec('double', 'most samples per second sent to the subject '
+                                   'display (above twice its refresh rate: the newest is '
+                                   'always on time)', 10.0, 2000.0, default=250.0),
                 'plot_signals': Spec('string[]', "experimenter's live plots, 'topic field' "
                                      "entries ([]: the experiment's default)", default=[]),
                 'wait_for_start': Spec('bool', "a session waits for the experimenter's start",

@@ -74,10 +74,13 @@ class DisplayNode(StatusReporter, Node):
         self.finished, self.exit_code = False, 0
         self.lock = threading.Lock()
         self.frames_in: deque = deque()       # page reports, from the server thread
+        self.pending: list = []               # the experimenter's commands to carry out
         self.recording = False
         self.n_frames = 0
         self.epoch = 0.0
         self.sounds: list = []
+        self.forwarded = 0.0  # arrival time of the last sample forwarded to the page
+        self.forward_s = 1.0 / v['forward_hz']
         names = {tp.name for tp in self.graph.topics}
         plots = [tuple(s.split()) for s in v['plot_signals']] or [
             (tp, f) for tp, f, _ in DEFAULT_PLOTS[exp]]
@@ -92,7 +95,7 @@ class DisplayNode(StatusReporter, Node):
         self.web.add_page('/', STATIC / 'display.html')
         self.web.add_static('/static', STATIC)
         self.web.add_channel('display', on_message=self._page_message,
-                             on_connect=lambda cid: [self._hello()])
+                             on_connect=lambda cid: [self._hello(), self._run_state()])
         # the experimenter's view
         self.xweb = WebServer(v['host'], v['experimenter_port'])
         self.xweb.add_page('/experimenter', STATIC / 'experimenter.html')
@@ -154,6 +157,13 @@ class DisplayNode(StatusReporter, Node):
                 'config': {'max_roll_deg': v['max_roll_deg'],
                            'full_scale_nm': v['full_scale_Nm']}}
 
+    def _run_state(self) -> dict:
+        """The run's state, for a page that connects while it goes on."""
+        with self.lock:
+            going = self.recording
+        return {'type': 'run', 'state': 'running' if going else 'idle',
+                'run': self.run['run'] if self.run else None}
+
     def _page_message(self, cid: int, msg: dict):
         """Server thread: a page's frame reports and sounds."""
         kind = msg.get('type')
@@ -169,6 +179,15 @@ class DisplayNode(StatusReporter, Node):
         """Server thread: a command from the experimenter's page."""
         with self.lock:
             ack = self.model.command(msg, time.time())
+            cmds = self.model.pop_commands()
+        # an e-stop at once, from this thread (the path of nms estop is thread-safe); the
+        # rest go to the orchestrator from the executor's thread
+        for c in cmds:
+            if c.get('cmd') == 'estop':
+                self._carry_out(c)
+            else:
+                with self.lock:
+                    self.pending.append(c)
         self.xweb.send('experimenter', cid, ack)
 
     # ------------------------------------------------------------------ data
@@ -188,10 +207,15 @@ class DisplayNode(StatusReporter, Node):
             for rec in recs:
                 if source:
                     data = self.mapper.sample(name, rec)
-                    if data is not None:
+                    stamp = self.clock.stamp(float(rec[1]), arrival)
+                    # at most forward_hz samples to the page (a newer one is due within a
+                    # record's period); events (a sound, a result) always go
+                    if data is not None and (arrival - self.forwarded >= self.forward_s
+                                             or data.get('sounds') or data.get('new_best')):
+                        self.forwarded = arrival
                         self.web.broadcast('display', {
-                            'type': 'sample', 'tick': int(rec[0]),
-                            'stamp': self.clock.stamp(float(rec[1]), arrival), 'data': data})
+                            'type': 'sample', 'tick': int(rec[0]), 'stamp': stamp,
+                            'data': data})
                 if fields or limb:
                     values = {f: float(rec[i]) for f, i in fields}
                     if limb:
@@ -207,7 +231,7 @@ class DisplayNode(StatusReporter, Node):
             st = json.loads(msg.data)
         except ValueError:
             return
-        if isinstance(st, dict) and st.get('node') != self.NODE:
+        if isinstance(st, dict):  # (its own too: the display's row in the view)
             with self.lock:
                 self.model.on_status(st, time.time())
 
@@ -266,7 +290,7 @@ class DisplayNode(StatusReporter, Node):
         with self.lock:
             rows = list(self.frames_in)
             self.frames_in.clear()
-            cmds = self.model.pop_commands()
+            cmds, self.pending = self.pending, []
             batch = self.model.plot_batch()
         if rows:
             t0 = (self.clock.epoch if self.clock.realtime and self.clock.epoch is not None

@@ -10,7 +10,7 @@ __all__ = ['batch_priority', 'LOCKSTEP_NICE', 'realtime_priority', 'RT_RANK', 'r
 #: sample-accurate stick-arm exchange; controller and pilot have ticks of lead to spare. At
 #: one priority a tick waited whenever both cores ran other loop nodes (FIFO peers do not
 #: preempt each other).
-RT_RANK = {'stick_servo': 2, 'arm_plant': 1}
+RT_RANK = {'stick_servo': 2, 'arm_plant': 1, 'joystick': 1}  # the joystick: in the arm's place
 
 
 #: Lock-step is batch work that takes every CPU it can get: its processes run at this

@@ -254,8 +254,9 @@ class Orchestrator:
     def _session(self, state: str, run: int, message: str = ''):
         """The session's state, for the experimenter's view."""
         if 'display' in self.procs:
+            trials = len(self.exp.limb_setup().trials()) if self.exp.dynamic else None
             self._send(cmd='session', state=state, run=run, runs=len(self.ticks),
-                       message=message, nodes=['display'])
+                       message=message, trials=trials, nodes=['display'])
 
     def _hold(self, r: int):
         """Before run ``r``: wait for the experimenter's start (the first) or resume."""

@@ -1,0 +1,306 @@
+"""A person in the loop, end to end: each experiment started by its one command with a
+person's devices (a virtual joystick through SDL, a real LSL outlet for the EMG), the subject
+display and the experimenter's view open in a real browser (headless Chromium), frame timing
+recorded in the bag and reported in the manifest, the experimenter's start, abort and e-stop
+carried out by the orchestrator and the stick servo."""
+
+import json
+import math
+from pathlib import Path
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from browser import browser, CHROME_ARGS, chromium_paths, screenshot, wait_for  # noqa: F401 (a fixture)
+from nms_msgs_py import STICK_STATE
+from nms_nodes import bag as B
+from nms_nodes import config as C
+from nms_nodes.joystick import AxisMap, send_virtual
+
+EXP = C.config_dir() / 'experiments'
+PUSH = 0.6    # the virtual person's deflection, alternately + and -
+SWAP_S = 0.4  # how long each
+
+
+def _free_port(kind=socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+class Session:
+    """``nms experiment`` in a process of its own; its output lines, as they come."""
+
+    def __init__(self, config: Path, out: Path, sets: list[str]):
+        args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', str(config), '--out',
+                str(out)]
+        for s in sets:
+            args += ['--set', s]
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, env={**__import__('os').environ,
+                                                     'PYTHONUNBUFFERED': '1'})
+        self.lines: list[str] = []
+        self.err: list[str] = []
+        self.cond = threading.Condition()
+        for stream, into in ((self.proc.stdout, self.lines), (self.proc.stderr, self.err)):
+            threading.Thread(target=self._read, args=(stream, into), daemon=True).start()
+
+    def _read(self, stream, into):
+        for line in stream:
+            with self.cond:
+                into.append(line.rstrip('\n'))
+                self.cond.notify_all()
+
+    def wait_line(self, pattern: str, timeout: float) -> re.Match:
+        end = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                for line in self.lines:
+                    m = re.search(pattern, line)
+                    if m:
+                        return m
+                left = end - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    pytest.fail(f'no line matching {pattern!r} within {timeout} s; output: '
+                                f'{self.lines[-5:]}, errors: {self.err[-5:]}', pytrace=False)
+                self.cond.wait(min(left, 0.2))
+
+    def urls(self) -> tuple[str, str]:
+        m = self.wait_line(r"subject display: (\S+)\s+experimenter's view: (\S+)", 60)
+        return m.group(1), m.group(2)
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout)
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+class VirtualPerson:
+    """Moves a virtual joystick: +PUSH and -PUSH in turn, SWAP_S each, 100 datagrams/s."""
+
+    def __init__(self, port: int):
+        self.port, self.stop = port, threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        t0 = time.monotonic()
+        while not self.stop.is_set():
+            sign = 1 if int((time.monotonic() - t0) / SWAP_S) % 2 == 0 else -1
+            try:
+                send_virtual(self.port, [sign * PUSH])
+            except OSError:
+                pass
+            self.stop.wait(0.01)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+
+
+@pytest.fixture
+def screens(browser, browser2):  # noqa: F811
+    """The subject's display and the experimenter's view, each in a browser of its own."""
+    return browser, browser2
+
+
+@pytest.fixture(scope='module')
+def browser2():
+    """A second headless Chromium: the experimenter's view beside the subject's display (a
+    background tab would not be drawn at the display's rate)."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    chrome, driver_path = chromium_paths()
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chrome
+    for arg in CHROME_ARGS:
+        opts.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _person_sets(domain_id, port, extra=()):
+    return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
+            f'nodes.joystick.virtual_port={port}', 'nodes.display.port=0',
+            'nodes.display.experimenter_port=0', *extra]
+
+
+def _click(driver, cmd: str):
+    wait_for(driver, f"!document.getElementById('btn-{cmd}').disabled", 20)
+    driver.find_element('id', f'btn-{cmd}').click()
+
+
+def test_a_missing_joystick_is_one_line_and_exit_2_before_anything_starts(tmp_path):
+    out = tmp_path / 'run'
+    res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'experiment',
+                          str(EXP / 'roll_tracking_person.yaml'), '--out', str(out), '--set',
+                          'nodes.joystick.device=no such stick'],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "joystick device 'no such stick'" in lines[0], res.stderr
+    assert not list((out / 'logs').glob('*.log'))  # no node was started
+
+
+def test_each_experiment_has_a_person_file_that_validates():
+    """One command each: the person files load as they are shipped (devices aside)."""
+    roles = {}
+    for name, exp in (('roll_tracking_person', 'roll_tracking'),
+                      ('hardware_perturbation_person', 'hardware_perturbation'),
+                      ('virtual_limb_person', 'virtual_limb')):
+        e = C.load_experiment(EXP / f'{name}.yaml', ['domain_id=0'])
+        assert e.values['experiment'] == exp and e.values['person']
+        assert e.values['clock'] == 'realtime' and e.graph.display
+        roles[exp] = set(e.node_names)
+    assert roles['roll_tracking'] == {'stick_servo', 'joystick', 'pilot_display', 'display',
+                                      'recorder'}
+    assert roles['hardware_perturbation'] == {'stick_servo', 'joystick', 'emg_acquisition',
+                                              'display', 'recorder'}
+    assert roles['virtual_limb'] == {'virtual_limb_task', 'emg_acquisition', 'display',
+                                     'recorder'}
+
+
+def test_person_needs_the_wall_clock():
+    with pytest.raises(C.ConfigError, match='person=true with clock=.lockstep.'):
+        C.load_experiment(EXP / 'roll_tracking_person.yaml', ['clock=lockstep'])
+
+
+@pytest.mark.ros
+@pytest.mark.browser
+@pytest.mark.slow
+def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
+        tmp_path, domain_id, screens):
+    browser, browser2 = screens
+    port = _free_port()
+    out = tmp_path / 'rt'
+    person = VirtualPerson(port)
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, ['runs=1', 'run_in_s=1', 'measure_s=6']))
+    try:
+        display, view = s.urls()
+        browser.get(display)
+        browser2.get(view)
+        wait_for(browser, "window.nmsDisplay.view === 'pilot'", 20)
+        # the session waits for the experimenter's start
+        s.wait_line(r"waiting for the experimenter's start", 30)
+        wait_for(browser2, "document.getElementById('state').textContent.includes('wait')", 20)
+        screenshot(browser2, 'experimenter_view_waiting')
+        _click(browser2, 'start')
+        wait_for(browser, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 30)
+        screenshot(browser, 'pilot_display')
+        wait_for(browser2, "document.getElementById('progress-label').textContent"
+                 ".includes('run 1')", 10)
+        screenshot(browser2, 'experimenter_view_running')
+        assert s.wait(60) == 0, s.err
+    finally:
+        person.close()
+        s.close()
+    recs = B.read_records(out / 'run01')
+    dev, arm = recs['/nms/person/input'], recs['/nms/arm/state']
+    n = len(recs['/nms/display/state']) - 1
+    assert len(dev) == len(arm) == n == 3500
+    # the SDL read path: what the person sent, int16-quantised, through the axis map
+    q = round(PUSH * 32767) / 32767
+    raw = dev[:, 2]
+    assert set(np.round(raw, 9)) <= {0.0, round(q, 9), round(-q, 9)}
+    assert (raw > 0).sum() > 500 and (raw < 0).sum() > 500
+    amap = AxisMap(axis=0, gain=5.0, dead_band=0.05)
+    assert np.allclose(arm[:, 5], [amap.value(r) for r in raw])
+    assert np.array_equal(arm[:, 5], dev[:, 4])
+    # the simulated stick answers the person's moment: it moves with the push
+    xs = recs['/nms/stick/state'][1:n + 1, 2]
+    assert np.corrcoef(np.diff(xs), arm[:-1, 5])[0, 1] > 0.1
+    # every frame the display drew in the run is in the bag, and reported in the manifest
+    frames = recs['/nms/display/frames']
+    m = json.loads((out / 'run01' / 'manifest.json').read_text())
+    assert m['display']['frames'] == len(frames) > 0.5 * 30 * 7
+    assert np.array_equal(frames[:, 0], np.arange(len(frames)))
+    assert 0.004 < m['display']['refresh_hz'] ** -1 < 0.05
+    assert m['display']['samples'] > 0 and m['display']['latency_ms']['p50'] > 0
+    assert m['topics']['/nms/display/frames']['lost'] == 0
+
+
+@pytest.mark.ros
+@pytest.mark.browser
+@pytest.mark.slow
+def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
+        tmp_path, domain_id, screens):
+    browser, browser2 = screens
+    port = _free_port()
+    out = tmp_path / 'abort'
+    person = VirtualPerson(port)
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, ['runs=2', 'run_in_s=1', 'measure_s=60',
+                          'nodes.display.wait_for_start=false']))
+    try:
+        display, view = s.urls()
+        browser.get(display)
+        browser2.get(view)
+        wait_for(browser, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 40)
+        _click(browser2, 'abort')
+        # abort asks for a confirmation on the page: the run is still going
+        time.sleep(0.5)
+        assert s.proc.poll() is None
+        browser2.find_element('id', 'btn-abort').click()
+        rc = s.wait(30)
+    finally:
+        person.close()
+        s.close()
+    assert rc == 1
+    assert "aborted from the experimenter's view" in '\n'.join(s.err), s.err
+    m = json.loads((out / 'run01' / 'manifest.json').read_text())
+    assert "aborted from the experimenter's view" in m['aborted']
+    assert m['safe_state']['at_rest'] is True
+    assert not (out / 'run02').exists()
+    assert m['display']['frames'] > 0
+
+
+@pytest.mark.ros
+@pytest.mark.browser
+@pytest.mark.slow
+def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id, screens):
+    browser, browser2 = screens
+    port = _free_port()
+    out = tmp_path / 'estop'
+    person = VirtualPerson(port)
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, ['runs=1', 'run_in_s=1', 'measure_s=60',
+                          'nodes.display.wait_for_start=false']))
+    try:
+        display, view = s.urls()
+        browser2.get(view)
+        wait_for(browser2, "document.getElementById('state').textContent.includes('running')",
+                 40)
+        time.sleep(1.0)  # a second into the run
+        t_click = time.time_ns()
+        browser2.find_element('id', 'btn-estop').click()
+        rc = s.wait(30)
+    finally:
+        person.close()
+        s.close()
+    assert rc == 1
+    m = json.loads((out / 'run01' / 'manifest.json').read_text())
+    est = m['estop']
+    assert est and est['source'] == "the experimenter's view", (m['aborted'], m['safe_state'])
+    assert est['request_stamp_ns'] >= t_click
+    assert m['safe_state']['at_rest'] is True
+    assert math.isfinite(est['react_ms'])
+    # the stick's safe samples are on the wire: it braked to rest in its safe state
+    stick = B.read_records(out / 'run01')['/nms/stick/state']
+    status = stick[:, STICK_STATE.index['status']].astype(int)
+    assert status[-1] & 32 and abs(stick[-1, STICK_STATE.index['xd_s']]) < 1e-2
