@@ -5,9 +5,10 @@ The CLI catches this one class and prints its message (one line) with ``exit_cod
 
 from __future__ import annotations
 
-__all__ = ['AnalysisError', 'BagError', 'CdrError', 'ConfigError', 'EmgDropout', 'ExperimentError',
+__all__ = ['AnalysisError', 'BagError', 'CdrError', 'ConfigError', 'DeviceError', 'DeviceLost',
+           'EmgDropout', 'ExperimentError',
            'GraphError', 'IdentificationError', 'NmsError', 'ParamError', 'RecordsError',
-           'SequenceError']
+           'SequenceError', 'WebError']
 
 
 class NmsError(Exception):
@@ -18,6 +19,19 @@ class NmsError(Exception):
 
 class ConfigError(NmsError, ValueError):
     """Invalid configuration (experiment, subject or node parameters, paths)."""
+
+
+class DeviceError(ConfigError):
+    """A person's input device (a joystick) cannot be found, opened or read; the message
+    names the device string."""
+
+
+class DeviceLost(DeviceError):
+    """The joystick went away (unplugged, detached) while it was in use."""
+
+
+class WebError(ConfigError):
+    """A display cannot be served (its port taken, its address unknown)."""
 
 
 class ParamError(ConfigError):

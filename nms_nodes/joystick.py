@@ -38,7 +38,7 @@ import threading
 from typing import Any
 import warnings
 
-from nms_nodes.errors import ConfigError
+from nms_nodes.errors import ConfigError, DeviceError, DeviceLost
 
 __all__ = ['AXIS_FULL', 'AxisMap', 'Device', 'DeviceError', 'DeviceLost', 'list_devices',
            'open_device', 'send_virtual', 'VIRTUAL_AXES', 'VIRTUAL_BUTTONS', 'VIRTUAL_NAME']
@@ -53,14 +53,6 @@ _VIRTUAL_NAME_C = VIRTUAL_NAME.encode()  # module-lifetime bytes: SDL gets a poi
 
 _RECV_TIMEOUT_S = 0.1  # how often the feed thread looks at its stop flag
 _MAX_DATAGRAM = 65507
-
-
-class DeviceError(ConfigError):
-    """A joystick cannot be found, opened or read; the message names the device string."""
-
-
-class DeviceLost(DeviceError):
-    """The joystick went away (unplugged, detached) while it was in use."""
 
 
 @dataclass(frozen=True)
