@@ -185,7 +185,7 @@ def test_person_needs_the_wall_clock():
 @pytest.mark.slow
 def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
         tmp_path, domain_id, screens):
-    browser, browser2 = screens
+    disp, xview = screens
     port = _free_port()
     out = tmp_path / 'rt'
     person = VirtualPerson(port)
@@ -193,19 +193,19 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
         domain_id, port, ['runs=1', 'run_in_s=1', 'measure_s=6']))
     try:
         display, view = s.urls()
-        browser.get(display)
-        browser2.get(view)
-        wait_for(browser, "window.nmsDisplay.view === 'pilot'", 20)
+        disp.get(display)
+        xview.get(view)
+        wait_for(disp, "window.nmsDisplay.view === 'pilot'", 20)
         # the session waits for the experimenter's start
         s.wait_line(r"waiting for the experimenter's start", 30)
-        wait_for(browser2, "document.getElementById('state').textContent.includes('wait')", 20)
-        screenshot(browser2, 'experimenter_view_waiting')
-        _click(browser2, 'start')
-        wait_for(browser, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 30)
-        screenshot(browser, 'pilot_display')
-        wait_for(browser2, "document.getElementById('progress-label').textContent"
+        wait_for(xview, "document.getElementById('state').textContent.includes('wait')", 20)
+        screenshot(xview, 'experimenter_view_waiting')
+        _click(xview, 'start')
+        wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 30)
+        screenshot(disp, 'pilot_display')
+        wait_for(xview, "document.getElementById('progress-label').textContent"
                  ".includes('run 1')", 10)
-        screenshot(browser2, 'experimenter_view_running')
+        screenshot(xview, 'experimenter_view_running')
         assert s.wait(60) == 0, s.err
     finally:
         person.close()
@@ -240,7 +240,7 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
 @pytest.mark.slow
 def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
         tmp_path, domain_id, screens):
-    browser, browser2 = screens
+    disp, xview = screens
     port = _free_port()
     out = tmp_path / 'abort'
     person = VirtualPerson(port)
@@ -249,14 +249,14 @@ def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
                           'nodes.display.wait_for_start=false']))
     try:
         display, view = s.urls()
-        browser.get(display)
-        browser2.get(view)
-        wait_for(browser, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 40)
-        _click(browser2, 'abort')
+        disp.get(display)
+        xview.get(view)
+        wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 40)
+        _click(xview, 'abort')
         # abort asks for a confirmation on the page: the run is still going
         time.sleep(0.5)
         assert s.proc.poll() is None
-        browser2.find_element('id', 'btn-abort').click()
+        xview.find_element('id', 'btn-abort').click()
         rc = s.wait(30)
     finally:
         person.close()
@@ -274,7 +274,7 @@ def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
 @pytest.mark.browser
 @pytest.mark.slow
 def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id, screens):
-    browser, browser2 = screens
+    disp, xview = screens
     port = _free_port()
     out = tmp_path / 'estop'
     person = VirtualPerson(port)
@@ -283,12 +283,12 @@ def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id,
                           'nodes.display.wait_for_start=false']))
     try:
         display, view = s.urls()
-        browser2.get(view)
-        wait_for(browser2, "document.getElementById('state').textContent.includes('running')",
+        xview.get(view)
+        wait_for(xview, "document.getElementById('state').textContent.includes('running')",
                  40)
         time.sleep(1.0)  # a second into the run
         t_click = time.time_ns()
-        browser2.find_element('id', 'btn-estop').click()
+        xview.find_element('id', 'btn-estop').click()
         rc = s.wait(30)
     finally:
         person.close()
@@ -304,3 +304,127 @@ def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id,
     stick = B.read_records(out / 'run01')['/nms/stick/state']
     status = stick[:, STICK_STATE.index['status']].astype(int)
     assert status[-1] & 32 and abs(stick[-1, STICK_STATE.index['xd_s']]) < 1e-2
+
+
+class Amplifier:
+    """An EMG amplifier's LSL outlet: ``channels`` channels of Gaussian noise (V) at ``rate``,
+    its sd 20 uV plus 200 uV in bursts (0.8 s on, 0.8 s off), so that calibrations see rest
+    and contraction; pushed in real time."""
+
+    def __init__(self, channels: int, rate: float):
+        import uuid
+        import pylsl
+        self.pylsl, self.rate, self.channels = pylsl, rate, channels
+        self.name = f'nms-amp-{uuid.uuid4().hex[:8]}'
+        info = pylsl.StreamInfo(self.name, 'EMG', channels, rate, 'float32',
+                                f'src-{self.name}')
+        self.outlet = pylsl.StreamOutlet(info, chunk_size=10)
+        self.rng = np.random.default_rng(3)
+        self.stop = threading.Event()
+        self.t0 = pylsl.local_clock()
+        self.n = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.is_set():
+            due = int((self.pylsl.local_clock() - self.t0) * self.rate)
+            if due > self.n:
+                i = np.arange(self.n, due)
+                on = (i / self.rate) % 1.6 >= 0.8
+                sd = 20e-6 + 200e-6 * on
+                x = (sd[:, None] * self.rng.standard_normal((len(i), self.channels)))
+                self.outlet.push_chunk(x.astype(np.float32), self.t0 + (due - 1) / self.rate)
+                self.n = due
+            self.stop.wait(0.005)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+
+
+@pytest.mark.ros
+@pytest.mark.browser
+@pytest.mark.slow
+def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path, domain_id,
+                                                                       screens):
+    """SPEC A5 with a person: the joystick gives the moment on the stick, the EMG comes from
+    an LSL amplifier, the subject watches the error bar and the force gauge."""
+    disp, xview = screens
+    port = _free_port()
+    out = tmp_path / 'hw'
+    amp = Amplifier(8, 1000.0)
+    person = VirtualPerson(port)
+    s = Session(EXP / 'hardware_perturbation_person.yaml', out, _person_sets(
+        domain_id, port, ['repetitions=1', 'signals=[1]', 'offsets_n=[4.5]',
+                          'calibration_moments_nm=[4.0]', 'calibration_hold_s=2.0',
+                          'nodes.display.wait_for_start=false',
+                          f'nodes.emg_acquisition.lsl_name={amp.name}',
+                          'nodes.emg_acquisition.lsl_cardiac_channel=7']))
+    try:
+        display, view = s.urls()
+        disp.get(display)
+        xview.get(view)
+        wait_for(disp, "window.nmsDisplay.view === 'error_bar'", 20)
+        s.wait_line(r'run 1/2', 40)
+        wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 30)
+        wait_for(disp, 'window.nmsDisplay.drawn && window.nmsDisplay.drawn.phase', 10)
+        screenshot(disp, 'error_bar_display')
+        screenshot(xview, 'experimenter_view_hardware')
+        assert s.wait(120) == 0, s.err
+    finally:
+        person.close()
+        s.close()
+        amp.close()
+    runs = sorted(out.glob('run*'))
+    assert [r.name for r in runs] == ['run01', 'run02']
+    for bag in runs:
+        m = json.loads((bag / 'manifest.json').read_text())
+        recs = B.read_records(bag)
+        assert set(recs) == {'/nms/stick/state', '/nms/arm/state', '/nms/perturbation/state',
+                             '/nms/emg/raw', '/nms/emg/envelope', '/nms/person/input',
+                             '/nms/display/frames'}
+        n = m['n_ticks']
+        assert len(recs['/nms/arm/state']) == len(recs['/nms/person/input']) == n
+        assert len(recs['/nms/emg/raw']) == n * 2  # 1000 Hz raw at 500 Hz ticks
+        assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'
+        assert m['display']['frames'] > 0 and m['records_lost'] == 0
+    assert json.loads((runs[1] / 'manifest.json').read_text())['trial']['kind'] == 'test'
+
+
+@pytest.mark.ros
+@pytest.mark.browser
+@pytest.mark.slow
+def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domain_id,
+                                                                 screens):
+    """SPEC B4 with a person: their EMG from an LSL amplifier drives the limb they see."""
+    disp, xview = screens
+    out = tmp_path / 'vl'
+    amp = Amplifier(1, 1500.0)
+    s = Session(EXP / 'virtual_limb_person.yaml', out, [
+        f'domain_id={domain_id}', 'nodes.display.port=0', 'nodes.display.experimenter_port=0',
+        'nodes.display.wait_for_start=false', f'nodes.emg_acquisition.lsl_name={amp.name}',
+        'trials=2', 'calib_settle_s=0.3', 'calib_rest_s=0.5', 'calib_gap_s=0.3',
+        'calib_mvc_s=0.5', 'calib_mvc_rest_s=0.3', 'leave_timeout_s=2.0',
+        'stop_timeout_s=2.0', 'nodes.virtual_limb_task.max_voided=0'])
+    try:
+        display, view = s.urls()
+        disp.get(display)
+        xview.get(view)
+        wait_for(disp, "window.nmsDisplay.view === 'limb'", 20)
+        # the calibration first (rest, MVCs), then the trials: the limb and its target
+        wait_for(xview, "document.getElementById('progress-label').textContent"
+                 ".includes('trial 1')", 60)
+        wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30 && '
+                 'Math.abs(window.nmsDisplay.drawn.target || 0) > 0.5', 20)
+        screenshot(disp, 'limb_display')
+        screenshot(xview, 'experimenter_view_limb')
+        assert s.wait(120) == 0, s.err
+    finally:
+        s.close()
+        amp.close()
+    m = json.loads((out / 'run01' / 'manifest.json').read_text())
+    recs = B.read_records(out / 'run01')
+    assert '/nms/limb/subject' not in recs and '/nms/display/frames' in recs
+    assert m['display']['frames'] == len(recs['/nms/display/frames']) > 30
+    assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'

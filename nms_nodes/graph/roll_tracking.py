@@ -422,6 +422,11 @@ class PilotCore:
     def done(self) -> bool:
         return self.k >= self.run.n_ticks and self.j > self.run.n_ticks
 
+    @property
+    def tick(self) -> int:
+        """Progress: the next command (the roll system's display with a person)."""
+        return self.j if self.p is None else self.k
+
     def start(self):
         return self._commands()
 

@@ -97,7 +97,7 @@ class CoreNode(StatusReporter, Node):
         return {}
 
     def status_tick(self):
-        return getattr(self.core, 'k', None)
+        return getattr(self.core, 'tick', getattr(self.core, 'k', None))
 
     def destroy_node(self):
         self.gc_pauses.close()
