@@ -145,6 +145,33 @@ def _study(args) -> int:
     return 0
 
 
+def _joystick_list(args) -> int:
+    from nms_nodes.joystick import list_devices
+    devs = list_devices()
+    if not devs:
+        print('no joystick connected (SDL sees none)')
+        return 0
+    for d in devs:
+        print(f'{d["index"]}: {d["name"]!r}  guid {d["guid"]}  {d["axes"]} axes, '
+              f'{d["buttons"]} buttons' + ('  (virtual)' if d.get('virtual') else ''))
+    return 0
+
+
+def _joystick_watch(args) -> int:
+    import time
+    from nms_nodes.joystick import AxisMap, open_device
+    amap = AxisMap(axis=args.axis, gain=args.gain, dead_band=args.dead_band,
+                   invert=args.invert)
+    end = time.monotonic() + args.seconds if args.seconds > 0 else float('inf')
+    with open_device(args.device, amap) as dev:
+        print(f'{dev.index}: {dev.name!r}, axis {args.axis} (Ctrl-C ends)', flush=True)
+        while time.monotonic() < end:
+            raw, value, buttons = dev.read()
+            print(f'raw {raw:+.4f}  value {value:+.4f}  buttons {buttons:#06x}', flush=True)
+            time.sleep(0.05)
+    return 0
+
+
 def _keys() -> str:
     from nms_nodes.config import EXPERIMENT_KEYS
     return ', '.join(k for k in EXPERIMENT_KEYS if k != 'nodes') + \
@@ -340,6 +367,22 @@ def build_parser() -> argparse.ArgumentParser:
     vl.add_argument('--out', required=True, help='results.json')
     vl.add_argument('--report', help='directory for figures (PNG) and summary.md/.html')
     vl.set_defaults(func=_analyze)
+    j = sub.add_parser('joystick', help="a person's input devices (joysticks, gamepads)")
+    jsub = j.add_subparsers(dest='joystick_command', required=True)
+    jl = jsub.add_parser('list', help='the joysticks SDL sees: index, name, GUID, axes, '
+                         'buttons (the device key of nodes.joystick)')
+    jl.set_defaults(func=_joystick_list)
+    jw = jsub.add_parser('watch', help="read a device's axis as the joystick node would "
+                         '(with its axis map), 20 lines a second, until Ctrl-C')
+    jw.add_argument('device', nargs='?', default='', help="'' the first, an index, part of "
+                    'the name, or the GUID')
+    jw.add_argument('--axis', type=int, default=0)
+    jw.add_argument('--gain', type=float, default=5.0)
+    jw.add_argument('--dead-band', type=float, default=0.05)
+    jw.add_argument('--invert', action='store_true')
+    jw.add_argument('--seconds', type=float, default=0.0, help='stop after this long (0: '
+                    'never)')
+    jw.set_defaults(func=_joystick_watch)
     from nms_nodes.ros_cli import add_commands
     add_commands(sub)  # node, topic, param, service: the ros2 command line's
     return p
