@@ -278,6 +278,9 @@ SPECS: dict[str, dict[str, Spec]] = {
                                    'always on time)', 10.0, 2000.0, default=250.0),
                 'plot_signals': Spec('string[]', "experimenter's live plots, 'topic field' "
                                      "entries ([]: the experiment's default)", default=[]),
+                'foxglove_port': Spec('int', "a live Foxglove bridge of the graph's topics "
+                                      'on this port (foxglove.sdk.v1; 0: off)', 0, 65535,
+                                      default=0),
                 'wait_for_start': Spec('bool', "a session waits for the experimenter's start",
                                        default=False),
                 'max_roll_deg': Spec('double', 'pilot display: roll at the scale end (deg)',

@@ -202,6 +202,10 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
         screenshot(xview, 'experimenter_view_waiting')
         _click(xview, 'start')
         wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 30)
+        drawn = set(disp.execute_script('return window.nmsDisplay.elements'))
+        assert {'sky', 'ground', 'horizon', 'roll_scale', 'aircraft', 'error_text'} <= drawn
+        tick0 = disp.execute_script('return window.nmsDisplay.lastTick')
+        wait_for(disp, f'window.nmsDisplay.lastTick > {tick0 + 100}', 5)  # it follows the run
         screenshot(disp, 'pilot_display')
         wait_for(xview, "document.getElementById('progress-label').textContent"
                  ".includes('run 1')", 10)
@@ -369,6 +373,8 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
         s.wait_line(r'run 1/2', 40)
         wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30', 30)
         wait_for(disp, 'window.nmsDisplay.drawn && window.nmsDisplay.drawn.phase', 10)
+        drawn = set(disp.execute_script('return window.nmsDisplay.elements'))
+        assert {'bar', 'zero_line', 'gauge', 'target_marker', 'needle', 'phase'} <= drawn
         screenshot(disp, 'error_bar_display')
         screenshot(xview, 'experimenter_view_hardware')
         assert s.wait(120) == 0, s.err
@@ -417,6 +423,9 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
                  ".includes('trial 1')", 60)
         wait_for(disp, 'window.nmsDisplay.running && window.nmsDisplay.runFrames > 30 && '
                  'Math.abs(window.nmsDisplay.drawn.target || 0) > 0.5', 20)
+        drawn = set(disp.execute_script('return window.nmsDisplay.elements'))
+        assert {'reference_line', 'start_circle', 'limb'} <= drawn, drawn
+        assert drawn & {'target_circle', 'target_circle_green'}, drawn
         screenshot(disp, 'limb_display')
         screenshot(xview, 'experimenter_view_limb')
         assert s.wait(120) == 0, s.err
@@ -428,3 +437,45 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
     assert '/nms/limb/subject' not in recs and '/nms/display/frames' in recs
     assert m['display']['frames'] == len(recs['/nms/display/frames']) > 30
     assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'
+
+
+@pytest.mark.ros
+def test_a_model_subjects_run_can_be_watched_live_in_foxglove(tmp_path, domain_id):
+    """display: true with a model subject (lock-step) and the Foxglove bridge on: a
+    foxglove.sdk.v1 client gets the stick's records live, as CDR of the contract's layout."""
+    import asyncio
+    import struct
+    import aiohttp
+    from nms_msgs_py.cdr import records
+    fox = _free_port(socket.SOCK_STREAM)
+    s = Session(EXP / 'roll_tracking.yaml', tmp_path / 'fox', [
+        f'domain_id={domain_id}', 'runs=1', 'run_in_s=1', 'measure_s=30', 'display=true',
+        'nodes.display.port=0', 'nodes.display.experimenter_port=0',
+        f'nodes.display.foxglove_port={fox}'])
+    got: list = []
+
+    async def watch():
+        async with aiohttp.ClientSession() as sess:
+            async with sess.ws_connect(f'ws://127.0.0.1:{fox}/',
+                                       protocols=('foxglove.sdk.v1',)) as ws:
+                chans = {}
+                while '/nms/stick/state' not in chans:
+                    msg = await ws.receive_json(timeout=10)
+                    chans.update({c['topic']: c for c in msg.get('channels', [])})
+                await ws.send_str(json.dumps({'op': 'subscribe', 'subscriptions': [
+                    {'id': 1, 'channelId': chans['/nms/stick/state']['id']}]}))
+                while len(got) < 200:
+                    msg = await ws.receive(timeout=20)
+                    if msg.type == aiohttp.WSMsgType.BINARY:
+                        got.append(bytes(msg.data[struct.calcsize('<BIQ'):]))
+    try:
+        m = s.wait_line(r'foxglove: (ws://\S+)', 60)
+        assert m.group(1) == f'ws://127.0.0.1:{fox}'
+        asyncio.run(watch())
+        assert s.wait(120) == 0, s.err
+    finally:
+        s.close()
+    recs = np.concatenate([records(raw, 'nms/stick_state/1', STICK_STATE.size) for raw in got])
+    assert len(recs) >= 200 and np.all(np.diff(recs[:, 0]) == 1)  # in order, none lost
+    man = json.loads((tmp_path / 'fox' / 'run01' / 'manifest.json').read_text())
+    assert man['display']['frames'] == 0  # nobody looked at the subject display

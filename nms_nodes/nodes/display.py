@@ -117,9 +117,20 @@ class DisplayNode(StatusReporter, Node):
                                              qos_profile(EXPERIMENTER_TOPIC.qos))
         self.sources = [tp for tp in self.graph.topics if tp.name in SOURCES[exp]]
         plotted = {tp for tp, _ in self.plots} | ({'/nms/limb/task'} & names)
+        self.fox = None  # the optional live Foxglove bridge: every topic of the graph
+        if v['foxglove_port']:
+            from nms_nodes.web.foxglove import FoxgloveBridge
+            self.fox = FoxgloveBridge(
+                [(tp.name, tp.msg_type) for tp in self.graph.topics
+                 if tp.name != DISPLAY_FRAMES_TOPIC.name]
+                + [(STATUS_TOPIC.name, STATUS_TOPIC.msg_type)],
+                host=v['host'], port=v['foxglove_port'])
+            self.fox.start()
+            self.urls['foxglove'] = self.fox.url
         self.subs = [self.create_subscription(
             Float64MultiArray, tp.name, self._data_cb(tp), qos_profile(tp.qos), raw=True)
-            for tp in self.graph.topics if tp in self.sources or tp.name in plotted]
+            for tp in self.graph.topics if tp in self.sources or tp.name in plotted
+            or (self.fox is not None and tp.name != DISPLAY_FRAMES_TOPIC.name)]
         self.create_subscription(String, STATUS_TOPIC.name, self._on_status,
                                  qos_profile(STATUS_TOPIC.qos))
         self.control_sub = self.create_subscription(String, CONTROL_TOPIC.name, self._control,
@@ -200,6 +211,10 @@ class DisplayNode(StatusReporter, Node):
 
         def cb(raw: bytes):
             arrival = time.time()
+            if self.fox is not None:
+                self.fox.log(name, raw)
+            if not (source or fields or limb):
+                return
             try:
                 recs = records(raw, layout.label, layout.size)
             except Exception:
@@ -227,6 +242,9 @@ class DisplayNode(StatusReporter, Node):
         return cb
 
     def _on_status(self, msg: String):
+        if self.fox is not None:
+            from rclpy.serialization import serialize_message
+            self.fox.log(STATUS_TOPIC.name, serialize_message(msg))
         try:
             st = json.loads(msg.data)
         except ValueError:
@@ -333,8 +351,9 @@ class DisplayNode(StatusReporter, Node):
         self.status(urls=self.urls)
 
     def destroy_node(self):
-        for w in (self.web, self.xweb):
-            w.stop()
+        for w in (self.web, self.xweb, self.fox):
+            if w is not None:
+                w.stop()
         if self.estop is not None:
             self.estop.close()
         super().destroy_node()

@@ -158,6 +158,9 @@ class RecorderNode(StatusReporter, Node):
         self.pace_topic = graph.pace_topic
         absent = NP.absent_nodes(values)  # a replay's: no such topics
         self.topics = tuple(tp for tp in graph.topics if tp.publisher not in absent)
+        # the progress (and the lock-step window) is the cores' ticks: the display's frames
+        # are not paced by the graph's ticks
+        self.paced = {tp.name for tp in self.topics if tp.publisher in graph.core_nodes}
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._Clock = self.typestore.types[CLOCK_TYPE]
         self._Time = self.typestore.types['builtin_interfaces/msg/Time']
@@ -193,7 +196,8 @@ class RecorderNode(StatusReporter, Node):
         return self._progress()
 
     def _progress(self):
-        return min((lg.ticks for lg in self.logs.values()), default=None)
+        return min((lg.ticks for tp, lg in self.logs.items() if tp in self.paced),
+                   default=None)
 
     def _heartbeat(self):
         if self.state == 'connecting':

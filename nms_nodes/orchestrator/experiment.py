@@ -130,6 +130,8 @@ class Orchestrator:
             for text in identifiability_problems(self.exp):  # say so before the run
                 self.warn(f'warning: {text}')
         self._check_sources()
+        if v['person']:
+            self.echo(f'a person takes part, as {self.exp.graph.person_role.role}')
         profile = self.out / 'params' / 'fastdds.xml'
         profile.write_text(FASTDDS_PROFILE)
         self.hosts = self.exp.values['hosts']
@@ -150,7 +152,8 @@ class Orchestrator:
             urls = self.procs['display'].status.get('urls') if 'display' in self.procs else None
             if urls:
                 self.echo(f"subject display: {urls['display']}  experimenter's view: "
-                          f"{urls['experimenter']}")
+                          f"{urls['experimenter']}" + (f"  foxglove: {urls['foxglove']}"
+                                                       if urls.get('foxglove') else ''))
             # a node over ssh runs on another machine's CPUs (its local pid is ssh's)
             pids = {n: p.popen.pid for n, p in self.procs.items() if p.host.same_kernel}
             self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
@@ -502,7 +505,7 @@ class Orchestrator:
             open_joystick(j).close()
         d = self.params.get('display')
         if d is not None:
-            for key in ('port', 'experimenter_port'):
+            for key in ('port', 'experimenter_port', 'foxglove_port'):
                 _check_port(d['host'], d[key], f'nodes.display.{key}')
         e = self.params.get('emg_acquisition')
         if e is None or e['source'] == 'model':

@@ -29,7 +29,7 @@ from typing import Any
 
 from aiohttp import web, WSMsgType
 
-from nms_nodes.errors import ConfigError
+from nms_nodes.errors import WebError
 
 __all__ = ['WebError', 'WebServer']
 
@@ -39,10 +39,6 @@ MAX_BACKLOG_BYTES = 256 * 1024  # per client: ~0.5 s of 500 Hz samples of ~1 kB
 
 OnMessage = Callable[[int, dict], None]
 OnConnect = Callable[[int], list[dict] | None]
-
-
-class WebError(ConfigError):
-    """The display's web server cannot start or serve (port taken, bad host or file)."""
 
 
 def _plain(o: Any) -> Any:
