@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from browser import browser, CHROME_ARGS, chromium_paths, screenshot, wait_for  # noqa: F401 (a fixture)
-from nms_msgs_py import STICK_STATE
+from nms_msgs_py import LIMB_PHASES, LIMB_TASK_STATE, STICK_STATE
 from nms_nodes import bag as B
 from nms_nodes import config as C
 from nms_nodes.joystick import AxisMap, send_virtual
@@ -428,6 +428,14 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
         assert drawn & {'target_circle', 'target_circle_green'}, drawn
         screenshot(disp, 'limb_display')
         screenshot(xview, 'experimenter_view_limb')
+        # a pause holds the next trial at the start until the experimenter resumes
+        _click(xview, 'pause')
+        wait_for(xview, "document.getElementById('state').textContent.includes('paused')", 10)
+        wait_for(disp, "window.nmsDisplay.elements.includes('message')", 20)
+        t_paused = time.monotonic()
+        while time.monotonic() - t_paused < 1.5:
+            time.sleep(0.1)  # the pause's length, on the wall clock (not a wait for an effect)
+        _click(xview, 'resume')
         assert s.wait(120) == 0, s.err
     finally:
         s.close()
@@ -437,6 +445,13 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
     assert '/nms/limb/subject' not in recs and '/nms/display/frames' in recs
     assert m['display']['frames'] == len(recs['/nms/display/frames']) > 30
     assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'
+    task = recs['/nms/limb/task']
+    L = LIMB_TASK_STATE.index
+    # (the calibration has pauses of its own: trial -1)
+    paused = task[(task[:, L['phase']] == LIMB_PHASES.index('pause')) & (task[:, L['trial']] >= 0)]
+    assert len(paused) > 75  # more than 1 s at 75 Hz, at the start of a trial
+    assert (paused[:, L['hold']] == 1).all() and (paused[:, L['theta']] == 0).all()
+    assert (task[:, L['result']] == 1).sum() == 2  # both trials ran
 
 
 @pytest.mark.ros

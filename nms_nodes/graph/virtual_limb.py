@@ -150,10 +150,17 @@ class LimbTaskCore:
         self.po: Any = None
         self.ended = False
         self.end_reason = ''
+        self.paused = False  # the experimenter's pause: the next trial waits at the start
 
     @property
     def done(self) -> bool:
         return self.ended
+
+    def pause(self, on: bool):
+        """The experimenter's pause (on) or resume: a trial still at the start (ready) waits
+        there, the limb held, and its ready time starts again on resume; a trial under way
+        runs to its end first."""
+        self.paused = bool(on)
 
     def ts(self, k: int) -> float:
         """Session time of frame k (the science's clock: 0 at the first trial)."""
@@ -186,6 +193,8 @@ class LimbTaskCore:
         self.u = self.calibration.excitation(femg)
         self.k += 1
         ts = self.ts(self.k)
+        if self.paused and self.out.state.phase == T.READY:
+            self.out = replace(self.out, state=replace(self.out.state, t_phase=ts))
         self.out = T.step(self.out.state, ts, self.ps.theta, self.ps.omega, self.s.task,
                           self.s.plant.limb)
         self.result = self.out.result
@@ -255,7 +264,8 @@ class LimbTaskCore:
         rec[TI['kind']] = _code(LIMB_KINDS, spec.kind)
         rec[TI['target']] = spec.target
         rec[TI['actuator']] = _code(LIMB_ACTUATORS, spec.actuator)
-        rec[TI['phase']] = PHASE_CODE['end'] if end else PHASE_CODE[st.phase]
+        rec[TI['phase']] = PHASE_CODE['end'] if end else PHASE_CODE[
+            'pause' if self.paused and st.phase == T.READY else st.phase]
         rec[TI['theta']], rec[TI['omega']] = ps.theta, ps.omega
         rec[TI['activation']], rec[TI['force']] = ps.activation, self.po.force
         rec[TI['l_ce']], rec[TI['v_ce']] = ps.l_ce, ps.v_ce

@@ -159,6 +159,9 @@ class CoreNode(StatusReporter, Node):
         elif op == 'shutdown':
             self.finished = True
             exit_deadline(self, TEARDOWN_S)
+        elif op == 'pause' and self.run and cmd.get('run') == self.run['run'] \
+                and hasattr(self.core, 'pause'):
+            self.core.pause(bool(cmd.get('on')))  # within a run (the virtual limb's trials)
 
     def prepare(self, cmd: dict):
         """Hook: per-run set-up beyond the core (e.g. pacing)."""

@@ -119,6 +119,7 @@ class Orchestrator:
         self._probe = None      # the clock probe whose answers count (its t0)
         self.commands: list = []  # the experimenter's, from their view (/nms/experimenter)
         self.paused = False
+        self.running = 0  # the run going on (0: none)
         self.started = not (self.params.get('display', {}).get('wait_for_start'))
 
     # --------------------------------------------------------------- life cycle
@@ -249,7 +250,13 @@ class Orchestrator:
             op = cmd.get('cmd')
             if op == 'abort':
                 raise Aborted(cmd)
-            if op == 'pause':
+            if self.exp.dynamic and self.running and op in ('pause', 'resume'):
+                # a virtual-limb session is one run: its task holds the next trial
+                self._send(cmd='pause', on=op == 'pause', run=self.running,
+                           nodes=['virtual_limb_task'])
+                self._session('paused' if op == 'pause' else 'running', self.running,
+                              'the next trial waits at the start' if op == 'pause' else '')
+            elif op == 'pause':
                 self.paused = True
             elif op in ('start', 'resume'):
                 self.paused, self.started = False, True
@@ -387,6 +394,7 @@ class Orchestrator:
             t0 = time.monotonic()
             self.started_at = time.time()
             self._send(cmd='go', run=r)
+            self.running = r
             self._session('running', r)
             player = self._start_replay() if v.get('replay') else None
             try:
@@ -395,6 +403,7 @@ class Orchestrator:
             finally:
                 self._stop_replay()
             wall = time.monotonic() - t0
+            self.running = 0
             self._end_display(r, 'flush')
             self._close_bag(r, None)
         except ExperimentError as exc:
