@@ -750,6 +750,16 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
             str(exp.source) if exp.source else 'defaults')
         raise ConfigError(f'{src}: nodes.emg_acquisition.source=lsl needs clock=realtime '
                           f'(a person and an amplifier run on the wall clock)')
+    d = params.get('display')
+    for entry in (d or {}).get('plot_signals') or []:
+        parts = str(entry).split()
+        tp = next((t for t in graph.topics if len(parts) == 2 and t.name == parts[0]), None)
+        if tp is None or tp.layout is None or parts[1] not in tp.layout.index:
+            src = '--set' if 'nodes.display.plot_signals' in exp.overridden else (
+                str(exp.source) if exp.source else 'defaults')
+            raise ConfigError(f"{src}: nodes.display.plot_signals: {entry!r} is not 'topic "
+                              f"field' of this graph (topics: "
+                              f"{', '.join(t.name for t in graph.topics)})")
     for node, values in params.items():
         try:
             params[node] = NP.validate(node, values)

@@ -175,6 +175,16 @@ def test_each_experiment_has_a_person_file_that_validates():
                                      'recorder'}
 
 
+def test_a_plotted_signal_must_be_a_field_of_the_graph():
+    with pytest.raises(C.ConfigError, match="--set: nodes.display.plot_signals: '/nms/arm/state "
+                       "q_m' is not 'topic field'"):
+        C.load_experiment(EXP / 'roll_tracking_person.yaml',
+                          ['nodes.display.plot_signals=["/nms/arm/state q_m"]'])
+    e = C.load_experiment(EXP / 'roll_tracking_person.yaml',
+                          ['nodes.display.plot_signals=["/nms/person/input raw"]'])
+    assert C.node_parameters(e)['display']['plot_signals'] == ['/nms/person/input raw']
+
+
 def test_person_needs_the_wall_clock():
     with pytest.raises(C.ConfigError, match='person=true with clock=.lockstep.'):
         C.load_experiment(EXP / 'roll_tracking_person.yaml', ['clock=lockstep'])
