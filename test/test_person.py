@@ -140,6 +140,17 @@ def _person_sets(domain_id, port, extra=()):
             'nodes.display.experimenter_port=0', *extra]
 
 
+def _long_roll_session(out: Path, domain_id: int, runs: int):
+    """A person's roll-tracking session of ``runs`` one-minute runs that starts at once,
+    and the virtual person moving its joystick."""
+    port = _free_port()
+    person = VirtualPerson(port)
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, [f'runs={runs}', 'run_in_s=1', 'measure_s=60',
+                          'nodes.display.wait_for_start=false']))
+    return s, person
+
+
 def _click(driver, cmd: str):
     wait_for(driver, f"!document.getElementById('btn-{cmd}').disabled", 20)
     driver.find_element('id', f'btn-{cmd}').click()
@@ -255,12 +266,8 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
 def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
         tmp_path, domain_id, screens):
     disp, xview = screens
-    port = _free_port()
     out = tmp_path / 'abort'
-    person = VirtualPerson(port)
-    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
-        domain_id, port, ['runs=2', 'run_in_s=1', 'measure_s=60',
-                          'nodes.display.wait_for_start=false']))
+    s, person = _long_roll_session(out, domain_id, runs=2)
     try:
         display, view = s.urls()
         disp.get(display)
@@ -289,12 +296,8 @@ def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
 @pytest.mark.slow
 def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id, screens):
     disp, xview = screens
-    port = _free_port()
     out = tmp_path / 'estop'
-    person = VirtualPerson(port)
-    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
-        domain_id, port, ['runs=1', 'run_in_s=1', 'measure_s=60',
-                          'nodes.display.wait_for_start=false']))
+    s, person = _long_roll_session(out, domain_id, runs=1)
     try:
         display, view = s.urls()
         xview.get(view)
