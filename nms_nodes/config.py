@@ -718,7 +718,9 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
     absent = list(REPLAY_ABSENT) if v.get('replay') else []
     graph = exp.graph
     params.setdefault('joystick', {})['rate_hz'] = v['rate_hz']
-    params.setdefault('display', {})
+    from nms_nodes.web.views import DEFAULT_PLOTS
+    params['display'] = {'plot_signals': [f'{tp} {f}' for tp, f, _ in
+                                          DEFAULT_PLOTS[v['experiment']]]}
     params = {n: {**NP.own_defaults(n), **params[n], 'experiment': v['experiment'],
                   'absent_nodes': ','.join(absent), 'person': bool(v['person']),
                   'display': bool(v['display'])}

@@ -258,8 +258,8 @@ SPECS: dict[str, dict[str, Spec]] = {
                                           default=60.0),
         'coupling_damping_Nms_rad': Spec('double', 'position mode: damping of the coupling '
                                          '(Nm s/rad)', 0.0, 1000.0, default=3.0),
-        'virtual_port': Spec('int', "device='virtual': UDP port of its feed on 127.0.0.1",
-                             1, 65535, default=47611),
+        'virtual_port': Spec('int', "device='virtual': UDP port of its feed on 127.0.0.1 "
+                             '(0: a free one, in the log)', 0, 65535, default=47611),
     }),
     'display': {'experiment': _EXP[1], 'absent_nodes': _ABSENT[1], 'person': _PERSON[1],
                 'display': _DISPLAY[1],
@@ -277,7 +277,9 @@ SPECS: dict[str, dict[str, Spec]] = {
                                    'display (above twice its refresh rate: the newest is '
                                    'always on time)', 10.0, 2000.0, default=250.0),
                 'plot_signals': Spec('string[]', "experimenter's live plots, 'topic field' "
-                                     "entries ([]: the experiment's default)", default=[]),
+                                     "entries (default: the experiment's)",
+                                     default=['/nms/display/state phi', '/nms/stick/state x_s',
+                                              '/nms/arm/state m_s']),
                 'foxglove_port': Spec('int', "a live Foxglove bridge of the graph's topics "
                                       'on this port (foxglove.sdk.v1; 0: off)', 0, 65535,
                                       default=0),

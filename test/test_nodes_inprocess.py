@@ -183,8 +183,10 @@ def _matched(graph, node):
 def test_parameters_declared_with_descriptors(ros, name):
     """A node declares exactly its node_params.SPECS, each read-only with its type,
     description and range (doubles and ints) or choices, at the embedded defaults (the
-    default experiment); setting a read-only parameter is refused."""
-    node = ros.node(name)
+    default experiment); setting a read-only parameter is refused. (The joystick opens its
+    device as it starts: SDL's virtual one here, which has no /dev/input.)"""
+    given = {'device': 'virtual', 'virtual_port': 0} if name == 'joystick' else {}
+    node = ros.node(name, **given)
     specs, defaults = NP.SPECS[name], default_node_parameters()[name]
     # less what rclpy declares on every node (use_sim_time, ...): the probe's
     rclpy_own = set(ros.probe.list_parameters([], 0).names)
@@ -207,7 +209,9 @@ def test_parameters_declared_with_descriptors(ros, name):
         if spec.choices:
             assert d.additional_constraints == 'one of: ' + ', '.join(spec.choices), key
         value = node.get_parameter(key).value
-        if spec.type.endswith('[]'):
+        if key in given:
+            assert value == given[key]
+        elif spec.type.endswith('[]'):
             assert_array_equal(value, defaults[key], err_msg=key)
         else:
             assert value == defaults[key] and type(value) is type(defaults[key]), key
@@ -215,7 +219,7 @@ def test_parameters_declared_with_descriptors(ros, name):
     result = node.set_parameters([Parameter(key, value=defaults[key])])[0]
     assert not result.successful and 'read-only' in result.reason
     if hasattr(node, 'values'):  # a core node: what its cores are built from
-        assert node.values == defaults
+        assert node.values == {**defaults, **given}
 
 
 @pytest.mark.parametrize('name, key, bad, good', [

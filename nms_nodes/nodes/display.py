@@ -83,7 +83,7 @@ class DisplayNode(StatusReporter, Node):
         self.forward_s = 1.0 / v['forward_hz']
         names = {tp.name for tp in self.graph.topics}
         plots = [tuple(s.split()) for s in v['plot_signals']] or [
-            (tp, f) for tp, f, _ in DEFAULT_PLOTS[exp]]
+            (tp, f) for tp, f, _ in DEFAULT_PLOTS[exp]]  # (a file's [] is not passed on)
         units = {(tp, f): u for tp, f, u in DEFAULT_PLOTS[exp]}
         self.plots = [(tp, f) for tp, f in plots if tp in names]
         self.model = ExperimenterModel(
