@@ -66,6 +66,7 @@ def test_a_persons_session_runs_with_the_same_nodes_and_protocol(tmp_path, domai
         out = tmp_path / 'person'
         args = ['experiment', str(VL_FILE), '--out', str(out), '--set',
                 f'domain_id={domain_id}', '--set', 'person=true', '--set', 'clock=realtime',
+                '--set', 'nodes.display.port=0', '--set', 'nodes.display.experimenter_port=0',
                 '--set', 'nodes.emg_acquisition.source=lsl', '--set',
                 f'nodes.emg_acquisition.lsl_name={amp.name}']
         for s in SHORT:
@@ -79,7 +80,8 @@ def test_a_persons_session_runs_with_the_same_nodes_and_protocol(tmp_path, domai
     assert res.returncode == 0, res.stderr
     bag = out / 'run01'
     m = B.manifest(bag)
-    assert set(m['nodes']) == {'virtual_limb_task', 'emg_acquisition', 'recorder'}
+    # the model subject not started; the subject display with the person
+    assert set(m['nodes']) == {'virtual_limb_task', 'emg_acquisition', 'display', 'recorder'}
     assert not (out / 'params' / 'nms_controller.yaml').exists()
     recs = B.read_records(bag)
     assert '/nms/limb/subject' not in recs and m['records_lost'] == 0

@@ -203,7 +203,8 @@ def test_layouts_start_with_tick_and_t():
     assert set(M.LAYOUTS) == {lay.label for lay in (
         M.STICK_STATE, M.ARM_STATE, M.CONTROLLER_STATE, M.PILOT_COMMAND, M.DISPLAY_STATE,
         M.SUBJECT_STATE, M.PERTURBATION_STATE, M.EMG_RAW, M.EMG_ENVELOPE,
-        M.LIMB_TASK_STATE, M.LIMB_SUBJECT_STATE, M.LIMB_EMG_ADC)}
+        M.LIMB_TASK_STATE, M.LIMB_SUBJECT_STATE, M.LIMB_EMG_ADC, M.PERSON_INPUT,
+        M.DISPLAY_FRAMES)}
     for label, lay in M.LAYOUTS.items():
         assert lay.names[:2] == ('tick', 't'), label
         assert label.startswith('nms/') and label.rsplit('/', 1)[1].isdigit()

@@ -18,7 +18,8 @@ from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Float64MultiArray, String
 import yaml
 
-from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC, topic_by_name, TOPICS)
+from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, EXPERIMENTER_TOPIC, STATUS_TOPIC,
+                         topic_by_name, TOPICS)
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import bag as B
 from nms_nodes.config import default_node_parameters
@@ -190,7 +191,8 @@ def test_lockstep_bag_is_logged_on_simulation_time(ros, tmp_path):
     assert prepare == go == epoch
     assert_contract_qos(conns)
     assert set(conns) == {tp.name for tp in TOPICS} | {
-        CONTROL_TOPIC.name, STATUS_TOPIC.name, ESTOP_TOPIC.name, '/clock'}
+        CONTROL_TOPIC.name, STATUS_TOPIC.name, ESTOP_TOPIC.name, EXPERIMENTER_TOPIC.name,
+        '/clock'}
     assert 'Duration:          0.060 s (simulated time, first to last message)' in \
         B.info(bag).splitlines()
 

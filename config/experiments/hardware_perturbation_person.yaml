@@ -24,7 +24,7 @@ lever_m: 0.35              # elbow-to-grip lever r [choice]
 domain_id: -1
 connect_timeout_s: 30.0
 stall_timeout_s: 20.0
-hang_timeout_s: 0.8
+hang_timeout_s: 2.0        # supervision: a node silent this long ends the run (the stick guards itself)
 nodes:
   emg_acquisition:
     ros__parameters:

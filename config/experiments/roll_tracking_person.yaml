@@ -23,7 +23,7 @@ lever_m: 0.35              # elbow-to-grip lever r [choice]
 domain_id: -1              # ROS domain of this experiment; -1 picks one at random
 connect_timeout_s: 30.0
 stall_timeout_s: 20.0       # abort a run that makes no progress
-hang_timeout_s: 0.8         # a node silent this long aborts the run (nodes report at 10 Hz)
+hang_timeout_s: 2.0         # supervision: a node silent this long ends the run (the stick guards itself)
 nodes:
   stick_servo:
     ros__parameters:
