@@ -8,6 +8,7 @@ experimenter's default live plots.
 
 from __future__ import annotations
 
+from collections import deque
 import math
 
 import numpy as np
@@ -91,23 +92,34 @@ class SampleMapper:
 class StampClock:
     """A record's time on the wall clock (Unix s).
 
-    Records carry their run time ``t``, not a stamp. In real time the pace-maker starts
-    tick 0 at an epoch and tick k is due at epoch + t_k; the epoch is estimated as the least
-    (arrival - t) seen in the run, which is the epoch plus the least transport delay (so a
-    latency from this stamp is short by that delay, ~0.1 ms on one host). In lock-step the
-    run time is simulated and the arrival itself is the stamp."""
+    Records carry their run time ``t``, not a stamp. In real time tick k is due at the
+    pace-maker's epoch + t_k, and the epoch moves on by a period at every cycle the
+    pace-maker misses (its ticks keep their count, not the wall clock's: the run falls
+    behind the wall clock by its missed cycles). The epoch is estimated as the least
+    (arrival - t) of the last ``window_s``: the epoch plus the least transport delay of the
+    window (so a latency from this stamp is short by that delay, ~0.1 ms on one host), and
+    it follows a slip within the window. In lock-step the run time is simulated and the
+    arrival itself is the stamp."""
 
-    def __init__(self):
+    def __init__(self, window_s: float = 1.0):
+        self.window_s = window_s
         self.realtime = True
         self.epoch: float | None = None
+        self._win: deque = deque()  # (arrival, arrival - t), the second increasing
 
     def reset(self, realtime: bool):
         self.realtime, self.epoch = realtime, None
+        self._win.clear()
 
     def stamp(self, t: float, arrival: float) -> float:
         if not self.realtime or not math.isfinite(t):
             return arrival
         e = arrival - t
-        if self.epoch is None or e < self.epoch:
-            self.epoch = e
+        win = self._win
+        while win and win[-1][1] >= e:  # a monotone deque: its front is the window's min
+            win.pop()
+        win.append((arrival, e))
+        while win[0][0] < arrival - self.window_s:
+            win.popleft()
+        self.epoch = win[0][1]
         return self.epoch + t
