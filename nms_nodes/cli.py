@@ -38,7 +38,7 @@ def _config_check(args) -> int:
     node_parameters(exp)
     from nms_nodes.orchestrator.manifest import run_summary
     print(f'{args.file}: valid ({run_summary(exp)})')
-    if exp.values['experiment'] == 'roll_tracking':
+    if exp.values['experiment'] == 'roll_tracking' and not exp.values['person']:
         from nms_nodes.design import identifiability_problems
         for text in identifiability_problems(exp):
             print(f'warning: {text}')
