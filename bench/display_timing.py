@@ -7,6 +7,7 @@ real-time loop's, with the machine's load; the figures for bench/results.md and 
 The issue's target: 95 % of samples within two frame periods, under 1 % dropped frames.
 
 Usage: python bench/display_timing.py [--seconds 300] [--out DIR] [--rt-priority 40]
+       [--cpu-layout free|loop_core] [--browser-cpus 0]
 """
 
 import argparse
@@ -41,6 +42,10 @@ def main():
     ap.add_argument('--seconds', type=float, default=300.0)
     ap.add_argument('--out', type=Path, default=None)
     ap.add_argument('--rt-priority', type=int, default=40)
+    ap.add_argument('--cpu-layout', default='free', help="the experiment's cpu_layout "
+                    '(loop_core: the stick and the joystick on the last CPU)')
+    ap.add_argument('--browser-cpus', default='', help='CPUs of the browser (taskset list, '
+                    "e.g. 0: with loop_core, beside the display node; '': the OS's choice)")
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix='nms-display-')) / 'run'
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -50,7 +55,10 @@ def main():
     sets = ['runs=1', f'run_in_s={run_in}', f'measure_s={a.seconds - run_in:.2f}',
             'nodes.joystick.device=virtual', f'nodes.joystick.virtual_port={port}',
             'nodes.display.port=0', 'nodes.display.experimenter_port=0',
-            'nodes.display.wait_for_start=false', f'rt_priority={a.rt_priority}']
+            'nodes.display.wait_for_start=false', f'rt_priority={a.rt_priority}',
+            f'cpu_layout={a.cpu_layout}',
+            # as bench/graph.py: a noisy hour is measured, not stopped by the guards
+            'nodes.stick_servo.watchdog_cycles=100', 'nodes.stick_servo.rate_fault_fraction=1.0']
     cmd = NMS + ['experiment', str(FILE), '--out', str(out), '--progress', 'none']
     for s in sets:
         cmd += ['--set', s]
@@ -68,7 +76,10 @@ def main():
     opts.binary_location = '/usr/bin/chromium'
     for arg in ARGS:
         opts.add_argument(arg)
+    if a.browser_cpus:  # chromedriver and the browser inherit it
+        os.sched_setaffinity(0, {int(c) for c in a.browser_cpus.split(',')})
     driver = webdriver.Chrome(service=Service('/usr/bin/chromedriver'), options=opts)
+    os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, 'PYTHONUNBUFFERED': '1'})
     try:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 import os
 from pathlib import Path
@@ -271,6 +271,8 @@ EXPERIMENT_KEYS = {
                'are not started (roll tracking and stick perturbation: arm, controller and '
                'pilot model, a joystick in their place; virtual limb: the model subject, the '
                'EMG from the amplifier); needs clock=realtime'),
+    'participant': (str, '', None, "a person's (pseudonymous) identifier: the manifest "
+                    'records it and the analyses label their data with it (default: person)'),
     'display': (bool, False, None, "the display node runs: the subject's display and the "
                 "experimenter's view as web pages, frame timing in the bag (default: with "
                 'a person)'),
@@ -771,6 +773,23 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
                    else str(exp.source) if exp.source else 'defaults')
             raise ConfigError(f'{src}: {exc}')
     return params
+
+
+def model_parameters(exp: Experiment) -> dict[str, dict]:
+    """With a person: the parameters of the nodes of their role (not started), as the
+    experiment's subject file gives them. The analyses read them from the manifest as they
+    read a model subject's: the fixed values and the model they fit (for a person not the
+    truth, which is unknown). Without a person: {}."""
+    v = exp.values
+    if not v['person']:
+        return {}
+    role = exp.graph.person_role
+    model = replace(exp, values={**v, 'person': False, 'display': False, 'nodes': {
+        n: sec for n, sec in v['nodes'].items() if n in role.replaces}})
+    params = node_parameters(model)
+    for n in role.replaces:  # the model's own view of the graph: not started with a person
+        params[n]['person'] = False
+    return {n: params[n] for n in role.replaces}
 
 
 def write_params_file(path: Path, node: str, parameters: dict) -> None:

@@ -388,7 +388,8 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         raise IdentificationError(f'fit did not converge: {res.message}')
     if not np.all(np.isfinite(res.values)) or not np.all(np.isfinite(res.sd)):
         raise IdentificationError('fit is not identifiable (infinite standard deviation)')
-    truth = model.values if subject_file is None else None
+    # a model subject's runs were made with the truth; a person's is unknown
+    truth = model.values if subject_file is None and not m0.get('person') else None
     true_stab, cr, cr_fit = None, None, None
     if truth is not None:
         true_stab = closed_loop(model.subject, stick, roll).as_dict()

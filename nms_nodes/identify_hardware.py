@@ -82,6 +82,9 @@ def subject_name(m: dict) -> str:
     """A run's subject: its subject file's name without a ``_stickN`` suffix (as
     ``nms identify roll-tracking`` labels it), else the experiment's ``subject`` key."""
     cfg = m.get('config') if isinstance(m.get('config'), dict) else {}
+    exp = cfg.get('experiment') if isinstance(cfg.get('experiment'), dict) else {}
+    if exp.get('person'):  # a person: their identifier, not the model's subject file
+        return str(exp.get('participant') or 'person')
     sf = cfg.get('subject_file')
     if isinstance(sf, str) and sf:
         return Path(sf).stem.split('_stick')[0]
@@ -181,8 +184,10 @@ def load_run(bag: Path) -> dict:
     base = {'bag': str(bag), 'session': str(bag.resolve().parent), 'subject': subject_name(m),
             'rate_hz': rate, 'K_e': K_e, 'K_c': K_c, 'm_max': m_max, 'channels': channels,
             'run': m.get('run'),
-            'subject_file_values': {key: m['config']['node_parameters']['arm_plant'].get(key)
-                                    for key in ('B_m', 'I_a', 'K_pec', 'B_c', 'K_e', 'K_c')}}
+            # the truth of a model subject (a person's is unknown)
+            'subject_file_values': None if m.get('person') else {
+                key: m['config']['node_parameters']['arm_plant'].get(key)
+                for key in ('B_m', 'I_a', 'K_pec', 'B_c', 'K_e', 'K_c')}}
     if np.all(phase == HOLD):
         holds = []
         for h in np.unique(pe[:, P['test']]):

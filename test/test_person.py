@@ -135,7 +135,11 @@ def browser2():
 
 
 def _person_sets(domain_id, port, extra=()):
+    # the guards of a person's loop at 16 ms and 25 % late cycles stop a run on this
+    # 2-core machine with two browsers now and then (a stall, not a fault of what is
+    # tested here); test_safety tests them
     return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
+            'nodes.stick_servo.watchdog_cycles=50', 'nodes.stick_servo.rate_fault_fraction=0.9',
             f'nodes.joystick.virtual_port={port}', 'nodes.display.port=0',
             'nodes.display.experimenter_port=0', *extra]
 
@@ -408,7 +412,20 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
         assert len(recs['/nms/emg/raw']) == n * 2  # 1000 Hz raw at 500 Hz ticks
         assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'
         assert m['display']['frames'] > 0 and m['records_lost'] == 0
-    assert json.loads((runs[1] / 'manifest.json').read_text())['trial']['kind'] == 'test'
+    m = json.loads((runs[1] / 'manifest.json').read_text())
+    assert m['trial']['kind'] == 'test'
+    assert m['person']['not_started'] == ['arm_plant', 'nms_controller']
+    # the analysis reads a person's bags as a model subject's: the test identified (or
+    # rejected with its reason), labelled as the person's, with no truth beside it
+    res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'identify', 'hardware',
+                          str(out), '--out', str(tmp_path / 'hw.json')],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    result = json.loads((tmp_path / 'hw.json').read_text())
+    assert list(result['subjects']) == ['person']
+    (rec,) = result['recordings']
+    assert rec['subject'] == 'person' and rec['subject_file_values'] is None
+    assert rec['status'] in ('accepted', 'rejected'), rec
 
 
 @pytest.mark.ros

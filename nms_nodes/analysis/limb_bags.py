@@ -50,7 +50,9 @@ def session_from_bag(path) -> SessionData:
         raise AnalysisError(f'{path}: no {TASK_T} records (not a virtual-limb session)')
     params = (m.get('config') or {}).get('node_parameters') or {}
     task = params.get('virtual_limb_task') or {}
-    subject = str((m.get('config') or {}).get('experiment', {}).get('limb_subject', 'person'))
+    exp = (m.get('config') or {}).get('experiment', {})
+    subject = str(exp.get('participant') or 'person') if exp.get('person') else \
+        str(exp.get('limb_subject', 'person'))
     meta = {'bag': str(path), 'run_id': m.get('run_id'), 'aborted': m.get('aborted'),
             'seed': m.get('seed'), 'source': 'bag'}
     return session_from_records(recs, group=task.get('group'), subject=f'{subject}-'

@@ -45,6 +45,7 @@ __all__ = ['DisplayNode', 'frame_record', 'main', 'STATIC']
 STATIC = __import__('pathlib').Path(__file__).resolve().parents[1] / 'web' / 'static'
 PUMP_S = 0.05       # frames to the bag, commands out, plots to the experimenter
 SNAPSHOT_S = 0.25   # the experimenter's snapshot
+PLOT_S = 1.0 / 60.0  # the plots' records (they keep 30 points a second)
 
 
 def frame_record(n: int, row, epoch: float) -> np.ndarray:
@@ -208,12 +209,15 @@ class DisplayNode(StatusReporter, Node):
         fields = [(f, layout.index[f]) for t, f in self.plots if t == name
                   and f in layout.index]
         limb = name == '/nms/limb/task'
+        plotted = [0.0]  # arrival of the last record given to the plots
 
         def cb(raw: bytes):
             arrival = time.time()
             if self.fox is not None:
                 self.fox.log(name, raw)
-            if not (source or fields or limb):
+            # the plots keep 30 points a second: a record 1/60 s after the last is enough
+            plot = bool(fields or limb) and arrival - plotted[0] >= PLOT_S
+            if not (source or plot):
                 return
             try:
                 recs = records(raw, layout.label, layout.size)
@@ -231,7 +235,8 @@ class DisplayNode(StatusReporter, Node):
                         self.web.broadcast('display', {
                             'type': 'sample', 'tick': int(rec[0]), 'stamp': stamp,
                             'data': data})
-                if fields or limb:
+                if plot:
+                    plotted[0] = arrival
                     values = {f: float(rec[i]) for f, i in fields}
                     if limb:
                         L = layout.index

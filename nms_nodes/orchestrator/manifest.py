@@ -10,6 +10,7 @@ import numpy as np
 
 from nms_msgs_py import DISPLAY_FRAMES_TOPIC
 from nms_nodes import __version__
+from nms_nodes.config import model_parameters
 
 __all__ = ['finalise_manifests', 'run_summary', 'write_manifest']
 
@@ -95,7 +96,13 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
         'config': {'experiment': v, 'subject': exp.subject_values,
                    'subject_file': str(exp.subject_path),
                    'experiment_file': str(exp.source) if exp.source else None,
-                   'node_parameters': params},
+                   # with a person, their role's nodes too (not run: see 'person'), so that
+                   # the analyses read the model they fit as from a model subject's run
+                   'node_parameters': {**model_parameters(exp), **params}},
+        'person': ({'participant': v['participant'] or 'person',
+                    'role': exp.graph.person_role.role,
+                    'not_started': list(exp.graph.person_role.replaces),
+                    'truth_known': False} if v['person'] else None),
     }
     if DISPLAY_FRAMES_TOPIC.name in topics:
         manifest['display'] = display_summary(bag)

@@ -33,7 +33,8 @@ def place(mode: str, clock: str, pids: dict[str, int]) -> tuple[dict, dict]:
     # this process is given back its CPUs at the end (it may be a test or a notebook)
     own = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir(f'/proc/{os.getpid()}/task')}
     for name, pid in pids.items():
-        cpus = loop if name in LOOP_NODES else rest
+        # (a person's joystick is the arm's end of the stick's exchange)
+        cpus = loop if name in LOOP_NODES + ('joystick',) else rest
         try:  # every thread: affinity is per thread (DDS threads exist already)
             tids = [int(t) for t in os.listdir(f'/proc/{pid}/task')]
             for tid in tids:
