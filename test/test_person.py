@@ -415,8 +415,9 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
     m = json.loads((runs[1] / 'manifest.json').read_text())
     assert m['trial']['kind'] == 'test'
     assert m['person']['not_started'] == ['arm_plant', 'nms_controller']
-    # the analysis reads a person's bags as a model subject's: the test identified (or
-    # rejected with its reason), labelled as the person's, with no truth beside it
+    # the analysis reads a person's bags as a model subject's, labels them as the person's
+    # and shows no truth beside them (one calibration hold here: too few for the EMG's
+    # weights, so the test is skipped for that reason)
     res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'identify', 'hardware',
                           str(out), '--out', str(tmp_path / 'hw.json')],
                          capture_output=True, text=True, timeout=300)
@@ -424,8 +425,9 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
     result = json.loads((tmp_path / 'hw.json').read_text())
     assert list(result['subjects']) == ['person']
     (rec,) = result['recordings']
-    assert rec['subject'] == 'person' and rec['subject_file_values'] is None
-    assert rec['status'] in ('accepted', 'rejected'), rec
+    assert rec['subject'] == 'person' and rec.get('subject_file_values') is None, rec
+    assert rec['status'] == 'skipped' and 'EMG calibration failed: 1 contractions' in \
+        rec['reason'], rec
 
 
 @pytest.mark.ros

@@ -39,10 +39,10 @@ from nms_nodes.nodes.process import exit_deadline, run, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
+from nms_nodes.web import STATIC
 
-__all__ = ['DisplayNode', 'frame_record', 'main', 'STATIC']
+__all__ = ['DisplayNode', 'frame_record', 'main']
 
-STATIC = __import__('pathlib').Path(__file__).resolve().parents[1] / 'web' / 'static'
 PUMP_S = 0.05       # frames to the bag, commands out, plots to the experimenter
 SNAPSHOT_S = 0.25   # the experimenter's snapshot
 PLOT_S = 1.0 / 60.0  # the plots' records (they keep 30 points a second)
@@ -88,7 +88,7 @@ class DisplayNode(StatusReporter, Node):
         units = {(tp, f): u for tp, f, u in DEFAULT_PLOTS[exp]}
         self.plots = [(tp, f) for tp, f in plots if tp in names]
         self.model = ExperimenterModel(
-            exp, [n for n in self.graph.node_names], [
+            exp, list(self.graph.node_names), [
                 (tp, f, units.get((tp, f), self._unit(tp, f))) for tp, f in self.plots],
             runs=1, person=bool(v['person']), wait_for_start=v['wait_for_start'])
         # the subject display
