@@ -76,7 +76,7 @@ def test_error_bar_samples_carry_the_score_with_the_latest_perturbation_state():
                                                   'moment': 1.5, 'target_moment': 1.6}
 
 
-def test_limb_samples_mirror_the_angles_and_keep_the_last_movement_time():
+def test_limb_samples_carry_the_angles_and_keep_the_last_movement_time():
     m = SampleMapper('virtual_limb')
     L = LIMB_TASK_STATE.index
     rec = np.zeros(LIMB_TASK_STATE.size)
@@ -85,7 +85,7 @@ def test_limb_samples_mirror_the_angles_and_keep_the_last_movement_time():
     rec[L['result']], rec[L['movement_time']], rec[L['best_time']] = 1, 1.25, 1.25
     rec[L['sounds']], rec[L['new_best']] = 1 | 4, 1
     s = m.sample('/nms/limb/task', rec)
-    assert (s['theta'], s['target'], s['start']) == (-0.5, -1.0, 0.0)
+    assert (s['theta'], s['target'], s['start']) == (0.5, 1.0, 0.0)
     assert (s['movement_time'], s['best_time'], s['sounds'], s['new_best']) == \
         (1.25, 1.25, 5, True)
     rec[L['result']], rec[L['phase']] = 0, LIMB_PHASES.index('pause')

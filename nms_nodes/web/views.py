@@ -79,9 +79,10 @@ class SampleMapper:
         phase = LIMB_PHASES[ph] if 0 <= ph < len(LIMB_PHASES) else 'ready'
         message = {'rest': 'relax', 'mvc': 'contract as hard as you can', 'pause': 'pause',
                    'void': 'trial repeated', 'end': 'session over, thank you'}.get(phase, '')
-        # the science's angles grow clockwise from the start; the page's counter-clockwise
-        return {'theta': -float(rec[L['theta']]), 'start': 0.0,
-                'target': -float(rec[L['target']]), 'tolerance': TOLERANCE_RAD,
+        # the science's angles grow clockwise from the start, the page's counter-clockwise
+        # (up, where the screen has room): drawn as its mirror image (SPEC B4 is silent)
+        return {'theta': float(rec[L['theta']]), 'start': 0.0,
+                'target': float(rec[L['target']]), 'tolerance': TOLERANCE_RAD,
                 'green': bool(rec[L['target_green']]), 'phase': phase,
                 'movement_time': self.movement_time if ph != 0 else None,
                 'best_time': _num(rec[L['best_time']]), 'sounds': int(rec[L['sounds']]),
