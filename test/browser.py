@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-__all__ = ['browser', 'chromium_paths', 'screenshot', 'wait_for']
+__all__ = ['blank_all', 'browser', 'chromium_paths', 'DRIVERS', 'screenshot', 'wait_for']
 
 CHROME_ARGS = ('--headless=new', '--no-sandbox', '--disable-dev-shm-usage',
                '--autoplay-policy=no-user-gesture-required', '--window-size=1280,800')
@@ -53,10 +53,25 @@ def browser(tmp_path_factory):
     opts.set_capability('goog:loggingPrefs', {'browser': 'ALL'})
     driver = webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
     driver.set_script_timeout(10)
+    DRIVERS.append(driver)
     try:
         yield driver
     finally:
+        DRIVERS.remove(driver)
         driver.quit()
+
+
+#: The live drivers: test/conftest.py blanks them after each test module, so that a page
+#: left open (drawing at 60 frames/s) does not load the machine for the tests after it.
+DRIVERS: list = []
+
+
+def blank_all() -> None:
+    for d in DRIVERS:
+        try:
+            d.get('about:blank')
+        except Exception:  # a browser that died: its test failed already
+            pass
 
 
 def screenshot(driver, name: str, tmp_dir: Path | None = None) -> Path:

@@ -17,3 +17,14 @@ def domain_id():
 @pytest.fixture(autouse=True)
 def _localhost(monkeypatch):
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _blank_browsers():
+    """After a module's tests, the session's browsers show a blank page: a display left
+    drawing at 60 frames/s would take a CPU from the real-time tests after it."""
+    yield
+    import sys
+    browser = sys.modules.get('browser')
+    if browser is not None:
+        browser.blank_all()

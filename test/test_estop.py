@@ -81,7 +81,8 @@ def safe_tail(bag: Path, clock: str = 'realtime', paced: bool = True):
     if paced:  # not with a node stopped in lock-step: publishes can stall (docs/safety.md)
         assert span < hi * PERIOD_NS, f'safe samples {span / 1e6:.3f} ms apart'
     assert int(rec[safe[0], 0]) == report['first_safe_tick']
-    assert t[safe][0] >= report['first_safe_ns'] - 1_000_000  # received after it was sent
+    if clock == 'realtime':  # (a lock-step bag's log time is simulation time)
+        assert t[safe][0] >= report['first_safe_ns'] - 1_000_000  # received after sent
     return t[safe], tail, report
 
 

@@ -112,8 +112,11 @@ class VirtualPerson:
 
 @pytest.fixture
 def screens(browser, browser2):  # noqa: F811
-    """The subject's display and the experimenter's view, each in a browser of its own."""
-    return browser, browser2
+    """The subject's display and the experimenter's view, each in a browser of its own
+    (blank after the test: a page left drawing would load the next test's machine)."""
+    yield browser, browser2
+    for d in (browser, browser2):
+        d.get('about:blank')
 
 
 @pytest.fixture(scope='module')
@@ -444,7 +447,7 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
         'nodes.display.wait_for_start=false', f'nodes.emg_acquisition.lsl_name={amp.name}',
         'trials=2', 'calib_settle_s=0.3', 'calib_rest_s=0.5', 'calib_gap_s=0.3',
         'calib_mvc_s=0.5', 'calib_mvc_rest_s=0.3', 'leave_timeout_s=2.0',
-        'stop_timeout_s=2.0', 'nodes.virtual_limb_task.max_voided=0'])
+        'stop_timeout_s=2.0', 'nodes.virtual_limb_task.max_voided=4'])
     try:
         display, view = s.urls()
         disp.get(display)
@@ -483,7 +486,9 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
     paused = task[(task[:, L['phase']] == LIMB_PHASES.index('pause')) & (task[:, L['trial']] >= 0)]
     assert len(paused) > 75  # more than 1 s at 75 Hz, at the start of a trial
     assert (paused[:, L['hold']] == 1).all() and (paused[:, L['theta']] == 0).all()
-    assert (task[:, L['result']] == 1).sum() == 2  # both trials ran
+    # both trials ran (a voided one is repeated: the amplifier's bursts are not aimed)
+    done = task[(task[:, L['result']] == 1) & (task[:, L['voided']] == 0)]
+    assert sorted(done[:, L['trial']]) == [0, 1]
 
 
 @pytest.mark.ros

@@ -35,7 +35,7 @@ from nms_msgs_py import (CONTROL_TOPIC, DISPLAY_FRAMES, DISPLAY_FRAMES_TOPIC, EX
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import node_params as NP
 from nms_nodes.nodes.core_node import for_me
-from nms_nodes.nodes.process import exit_deadline, run, TEARDOWN_S
+from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, run, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
@@ -340,7 +340,8 @@ class DisplayNode(StatusReporter, Node):
             with self.lock:
                 self.model.on_session({'message': res.text()}, time.time())
         self.cmd_pub.publish(String(data=json.dumps({
-            'cmd': op, 'reason': reason, 'stamp_ns': time.time_ns()})))
+            'cmd': op, 'reason': reason, 'stamp_ns': time.time_ns(),
+            'experiment': os.environ.get(EXPERIMENT_ENV)})))  # for our orchestrator only
 
     def _snapshot(self):
         with self.lock:

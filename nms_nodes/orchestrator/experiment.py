@@ -239,7 +239,9 @@ class Orchestrator:
             cmd = json.loads(msg.data)
         except ValueError:
             return
-        if isinstance(cmd, dict) and 'display' in self.procs:
+        # (another experiment's display, on this domain by mistake, is not ours to obey)
+        if isinstance(cmd, dict) and 'display' in self.procs \
+                and cmd.get('experiment') in (None, self.exp_id):
             self.commands.append(cmd)
 
     def _check_commands(self):
