@@ -228,8 +228,10 @@ def test_an_estop_with_no_run_going_ends_the_session(tmp_path, domain_id, stick_
             done.append(st)
     stick_status.session.node.create_subscription(String, STATUS_TOPIC.name, on,
                                                   qos_profile(STATUS_TOPIC.qos))
+    # (holds of 3 s: this process' subscription must be discovered by the stick before
+    # run 1 ends, which under load took longer than a 1 s hold once in CI)
     proc = start_hw(tmp_path, domain_id, 'calibration_moments_nm=[0.0, 0.0]',
-                    'calibration_hold_s=1.0')
+                    'calibration_hold_s=3.0')
     try:
         stick_status.wait(proc, lambda st: any(d.get('run') == 1 for d in done),
                           'run 1 done')
