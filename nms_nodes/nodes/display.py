@@ -85,11 +85,10 @@ class DisplayNode(StatusReporter, Node):
         names = {tp.name for tp in self.graph.topics}
         plots = [tuple(s.split()) for s in v['plot_signals']] or [
             (tp, f) for tp, f, _ in DEFAULT_PLOTS[exp]]  # (a file's [] is not passed on)
-        units = {(tp, f): u for tp, f, u in DEFAULT_PLOTS[exp]}
         self.plots = [(tp, f) for tp, f in plots if tp in names]
         self.model = ExperimenterModel(
             exp, list(self.graph.node_names), [
-                (tp, f, units.get((tp, f), self._unit(tp, f))) for tp, f in self.plots],
+                (tp, f, self._unit(tp, f)) for tp, f in self.plots],
             runs=1, person=bool(v['person']), wait_for_start=v['wait_for_start'])
         # the subject display
         self.web = WebServer(v['host'], v['port'])
@@ -144,12 +143,10 @@ class DisplayNode(StatusReporter, Node):
         self.status()
 
     def _unit(self, topic: str, field: str) -> str:
-        for tp in self.graph.topics:
-            if tp.name == topic and tp.layout is not None:
-                for f in tp.layout.fields:
-                    if f.name == field:
-                        return f.unit
-        return ''
+        """The contract's unit of a plotted field ('' if the layout has no such field)."""
+        layout = self.graph.topic(topic).layout
+        i = layout.index.get(field) if layout is not None else None
+        return layout.fields[i].unit if i is not None else ''
 
     def _open_estop(self):
         from nms_nodes.estop import EstopClient
