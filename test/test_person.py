@@ -175,6 +175,23 @@ def test_a_missing_joystick_is_one_line_and_exit_2_before_anything_starts(tmp_pa
     assert not list((out / 'logs').glob('*.log'))  # no node was started
 
 
+def test_a_taken_display_port_is_one_line_and_exit_2_before_anything_starts(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(('127.0.0.1', 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        out = tmp_path / 'run'
+        res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'experiment',
+                              str(EXP / 'roll_tracking_person.yaml'), '--out', str(out),
+                              '--set', 'nodes.joystick.device=virtual', '--set',
+                              f'nodes.display.port={port}'],
+                             capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and f'nodes.display.port={port}: cannot serve' in lines[0], lines
+    assert not list((out / 'logs').glob('*.log'))  # no node was started
+
+
 def test_each_experiment_has_a_person_file_that_validates():
     """One command each: the person files load as they are shipped (devices aside)."""
     roles = {}
