@@ -18,9 +18,13 @@ Datagram format (one UTF-8 JSON object per datagram; :func:`send_virtual` writes
     {"axes": [a0, a1, ...], "buttons": 5}      # axes 0.. in order
     {"axes": {"0": a0, "3": a3}}               # only the axes named
 
+    {"unplug": true}                           # the cable pulled (unplug_virtual)
+
 ``axes`` values are numbers in [-1, 1] (full deflection; they are stored as the int16
 ``round(a * 32767)``), ``buttons`` is the bit mask of pressed buttons (bit i = button i,
 0 <= mask < 2**16). Both keys are optional: what a datagram does not name keeps its value.
+``unplug`` detaches the virtual device at the next :meth:`Device.read`, which then finds it
+gone through SDL as it would a real one (``DeviceLost``).
 A datagram that is not such an object (not JSON, another key, an axis or a bit the device does
 not have, a value outside [-1, 1] or not finite) is ignored and counted in
 :attr:`Device.bad_datagrams`.
@@ -41,7 +45,8 @@ import warnings
 from nms_nodes.errors import ConfigError, DeviceError, DeviceLost
 
 __all__ = ['AXIS_FULL', 'AxisMap', 'Device', 'DeviceError', 'DeviceLost', 'list_devices',
-           'open_device', 'send_virtual', 'VIRTUAL_AXES', 'VIRTUAL_BUTTONS', 'VIRTUAL_NAME']
+           'open_device', 'send_virtual', 'unplug_virtual', 'VIRTUAL_AXES', 'VIRTUAL_BUTTONS',
+           'VIRTUAL_NAME']
 
 #: SDL's axis value at full deflection (int16); raw = value / AXIS_FULL, clipped to [-1, 1].
 AXIS_FULL = 32767
@@ -183,12 +188,18 @@ def list_devices() -> list[dict]:
 
 # --- the UDP feed of a virtual device --------------------------------------------------------
 
+_UNPLUG = ({}, None)  # what _parse returns for an unplug datagram (identity-compared)
+
+
 def _parse(data: bytes, naxes: int, nbuttons: int) -> tuple[dict[int, int], int | None] | None:
-    """(axis -> int16, buttons or None) of a datagram; None if it is malformed."""
+    """(axis -> int16, buttons or None) of a datagram, :data:`_UNPLUG` for ``{"unplug":
+    true}``; None if it is malformed."""
     try:
         msg = json.loads(data.decode('utf-8'))
     except (UnicodeDecodeError, ValueError):
         return None
+    if msg == {'unplug': True}:
+        return _UNPLUG
     if not isinstance(msg, dict) or not set(msg) <= {'axes', 'buttons'}:
         return None
     axes = msg.get('axes', {})
@@ -235,6 +246,7 @@ class _Feed:
         self._axes = [0] * naxes  # at rest: SDL starts a gamepad's triggers at -32768
         self._buttons = 0
         self._dirty = True
+        self.unplugged = False
         self.datagrams = 0
         self.bad_datagrams = 0
         self._stop = threading.Event()
@@ -256,6 +268,10 @@ class _Feed:
             with self._lock:
                 if parsed is None:
                     self.bad_datagrams += 1
+                    continue
+                if parsed is _UNPLUG:
+                    self.unplugged = True
+                    self.datagrams += 1
                     continue
                 axes, buttons = parsed
                 for k, v in axes.items():
@@ -281,6 +297,12 @@ class _Feed:
             pass
         self._thread.join(timeout=5 * _RECV_TIMEOUT_S)
         self._sock.close()
+
+
+def unplug_virtual(port: int, host: str = '127.0.0.1') -> None:
+    """Pull a virtual device's cable: it is detached at its next read (module docstring)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.sendto(b'{"unplug": true}', (host, port))
 
 
 def send_virtual(port: int, axes: dict[int, float] | list[float], buttons: int = 0,
@@ -470,6 +492,8 @@ class Device:
                         if changed >> b & 1:
                             sdl.SDL_JoystickSetVirtualButton(js, b, buttons >> b & 1)
                     self._applied_axes, self._applied_buttons = axes, buttons
+                if self._feed.unplugged and sdl.SDL_JoystickGetAttached(js):
+                    _detach_virtual(sdl, self._instance)
             sdl.SDL_JoystickUpdate()
             if not sdl.SDL_JoystickGetAttached(js):
                 raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): '

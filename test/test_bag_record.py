@@ -124,7 +124,8 @@ def test_record_named_topics_for_a_duration(talker, tmp_path, domain_id):
     closed; the stick's loss accounting finds exactly the ticks never published; the
     offered QoS is recorded; the counts are printed and kept in custom_data."""
     bag = tmp_path / 'rec'
-    proc = start_record(domain_id, '-o', str(bag), STICK_T, CHAT_T, '--duration', '2.5')
+    # the duration counts from the start, discovery included (seconds on a loaded host)
+    proc = start_record(domain_id, '-o', str(bag), STICK_T, CHAT_T, '--duration', '4')
     talk_until(talker, lambda: proc.poll() is not None, 'the recording to end')
     out, err = finish(proc)
     msgs, conns, custom = read(bag)
@@ -132,7 +133,7 @@ def test_record_named_topics_for_a_duration(talker, tmp_path, domain_id):
     stats = json.loads(custom['nms.record_stats'])
     assert custom['nms.log_time'] == 'wall_clock'
     check_stick(talker, msgs, stats)
-    # the talker's pace over what is left of 2.5 s after discovery (up to 2.3 s here)
+    # the talker's pace over what is left of 4 s after discovery (up to 3.8 s here)
     assert len(msgs[STICK_T]) > 20
     assert stats[CHAT_T]['messages'] == len(msgs[CHAT_T]) > 5
     assert 'records' not in stats[CHAT_T]  # not an nms data topic: messages only
@@ -140,7 +141,7 @@ def test_record_named_topics_for_a_duration(talker, tmp_path, domain_id):
     assert q.reliability == QosReliability.RELIABLE and q.durability == QosDurability.VOLATILE
     assert q.depth == topic_by_name(STICK_T).qos.depth
     assert f'recorded {len(msgs[STICK_T]) + len(msgs[CHAT_T])} messages on 2 topics' in out
-    assert '(stopped: 2.5 s)' in out
+    assert '(stopped: 4 s)' in out
     assert f'{STICK_T}: {len(msgs[STICK_T])} messages' in out
     assert f'records, {stats[STICK_T]["records"]["lost"]} lost, 0 reordered' in out
 

@@ -1,5 +1,5 @@
 """What the subject display is sent: records to samples (nms_nodes.web.views), their stamps,
-and the display node's frame records."""
+and the frame records of the bag."""
 
 import math
 
@@ -8,11 +8,8 @@ import pytest
 
 from nms_msgs_py import (DISPLAY_FRAMES, EMG_ENVELOPE, LIMB_PHASES, LIMB_TASK_STATE,
                          PERTURBATION_STATE)
-from nms_nodes.web.frames import FRAME_FIELDS
+from nms_nodes.web.frames import FRAME_FIELDS, from_records, to_records
 from nms_nodes.web.views import SampleMapper, SOURCES, StampClock, VIEWS
-
-pytest.importorskip('rclpy')
-from nms_nodes.nodes.display import frame_record  # noqa: E402
 
 
 def _pace(n, rate, slip_at=None, slip=0.0, seed=1):
@@ -93,12 +90,18 @@ def test_limb_samples_carry_the_angles_and_keep_the_last_movement_time():
     assert s['movement_time'] == 1.25 and s['message'] == 'pause' and not s['new_best']
 
 
-def test_a_page_frame_report_becomes_a_frame_record():
+def test_a_page_frame_report_becomes_a_frame_record_and_back():
     row = [7, 100.05, 100.033, 0.0167, 0, 0.0167, 42, 100.02, 0.03, 0.034, 3, 0]
     assert len(row) == len(FRAME_FIELDS)
-    rec = frame_record(5, row, epoch=100.0)
+    (rec,) = to_records([row], 5, epoch=100.0)
     assert rec.size == DISPLAY_FRAMES.size
     F = DISPLAY_FRAMES.index
     assert rec[F['tick']] == 5 and rec[F['t']] == pytest.approx(0.05)
     assert (rec[F['sample_tick']], rec[F['n_new']], rec[F['latency']]) == (42, 3, 0.03)
-    assert math.isnan(frame_record(0, row[:7] + [None] + row[8:], 0.0)[F['stamp']])
+    assert (rec[F['t_present']], rec[F['t_draw']], rec[F['period']]) == (100.05, 100.033, 0.0167)
+    assert math.isnan(to_records([row[:7] + [None] + row[8:]], 0, 0.0)[0, F['stamp']])
+    # back: the page's row, numbered in the run
+    assert from_records(rec).tolist() == [[5] + row[1:]]
+    two = to_records([row, row], 9, 100.0)
+    assert two[:, F['tick']].tolist() == [9, 10] and from_records(two).shape == (2, 12)
+    assert from_records([]).shape == (0, 12)

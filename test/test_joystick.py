@@ -327,6 +327,26 @@ def test_a_joystick_that_goes_away_raises_device_lost_in_one_line():
         owner.close()
 
 
+def test_an_unplugged_virtual_device_is_lost_at_its_next_read_through_sdl():
+    before = len(js.list_devices())
+    dev = js.open_device('virtual', js.AxisMap())
+    try:
+        js.send_virtual(dev.port, [0.5])
+        _wait_read(dev, lambda s: s[0] > 0.4)
+        js.unplug_virtual(dev.port)
+        _wait(lambda: dev._feed.unplugged, what='the unplug datagram')
+        with pytest.raises(js.DeviceLost) as exc:
+            dev.read()
+        assert _one_line(exc.value).endswith('disconnected')
+        assert len(js.list_devices()) == before  # SDL has no such device any more
+        with pytest.raises(js.DeviceLost):
+            dev.read()
+        assert dev.bad_datagrams == 0
+    finally:
+        dev.close()  # nothing left to detach: still closes
+    assert len(js.list_devices()) == before
+
+
 # --- the process around SDL ------------------------------------------------------------------
 
 def test_sdl_init_is_quiet_and_leaves_sigterm_to_the_process():

@@ -18,10 +18,13 @@ import numpy as np
 import pytest
 
 from browser import browser, CHROME_ARGS, chromium_paths, screenshot, wait_for  # noqa: F401 (a fixture)
-from nms_msgs_py import LIMB_PHASES, LIMB_TASK_STATE, STICK_STATE
+from nms_msgs_py import LIMB_PHASES, LIMB_TASK_STATE, PERSON_INPUT, STICK_STATE
 from nms_nodes import bag as B
 from nms_nodes import config as C
-from nms_nodes.joystick import AxisMap, send_virtual
+from nms_nodes.graph.person import coupling_moment
+from nms_nodes.joystick import AxisMap, send_virtual, unplug_virtual
+
+from test_estop import safe_tail
 
 EXP = C.config_dir() / 'experiments'
 PUSH = 0.6    # the virtual person's deflection, alternately + and -
@@ -156,6 +159,16 @@ def _long_roll_session(out: Path, domain_id: int, runs: int):
         domain_id, port, [f'runs={runs}', 'run_in_s=1', 'measure_s=60',
                           'nodes.display.wait_for_start=false']))
     return s, person
+
+
+def _recording(out: Path, run: str, nbytes: int, timeout: float, s: 'Session'):
+    """Wait until ``run``'s bag holds ``nbytes`` (the run is under way)."""
+    end = time.monotonic() + timeout
+    while sum(f.stat().st_size for f in (out / run).glob('*.mcap')) < nbytes:
+        assert s.proc.poll() is None, s.err
+        if time.monotonic() > end:
+            pytest.fail(f'{run}: not {nbytes} bytes recorded in {timeout} s', pytrace=False)
+        time.sleep(0.05)
 
 
 def _click(driver, cmd: str):
@@ -313,6 +326,108 @@ def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
     assert m['safe_state']['at_rest'] is True
     assert not (out / 'run02').exists()
     assert m['display']['frames'] > 0
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_joystick_unplugged_in_a_run_ends_it_with_the_stick_braked_to_rest(tmp_path,
+                                                                            domain_id):
+    """The cable pulled (the virtual device detached, found gone by SDL at the next read):
+    the run ends with one line naming the device, the stick brakes to rest on the wire, no
+    further run starts."""
+    out = tmp_path / 'unplug'
+    s, person = _long_roll_session(out, domain_id, runs=2)
+    try:
+        _recording(out, 'run01', 300_000, 60, s)
+        unplug_virtual(person.port)
+        rc = s.wait(30)
+    finally:
+        person.close()
+        s.close()
+    assert rc == 1 and len(s.err) == 1, s.err
+    assert 'joystick' in s.err[0] and 'disconnected' in s.err[0], s.err
+    bag = out / 'run01'
+    m = B.manifest(bag)
+    assert 'disconnected' in m['aborted'] and m['safe_state']['at_rest']
+    safe_tail(bag, 'realtime', paced=False)  # braked to rest on the wire, in the bag
+    assert not (out / 'run02').exists()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_joystick_in_position_mode_drags_the_simulated_stick_to_it(tmp_path, domain_id):
+    """Position mode through the graph: each tick's moment is the coupling's, from the
+    device's commanded position and the stick state it answers, and the stick follows."""
+    port = _free_port()
+    out = tmp_path / 'pos'
+    person = VirtualPerson(port)
+    gain = 0.2  # rad at full deflection
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, ['runs=1', 'run_in_s=1', 'measure_s=4',
+                          'nodes.display.wait_for_start=false',
+                          'nodes.joystick.input_mode=position', f'nodes.joystick.gain={gain}']))
+    try:
+        assert s.wait(90) == 0, s.err
+    finally:
+        person.close()
+        s.close()
+    recs = B.read_records(out / 'run01')
+    dev, stick = recs['/nms/person/input'], recs['/nms/stick/state']
+    P, S = PERSON_INPUT.index, STICK_STATE.index
+    n = len(dev)
+    assert n == 2500 and np.array_equal(dev[:, 0], np.arange(n))
+    amap = AxisMap(axis=0, gain=gain, dead_band=0.05)
+    assert np.allclose(dev[:, P['value']], [amap.value(r) for r in dev[:, P['raw']]])
+    assert np.array_equal(dev[:, P['x_dev']], dev[:, P['value']])
+    # the moment of tick k: the coupling (60 Nm/rad, 3 Nm s/rad) to stick state k
+    x_s, xd_s = stick[:n, S['x_s']], stick[:n, S['xd_s']]
+    assert np.allclose(dev[:, P['m_s']], coupling_moment(dev[:, P['x_dev']], x_s, xd_s,
+                                                         60.0, 3.0))
+    assert np.array_equal(recs['/nms/arm/state'][:, 5], dev[:, P['m_s']])
+    # the stick follows the commanded position (the person moves it in steps of +-PUSH):
+    # in the middle of each step it is on the command's side, short of it by what its own
+    # spring takes of the coupling's moment (about 60 % of the command here)
+    x_dev = dev[:, P['x_dev']]
+    steps = np.flatnonzero(np.diff(x_dev) != 0) + 1
+    assert len(steps) > 8
+    mid = (steps[:-1] + steps[1:]) // 2
+    ratio = x_s[mid] / x_dev[mid]
+    assert (0.3 < ratio).all() and (ratio < 1.0).all(), ratio
+    assert np.corrcoef(x_s, x_dev)[0, 1] > 0.5
+
+
+@pytest.mark.ros
+@pytest.mark.browser
+@pytest.mark.slow
+def test_pause_from_the_experimenters_view_holds_the_session_until_resume(
+        tmp_path, domain_id, screens):
+    """Pause in run 1 of 2: run 1 ends, the session holds before run 2 (the view says so)
+    until resume; then run 2 runs and the session completes."""
+    _, xview = screens
+    port = _free_port()
+    out = tmp_path / 'pause'
+    person = VirtualPerson(port)
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, ['runs=2', 'run_in_s=1', 'measure_s=3',
+                          'nodes.display.wait_for_start=false']))
+    try:
+        _, view = s.urls()
+        xview.get(view)
+        wait_for(xview, "document.getElementById('state').textContent.includes('running')",
+                 40)
+        _click(xview, 'pause')
+        s.wait_line(r"waiting for the experimenter's resume \(run 2/2\)", 30)
+        assert (out / 'run01' / 'manifest.json').exists()
+        wait_for(xview, "document.getElementById('state').textContent.includes('paused')", 10)
+        time.sleep(2.0)  # held: run 2 does not start
+        assert s.proc.poll() is None and not (out / 'run02').exists()
+        _click(xview, 'resume')
+        assert s.wait(60) == 0, s.err
+    finally:
+        person.close()
+        s.close()
+    assert B.manifest(out / 'run01').get('aborted') is None
+    assert len(B.read_records(out / 'run02')['/nms/person/input']) == 2000
 
 
 @pytest.mark.ros

@@ -12,6 +12,7 @@ tick 0.6 s past the test signal's start; the bag then shows that the first safe 
 fell inside the test signal with the stick in position mode until it."""
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -27,7 +28,7 @@ from nms_nodes.graph.hardware import PHASE, Trial
 from nms_nodes.graph.roll_tracking import SAFE_STATE
 from nms_nodes.science.models import POSITION
 
-from test_estop import ESTOP, PERIOD_NS, RELAXED, safe_tail, strings
+from test_estop import ESTOP, PERIOD_NS, react_parts, RELAXED, safe_tail, strings
 from test_safety import assert_no_orphans, finish
 
 pytestmark = pytest.mark.ros
@@ -88,6 +89,29 @@ class StickStatus:
         assert st['tick'] < tl.stop - 500, f'too late into the test signal: {st}'
         return st
 
+    def start_until(self, out, domain_id, *sets, until=None, attempts: int = 3):
+        """start_hw, then ``until(proc)`` (default: wait_into_signal); a run that the stick's
+        watchdog or rate guard stopped before (a host stall of the shared VM: 200 ms seen
+        with normal scheduling, as test_safety.start_running) is started again, at most
+        ``attempts`` times."""
+        for attempt in range(attempts):
+            proc = start_hw(out, domain_id, *sets)
+            try:
+                (until or self.wait_into_signal)(proc)
+                return proc
+            except AssertionError as exc:
+                guard = 'stick_servo: watchdog:' in str(exc) or 'stick_servo: rate:' in str(exc)
+                if proc.poll() is None or not guard or attempt == attempts - 1:
+                    stop(proc)
+                    raise
+                assert_no_orphans(out)
+                for f in out.iterdir():
+                    shutil.rmtree(f) if f.is_dir() else f.unlink()
+                self.last = {}
+            except BaseException:
+                stop(proc)
+                raise
+
     def close(self):
         self.session.close()
 
@@ -118,7 +142,7 @@ def check_safe_in_the_test_signal(bag) -> tuple[dict, dict]:
     mode on it until then. Returns (manifest, the stick's safe-state report)."""
     m = B.manifest(bag)
     assert m['trial']['kind'] == 'test' and m['clock'] == 'realtime'
-    _, tail, report = safe_tail(bag, 'realtime')
+    _, tail, report = safe_tail(bag, 'realtime', paced=False)  # normal scheduling (ONE_TEST)
     S = STICK_STATE.index
     limit = m['config']['node_parameters']['stick_servo']['acceleration_limit_rad_s2']
     assert limit == 1000.0            # safe_tail's bound is the run's limit
@@ -154,8 +178,7 @@ def test_estop_during_the_test_signal_brings_the_stick_to_rest(tmp_path, domain_
     proc = None
     try:
         assert watch.stdout.readline().startswith('watching ROS domain')
-        proc = start_hw(tmp_path, domain_id)
-        stick_status.wait_into_signal(proc)
+        proc = stick_status.start_until(tmp_path, domain_id)
         t_enter = time.time_ns()
         watch.stdin.write('\n')
         watch.stdin.flush()
@@ -188,12 +211,7 @@ def test_estop_during_the_test_signal_brings_the_stick_to_rest(tmp_path, domain_
 
 def test_ctrl_c_during_the_test_signal_brings_the_stick_to_rest(tmp_path, domain_id,
                                                                 stick_status):
-    proc = start_hw(tmp_path, domain_id)
-    try:
-        stick_status.wait_into_signal(proc)
-    except BaseException:
-        stop(proc)
-        raise
+    proc = stick_status.start_until(tmp_path, domain_id)
     proc.send_signal(signal.SIGINT)
     rc, err = finish(proc)
     name = 'interrupted by SIGINT (Ctrl-C)'
@@ -204,7 +222,7 @@ def test_ctrl_c_during_the_test_signal_brings_the_stick_to_rest(tmp_path, domain
     stops = [json.loads(d) for _, d in strings(bag, '/nms/control')]
     stamp = [c for c in stops if c.get('cmd') == 'stop'][0]['stamp_ns']
     # test_estop's bound for Ctrl-C: the stop command's stamp -> first safe sample
-    assert 0 < report['first_safe_ns'] - stamp < 10 * PERIOD_NS
+    assert 0 < report['first_safe_ns'] - stamp < 10 * PERIOD_NS, react_parts(bag, stamp)
     for log in (tmp_path / 'logs').glob('*.log'):
         text = log.read_text()
         assert 'Traceback' not in text and 'FATAL' not in text, (log.name, text[-2000:])
@@ -230,14 +248,10 @@ def test_an_estop_with_no_run_going_ends_the_session(tmp_path, domain_id, stick_
                                                   qos_profile(STATUS_TOPIC.qos))
     # (holds of 3 s: this process' subscription must be discovered by the stick before
     # run 1 ends, which under load took longer than a 1 s hold once in CI)
-    proc = start_hw(tmp_path, domain_id, 'calibration_moments_nm=[0.0, 0.0]',
-                    'calibration_hold_s=3.0')
-    try:
-        stick_status.wait(proc, lambda st: any(d.get('run') == 1 for d in done),
-                          'run 1 done')
-    except BaseException:
-        stop(proc)
-        raise
+    def run_1_done(proc):
+        stick_status.wait(proc, lambda st: any(d.get('run') == 1 for d in done), 'run 1 done')
+    proc = stick_status.start_until(tmp_path, domain_id, 'calibration_moments_nm=[0.0, 0.0]',
+                                    'calibration_hold_s=3.0', until=run_1_done)
     res = send_estop(domain_id, 'between runs')
     assert 'no run going' in res.text(), res.text()
     rc, err = finish(proc)

@@ -216,12 +216,13 @@ def test_a_backed_up_client_is_skipped_without_blocking_the_caller_or_growing(se
 
 
 def test_port_in_use_is_a_one_line_config_error(server):
-    other = WebServer(port=server.port)
+    other = WebServer(port=server.port, key='nodes.display.experimenter_port')
     with pytest.raises(WebError) as info:
         other.start()
     msg = str(info.value)
     assert isinstance(info.value, ConfigError)
-    assert '\n' not in msg and f'display port {server.port}' in msg and 'in use' in msg
+    assert '\n' not in msg and 'in use' in msg
+    assert msg.startswith(f'nodes.display.experimenter_port={server.port}: cannot serve on')
     other.stop()
 
 
@@ -233,8 +234,8 @@ def test_bad_files_and_unknown_channels_are_errors(tmp_path):
         s.add_static('/static', tmp_path / 'missing')
     with pytest.raises(WebError, match="channel 'nope'"):
         s.broadcast('nope', {})
-    with pytest.raises(WebError, match='display host'):
-        WebServer(host='no-such-host.invalid').start()
+    with pytest.raises(WebError, match="port=0: host 'no-such-host.invalid'"):
+        WebServer(host='no-such-host.invalid', key='port').start()
 
 
 def test_stop_is_idempotent_closes_clients_and_joins(server):

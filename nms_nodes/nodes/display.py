@@ -26,7 +26,6 @@ import os
 import threading
 import time
 
-import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
@@ -34,27 +33,19 @@ from nms_msgs_py import (CONTROL_TOPIC, DISPLAY_FRAMES, DISPLAY_FRAMES_TOPIC, EX
                          STATUS_TOPIC)
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import node_params as NP
+from nms_nodes.errors import RecordsError
 from nms_nodes.nodes.core_node import for_me
 from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, run, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.state import HEARTBEAT_S, StatusReporter
 from nms_nodes.web import STATIC
+from nms_nodes.web.frames import to_records
 
-__all__ = ['DisplayNode', 'frame_record', 'main']
+__all__ = ['DisplayNode', 'main']
 
-PUMP_S = 0.05       # frames to the bag, commands out, plots to the experimenter
-SNAPSHOT_S = 0.25   # the experimenter's snapshot
+PUMP_S = 0.05       # frames to the bag, the experimenter's commands out
 PLOT_S = 1.0 / 60.0  # the plots' records (they keep 30 points a second)
-
-
-def frame_record(n: int, row, epoch: float) -> np.ndarray:
-    """A page's frame report row (``nms_nodes.web.frames.FRAME_FIELDS``) as the ``n``-th
-    record of ``/nms/display/frames``; ``epoch``: Unix time of the run's t = 0."""
-    (_, t_present, t_draw, interval, dropped, period, tick, stamp, latency, lat_old, n_new,
-     n_late) = (float(x) if x is not None else np.nan for x in row)
-    return np.array([n, t_present - epoch, t_present, t_draw, interval, dropped, period,
-                     tick, stamp, latency, lat_old, n_new, n_late])
 
 
 class DisplayNode(StatusReporter, Node):
@@ -63,7 +54,7 @@ class DisplayNode(StatusReporter, Node):
     def __init__(self, *, context=None, parameter_overrides=None):
         super().__init__(self.NODE, context=context,
                          parameter_overrides=parameter_overrides or [])
-        from nms_nodes.web.experimenter import ExperimenterModel
+        from nms_nodes.web.experimenter import ExperimenterChannel, ExperimenterModel
         from nms_nodes.web.server import WebServer
         from nms_nodes.web.views import DEFAULT_PLOTS, SampleMapper, SOURCES, StampClock, VIEWS
         v = self.values = declare_validated(self, self.NODE)
@@ -91,20 +82,23 @@ class DisplayNode(StatusReporter, Node):
                 (tp, f, self._unit(tp, f)) for tp, f in self.plots],
             runs=1, person=bool(v['person']), wait_for_start=v['wait_for_start'])
         # the subject display
-        self.web = WebServer(v['host'], v['port'])
+        self.web = WebServer(v['host'], v['port'], key='nodes.display.port')
         self.web.add_page('/', STATIC / 'display.html')
         self.web.add_static('/static', STATIC)
         self.web.add_channel('display', on_message=self._page_message,
                              on_connect=lambda cid: [self._hello(), self._run_state()])
         # the experimenter's view
-        self.xweb = WebServer(v['host'], v['experimenter_port'])
+        self.xweb = WebServer(v['host'], v['experimenter_port'],
+                              key='nodes.display.experimenter_port')
         self.xweb.add_page('/experimenter', STATIC / 'experimenter.html')
         self.xweb.add_page('/', STATIC / 'experimenter.html')
         self.xweb.add_static('/static', STATIC)
-        self.xweb.add_channel('experimenter', on_message=self._command,
-                              on_connect=lambda cid: [self.model.snapshot(time.time())])
+        # the page's commands, snapshots (4 Hz) and plots (20 Hz): the channel's own thread
+        self.channel = ExperimenterChannel(self.xweb, self.model, clock=time.time,
+                                           on_command=self._take_commands)
         self.web.start()
         self.xweb.start()
+        self.channel.start()
         self.urls = {'display': self.web.url('/'),
                      'experimenter': self.xweb.url('/experimenter')}
         self.get_logger().info(f'subject display {self.web.url("/")}; experimenter\'s view '
@@ -139,7 +133,6 @@ class DisplayNode(StatusReporter, Node):
         threading.Thread(target=self._open_estop, daemon=True).start()
         self.create_timer(HEARTBEAT_S, self._heartbeat)
         self.create_timer(PUMP_S, self._pump)
-        self.create_timer(SNAPSHOT_S, self._snapshot)
         self.status()
 
     def _unit(self, topic: str, field: str) -> str:
@@ -184,20 +177,16 @@ class DisplayNode(StatusReporter, Node):
             with self.lock:
                 self.sounds.append(msg)
 
-    def _command(self, cid: int, msg: dict):
-        """Server thread: a command from the experimenter's page."""
-        with self.lock:
-            ack = self.model.command(msg, time.time())
-            cmds = self.model.pop_commands()
-        # an e-stop at once, from this thread (the path of nms estop is thread-safe); the
-        # rest go to the orchestrator from the executor's thread
-        for c in cmds:
+    def _take_commands(self):
+        """Server thread: the commands the experimenter's page sent and the model accepted.
+        An e-stop is carried out at once, from this thread (the path of nms estop is
+        thread-safe); the rest go to the orchestrator from the executor's thread."""
+        for c in self.model.pop_commands():
             if c.get('cmd') == 'estop':
                 self._carry_out(c)
             else:
                 with self.lock:
                     self.pending.append(c)
-        self.xweb.send('experimenter', cid, ack)
 
     # ------------------------------------------------------------------ data
     def _data_cb(self, tp):
@@ -239,8 +228,7 @@ class DisplayNode(StatusReporter, Node):
                         L = layout.index
                         values.update({k: float(rec[L[k]]) for k in ('trial', 'block', 'kind',
                                                                        'phase')})
-                    with self.lock:
-                        self.model.on_sample(name, float(rec[1]), values, arrival)
+                    self.model.on_sample(name, float(rec[1]), values, arrival)
         return cb
 
     def _on_status(self, msg: String):
@@ -252,8 +240,7 @@ class DisplayNode(StatusReporter, Node):
         except ValueError:
             return
         if isinstance(st, dict):  # (its own too: the display's row in the view)
-            with self.lock:
-                self.model.on_status(st, time.time())
+            self.model.on_status(st, time.time())
 
     def _control(self, msg: String):
         try:
@@ -263,11 +250,10 @@ class DisplayNode(StatusReporter, Node):
         if not isinstance(cmd, dict) or not for_me(cmd, self.NODE):
             return
         op = cmd.get('cmd')
-        with self.lock:
-            if op == 'session':
-                self.model.on_session(cmd, time.time())
-            else:
-                self.model.on_control(cmd, time.time())
+        if op == 'session':
+            self.model.on_session(cmd, time.time())
+        else:
+            self.model.on_control(cmd, time.time())
         if op == 'prepare':
             self.run = cmd
             self.mapper.reset()
@@ -311,15 +297,16 @@ class DisplayNode(StatusReporter, Node):
             rows = list(self.frames_in)
             self.frames_in.clear()
             cmds, self.pending = self.pending, []
-            batch = self.model.plot_batch()
         if rows:
             t0 = (self.clock.epoch if self.clock.realtime and self.clock.epoch is not None
                   else self.epoch)
-            recs = np.stack([frame_record(self.n_frames + i, r, t0) for i, r in enumerate(rows)])
-            self.frames_pub.publish(self.encode(recs if len(recs) > 1 else recs[0]))
-            self.n_frames += len(recs)
-        if batch:
-            self.xweb.broadcast('experimenter', batch)
+            try:
+                recs = to_records(rows, self.n_frames, t0)
+            except RecordsError as exc:  # not a page of ours: its report is not kept
+                self.get_logger().warning(str(exc))
+            else:
+                self.frames_pub.publish(self.encode(recs if len(recs) > 1 else recs[0]))
+                self.n_frames += len(recs)
         for c in cmds:
             self._carry_out(c)
 
@@ -334,16 +321,10 @@ class DisplayNode(StatusReporter, Node):
                 res = send_estop(int(os.environ.get('ROS_DOMAIN_ID', '0')), reason,
                                  timeout=3.0)
             self.get_logger().warning(f'e-stop: {res.text()}')
-            with self.lock:
-                self.model.on_session({'message': res.text()}, time.time())
+            self.model.on_session({'message': res.text()}, time.time())
         self.cmd_pub.publish(String(data=json.dumps({
             'cmd': op, 'reason': reason, 'stamp_ns': time.time_ns(),
             'experiment': os.environ.get(EXPERIMENT_ENV)})))  # for our orchestrator only
-
-    def _snapshot(self):
-        with self.lock:
-            snap = self.model.snapshot(time.time())
-        self.xweb.broadcast('experimenter', snap)
 
     # ------------------------------------------------------------------ status
     def _heartbeat(self):
@@ -354,6 +335,7 @@ class DisplayNode(StatusReporter, Node):
         self.status(urls=self.urls)
 
     def destroy_node(self):
+        self.channel.stop()
         for w in (self.web, self.xweb, self.fox):
             if w is not None:
                 w.stop()

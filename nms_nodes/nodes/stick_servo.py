@@ -37,7 +37,8 @@ import numpy as np
 from std_msgs.msg import Int64, String
 from std_srvs.srv import Trigger
 
-from nms_msgs_py import ESTOP_TOPIC, estop_socket, LOCKSTEP_WINDOW, RECORDER_PROGRESS_TOPIC
+from nms_msgs_py import (CONTROL_TOPIC, ESTOP_TOPIC, estop_socket, LOCKSTEP_WINDOW,
+                         RECORDER_PROGRESS_TOPIC)
 from nms_nodes.nodes.core_node import CoreNode, for_me
 from nms_nodes.nodes.process import run
 from nms_nodes.nodes.qos import qos_profile
@@ -49,6 +50,14 @@ STICK_T = '/nms/stick/state'
 MAX_TAIL_S = 3.0       # longest safe tail on the wire; the hold settles within ~0.1 s,
 # but a publish to a stopped subscriber was seen to block for about 1 s (see docs/safety.md)
 REST_SAMPLES = 5       # consecutive samples at rest that end the tail
+
+
+def _json_dict(text: str) -> dict | None:
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        return None
+    return obj if isinstance(obj, dict) else None
 
 
 def parse_estop(data: str, received_ns: int) -> dict:
@@ -81,7 +90,8 @@ class SafeTail:
         return {**self.info, 'reason': self.reason, 'source': self.request.get('source'),
                 'request_reason': self.request.get('reason'),
                 'request_stamp_ns': self.request.get('stamp_ns'),
-                'received_ns': self.request.get('received_ns'), 'tail_samples': self.samples}
+                'received_ns': self.request.get('received_ns'), 'via': self.request.get('via'),
+                'tail_samples': self.samples}
 
 
 class StickServoNode(CoreNode):
@@ -181,7 +191,8 @@ class StickServoNode(CoreNode):
     def stop_run(self, cmd: dict):
         if self.core is not None and self.state == 'running' and self.tail is None:
             self.fault(f'stopped: {cmd.get("reason") or "by the orchestrator"}',
-                       request={'stamp_ns': cmd.get('stamp_ns'), 'source': 'orchestrator'})
+                       request={'stamp_ns': cmd.get('stamp_ns'), 'source': 'orchestrator',
+                                'via': cmd.get('via', CONTROL_TOPIC.name)})
         elif self.tail is None:
             super().stop_run(cmd)
 
@@ -326,12 +337,13 @@ class StickServoNode(CoreNode):
     # ----------------------------------------------------------------- safety
     def _estop_msg(self, msg: String):
         req = parse_estop(msg.data, time.time_ns())
-        self.fault(f'emergency stop: {req["reason"]}', request=req)
+        self.fault(f'emergency stop: {req["reason"]}', request={**req, 'via': ESTOP_TOPIC.name})
 
     def _estop_srv(self, request, response):
         was_running = self.core is not None
         self.fault('emergency stop: Trigger service call (no reason given)',
-                   request={'stamp_ns': time.time_ns(), 'source': 'Trigger service'})
+                   request={'stamp_ns': time.time_ns(), 'source': 'Trigger service',
+                            'via': 'service ' + ESTOP_TOPIC.name})
         response.success = True
         response.message = 'safe state' + (' (run stopped)' if was_running else '')
         return response
@@ -348,8 +360,17 @@ class StickServoNode(CoreNode):
                 return
             except OSError:
                 return
-            req = parse_estop(data.decode(errors='replace'), time.time_ns())
-            was_running = self.fault(f'emergency stop: {req["reason"]}', request=req)
+            text = data.decode(errors='replace')
+            cmd = _json_dict(text)
+            if cmd is not None and cmd.get('cmd') == 'stop':
+                # the orchestrator's stop (an abort), sent here as well as on /nms/control:
+                # in force by the next tick, whatever DDS does with the other copy
+                if for_me(cmd, self.NODE):
+                    self.stop_run({**cmd, 'via': 'local port'})
+                continue
+            req = parse_estop(text, time.time_ns())
+            was_running = self.fault(f'emergency stop: {req["reason"]}',
+                                     request={**req, 'via': 'local port'})
             if addr:
                 ack = {'node': self.NODE, 'pid': os.getpid(), 'safe': True,
                        'was_running': was_running,
@@ -399,8 +420,12 @@ class StickServoNode(CoreNode):
         rec = core.safe_record() if unpublished else core.safe_step()
         self.tail = SafeTail(core, reason, request, time.monotonic() + MAX_TAIL_S,
                              {'x_s_at_fault': float(x0[0]), 'xd_s_at_fault': float(x0[1])})
+        # the sample is on the wire between the call and its return: the safety time is
+        # taken at the return (the bound), a reader may have it before then
+        t_call = time.time_ns()
         t_ns = self._publish_safe(rec)
-        self.tail.info.update(first_safe_ns=t_ns, first_safe_tick=int(rec[0]),
+        self.tail.info.update(first_safe_ns=t_ns, first_safe_call_ns=t_call,
+                              first_safe_tick=int(rec[0]),
                               react_ms=1e-6 * (t_ns - request['stamp_ns']))
         self.pacer = time.monotonic() + self.period_s
 

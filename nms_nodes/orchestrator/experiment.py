@@ -17,10 +17,12 @@ import os
 from pathlib import Path
 import signal
 import sys
+import threading
 import time
 import uuid
 
-from nms_msgs_py import CONTROL_TOPIC, DISPLAY_FRAMES_TOPIC, EXPERIMENTER_TOPIC, STATUS_TOPIC
+from nms_msgs_py import (CONTROL_TOPIC, DISPLAY_FRAMES_TOPIC, estop_socket, EXPERIMENTER_TOPIC,
+                         STATUS_TOPIC)
 from nms_nodes import config as C
 from nms_nodes import graph as G
 from nms_nodes.errors import ConfigError, ExperimentError
@@ -56,29 +58,66 @@ class Aborted(ExperimentError):
 class Interrupted(ExperimentError):
     """A signal ended the experiment (Ctrl-C, SIGTERM, SIGHUP)."""
 
-    def __init__(self, signum: int):
+    def __init__(self, signum: int, stamp_ns: int | None = None):
         name = signal.Signals(signum).name
         super().__init__('interrupted by SIGINT (Ctrl-C)' if name == 'SIGINT'
                          else f'terminated by {name}')
-        self.stamp_ns = time.time_ns()
+        self.stamp_ns = stamp_ns or time.time_ns()
 
 
-def _interrupted(signum, frame):
-    raise Interrupted(signum)
+def _stopped(p: Proc) -> bool:
+    """The node's process is stopped (SIGSTOP, a debugger: state T or t in /proc)."""
+    if not p.host.same_kernel:
+        return False
+    try:
+        stat = Path(f'/proc/{p.popen.pid}/stat').read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(')') + 2:][:1] in ('T', 't')  # the field after (comm)
+
+
+class SignalWatch:
+    """Calls ``on_signal(signum)`` from a thread of its own as a signal arrives (Python's
+    wake-up fd; a Python handler must be installed for it to be written), while the main
+    thread may sit in the executor's spin_once, which runs no Python handler until it
+    returns. The main thread restores the previous wake-up fd with :meth:`close`."""
+
+    def __init__(self, on_signal):
+        import socket
+        self._r, self._w = socket.socketpair()
+        self._w.setblocking(False)
+        self._old = signal.set_wakeup_fd(self._w.fileno(), warn_on_full_buffer=False)
+        self.on_signal = on_signal
+        self._thread = threading.Thread(target=self._run, name='signals', daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while True:
+            try:
+                data = self._r.recv(64)
+            except OSError:
+                return
+            if not data:
+                return  # closed
+            for signum in data:
+                try:
+                    self.on_signal(signum)
+                except Exception:  # the main thread's path still follows the signal
+                    pass
+
+    def close(self):
+        signal.set_wakeup_fd(self._old)
+        self._w.close()  # the thread's recv returns b''
+        self._thread.join(1.0)
+        self._r.close()
 
 
 def _check_port(host: str, port: int, key: str) -> None:
-    """The display can serve on ``host:port`` (ConfigError naming ``key`` if not)."""
-    import socket
-    if port == 0:
-        return
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError as exc:
-            raise ConfigError(f'{key}={port}: cannot serve on {host}:{port} '
-                              f'({exc.strerror or exc}); choose another port')
+    """The display can serve on ``host:port`` (a WebError, a ConfigError naming ``key``, if
+    not): the node's own bind, tried before any process starts."""
+    from nms_nodes.web.server import listen
+    if port:
+        listen(host, port, key).close()
 
 
 def check_out_dir(out: Path) -> None:
@@ -111,6 +150,8 @@ class Orchestrator:
         self.exp_id = uuid.uuid4().hex  # in every command: the nodes take only ours
         self.node = None
         self.executor = None
+        self._signalled = None   # (signum, stamp ns) of a signal not yet raised
+        self._aborting = False   # in the abort path: signals are ignored (one abort only)
         self.cpus: dict = {}
         self._own_cpus: dict = {}
         self.hosts: dict = {}
@@ -144,7 +185,8 @@ class Orchestrator:
                            if k in env})
         bags = []
         # Ctrl-C, SIGTERM and SIGHUP take the same path as a failed run
-        old = {sig: signal.signal(sig, _interrupted) for sig in SIGNALS}
+        old = {sig: signal.signal(sig, self._on_signal) for sig in SIGNALS}
+        watch = SignalWatch(self._signal_now)
         try:
             self._start_ros()
             self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id,
@@ -178,6 +220,7 @@ class Orchestrator:
         finally:
             self._stop_ros()
             restore(self._own_cpus)
+            watch.close()
             for sig, handler in old.items():
                 signal.signal(sig, handler)
         finalise_manifests(bags, self.procs)
@@ -282,13 +325,44 @@ class Orchestrator:
             self._check_procs()
             self._spin(0.05)
 
+    @staticmethod
+    def _on_signal(signum, frame):
+        """The Python handler of Ctrl-C, SIGTERM and SIGHUP: it must exist for Python to write
+        the wake-up fd that ``SignalWatch`` reads, and it does nothing else. It runs only when
+        the executor's spin_once returns (up to 50 ms late), and wherever the main thread is
+        then, inside rclpy's conversion of a message too, where an exception raised here
+        became a RuntimeError and a traceback ("Unable to convert call argument '0' to Python
+        object", seen in CI). The watcher notes the signal at once; the next spin raises it."""
+
+    def _signal_now(self, signum: int):
+        """The watcher thread, as the signal arrives: its stamp, and a running stick of
+        this host stopped by its local port now (the main thread's abort path follows)."""
+        if self._signalled is None:
+            self._signalled = (signum, time.time_ns())
+        r = self.running
+        if r:
+            stamp = self._signalled[1]
+            self._stop_stick_locally(dict(cmd='stop', run=r, stamp_ns=stamp,
+                                          reason=str(Interrupted(signum, stamp)),
+                                          nodes=list(self.core_nodes)))
+
+    def _check_signal(self):
+        if self._signalled is not None and not self._aborting:
+            signum, stamp = self._signalled
+            self._signalled = None  # raised once: a second signal is a new one
+            raise Interrupted(signum, stamp)
+
     def _spin(self, seconds: float):
         end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        while True:
+            self._check_signal()
+            if time.monotonic() >= end:
+                return
             self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
     # --------------------------------------------------------------- supervision
     def _check_procs(self):
+        self._check_signal()  # first: the stick's fault from a signal's stop is the signal
         self._check_commands()
         now = time.monotonic()
         # nodes report at 10 Hz, also from their data path when busy; in real time the
@@ -306,10 +380,15 @@ class Orchestrator:
                   if p.status.get('received') is not None]
         quiet, name = max(silent, default=(0.0, ''))
         if quiet > limit:
-            # one stopped process can silence others (seen: the stick fell silent after the
-            # controller was stopped, likely through Fast DDS shared memory): the one
-            # silent longest is the cause
-            raise ExperimentError(f'{name} stopped responding (no status for {quiet:.1f} s)')
+            # one stopped process can silence others (seen: the stick, or the arm, fell
+            # silent after the controller was stopped, likely through Fast DDS shared
+            # memory): a process the kernel has stopped is the cause, else the one silent
+            # longest (to within a heartbeat: the others may have gone silent first)
+            stopped = [(q, n) for q, n in silent if q > limit
+                       and _stopped(self.procs[n])]
+            quiet, name = max(stopped, default=(quiet, name))
+            raise ExperimentError(f'{name} stopped responding (no status for {quiet:.1f} s'
+                                  + (', its process stopped)' if stopped else ')'))
 
     def _wait(self, what: str, cond, timeout: float, progress=None):
         end = time.monotonic() + timeout
@@ -562,9 +641,12 @@ class Orchestrator:
         then the bag is closed."""
         stamp = getattr(exc, 'stamp_ns', None) or time.time_ns()
         old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in SIGNALS}  # one abort only
+        self._aborting = True
         try:
-            self._send(cmd='stop', run=r, reason=str(exc), stamp_ns=stamp,
+            cmd = dict(cmd='stop', run=r, reason=str(exc), stamp_ns=stamp,
                        nodes=list(self.core_nodes))
+            self._stop_stick_locally(cmd)
+            self._send(**cmd)
             self._session('aborted', r, str(exc))
             stick = self.procs.get('stick_servo')
 
@@ -580,8 +662,24 @@ class Orchestrator:
             self._end_display(r, 'stop')
             self._close_bag(r, str(exc), strict=False)
         finally:
+            self._aborting, self._signalled = False, None  # a signal in the abort: this one
             for sig, handler in old.items():
                 signal.signal(sig, handler)
+
+    def _stop_stick_locally(self, cmd: dict):
+        """The stop to a stick servo of this host by its local e-stop port as well: read
+        every tick, it needs no DDS (a reliable sample lost in transport is repaired at the
+        writer's next heartbeat, 50 ms; Ctrl-C's stop was seen 115-190 ms late that way)."""
+        stick = self.procs.get('stick_servo')
+        if stick is None or stick.host.kind != C.LOCAL:
+            return  # another host's (or namespace's) port is out of reach: /nms/control
+        import socket
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+                s.sendto(json.dumps({**cmd, 'experiment': self.exp_id}).encode(),
+                         estop_socket(int(os.environ['ROS_DOMAIN_ID'])))
+        except OSError:  # no port (another stick had it): /nms/control still carries it
+            pass
 
     def _published(self) -> dict[str, int]:
         """Records each data topic's publisher reported for the run just done."""

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 import platform
 
-import numpy as np
 
 from nms_msgs_py import DISPLAY_FRAMES_TOPIC
 from nms_nodes import __version__
@@ -117,15 +116,12 @@ def display_summary(bag: Path) -> dict:
     (``nms_nodes.web.frames.summarise``: frames, dropped, latency, the 95 %/1 % target)."""
     from nms_nodes.bag import read_records
     from nms_nodes.errors import NmsError
-    from nms_nodes.web.frames import summarise
+    from nms_nodes.web.frames import from_records, summarise
     try:
         recs = read_records(bag, [DISPLAY_FRAMES_TOPIC.name]).get(DISPLAY_FRAMES_TOPIC.name)
     except NmsError as exc:
         return {'error': str(exc)}
-    if recs is None or not len(recs):
-        return summarise(np.zeros((0, 12)))
-    # the bag's layout (tick, t first) to the page's report row
-    return summarise(recs[:, [0, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]])
+    return summarise(from_records(recs if recs is not None else []))
 
 
 def _measurement(v: dict, trial: dict | None) -> dict:

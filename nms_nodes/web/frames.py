@@ -25,8 +25,8 @@ import numpy as np
 
 from nms_nodes.errors import RecordsError
 
-__all__ = ['FRAME_FIELDS', 'TARGET_DROPPED_FRACTION', 'TARGET_ON_TIME_FRACTION', 'as_array',
-           'summarise']
+__all__ = ['BAG_FIELDS', 'FRAME_FIELDS', 'TARGET_DROPPED_FRACTION', 'TARGET_ON_TIME_FRACTION',
+           'as_array', 'from_records', 'summarise', 'to_records']
 
 FRAME_FIELDS = ('index', 't_present', 't_draw', 'interval_s', 'dropped', 'period_s', 'tick',
                 'stamp', 'latency_s', 'latency_oldest_s', 'n_new', 'n_late')
@@ -37,6 +37,14 @@ TARGET_ON_TIME_FRACTION = 0.95
 TARGET_DROPPED_FRACTION = 0.01
 
 _F = {name: i for i, name in enumerate(FRAME_FIELDS)}
+
+#: Each report column's field in the bag's ``/nms/display/frames`` records
+#: (``nms_msgs_py.DISPLAY_FRAMES``, whose ``t`` is ``t_present`` on the run's time axis): the
+#: one correspondence, used both ways (the node's records, the manifest's summary).
+BAG_FIELDS = {'index': 'tick', 't_present': 't_present', 't_draw': 't_draw',
+              'interval_s': 'interval', 'dropped': 'dropped', 'period_s': 'period',
+              'tick': 'sample_tick', 'stamp': 'stamp', 'latency_s': 'latency',
+              'latency_oldest_s': 'latency_oldest', 'n_new': 'n_new', 'n_late': 'n_late'}
 
 
 def as_array(rows: Any) -> np.ndarray:
@@ -58,6 +66,29 @@ def as_array(rows: Any) -> np.ndarray:
         raise RecordsError(f'display frame reports: shape {a.shape}, expected (N, '
                            f'{len(FRAME_FIELDS)}) columns {", ".join(FRAME_FIELDS)}')
     return a
+
+
+def to_records(rows: Any, first: int, epoch: float) -> np.ndarray:
+    """A page's report rows as ``/nms/display/frames`` records, shape (N, DISPLAY_FRAMES.size):
+    numbered from ``first`` in the run (the page's own numbering restarts with a page that
+    reconnects), ``t`` the presentation after ``epoch`` (Unix time of the run's t = 0)."""
+    from nms_msgs_py import DISPLAY_FRAMES
+    a = as_array(rows)
+    out = np.full((a.shape[0], DISPLAY_FRAMES.size), np.nan)
+    L = DISPLAY_FRAMES.index
+    for name, i in _F.items():
+        out[:, L[BAG_FIELDS[name]]] = a[:, i]
+    out[:, L['tick']] = first + np.arange(a.shape[0])
+    out[:, L['t']] = a[:, _F['t_present']] - epoch
+    return out
+
+
+def from_records(recs: Any) -> np.ndarray:
+    """``/nms/display/frames`` records back as report rows (:data:`FRAME_FIELDS`), the
+    frame's number in the run as ``index``."""
+    from nms_msgs_py import DISPLAY_FRAMES
+    recs = np.asarray(recs, dtype=float).reshape(-1, DISPLAY_FRAMES.size)
+    return recs[:, [DISPLAY_FRAMES.index[BAG_FIELDS[name]] for name in FRAME_FIELDS]]
 
 
 def _stats_ms(x: np.ndarray) -> dict[str, float | None]:

@@ -31,7 +31,7 @@ from aiohttp import web, WSMsgType
 
 from nms_nodes.errors import WebError
 
-__all__ = ['WebError', 'WebServer']
+__all__ = ['listen', 'WebError', 'WebServer']
 
 _log = logging.getLogger(__name__)
 
@@ -111,6 +111,29 @@ class _Channel:
         self.clients: dict[int, _Client] = {}
 
 
+def listen(host: str, port: int, key: str = 'port') -> socket.socket:
+    """A non-blocking TCP socket listening on ``host:port`` (0: a free port), or
+    :class:`WebError` in one line naming ``key``, the setting that gave the port (the node
+    serves with it; the orchestrator checks a port with it before any process starts)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as exc:
+        raise WebError(f'{key}={port}: host {host!r}: {exc.strerror or exc}') from None
+    family, kind, proto, _, addr = infos[0]
+    sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT after a restart
+    try:
+        sock.bind(addr)
+        sock.listen(64)
+    except OSError as exc:
+        sock.close()
+        why = 'already in use' if exc.errno == errno.EADDRINUSE else exc.strerror or str(exc)
+        raise WebError(f'{key}={port}: cannot serve on {host}:{port} ({why}); choose '
+                       'another port') from None
+    sock.setblocking(False)
+    return sock
+
+
 class WebServer:
     """aiohttp app on its own asyncio loop in a daemon thread: pages and WebSocket channels.
 
@@ -123,14 +146,17 @@ class WebServer:
         TCP port; 0 picks a free one (see :meth:`start`).
     max_backlog_bytes : int
         A client with more than this many bytes unsent misses further messages.
+    key : str
+        The setting that gave the port, for the one line of an error.
 
     Pages, static directories and channels may be registered before or after :meth:`start`.
     """
 
     def __init__(self, host: str = '127.0.0.1', port: int = 0, *,
-                 max_backlog_bytes: int = MAX_BACKLOG_BYTES):
+                 max_backlog_bytes: int = MAX_BACKLOG_BYTES, key: str = 'nodes.display.port'):
         self.host = host
         self.port = int(port)
+        self.key = key
         self.max_backlog_bytes = int(max_backlog_bytes)
         self.skipped: dict[str, int] = {}
         self._pages: dict[str, Path] = {}
@@ -177,7 +203,7 @@ class WebServer:
         """Bind and serve; returns the port. :class:`WebError` if the port is taken."""
         if self._thread is not None:
             return self.port
-        sock = self._bind()
+        sock = listen(self.host, self.port, self.key)
         self.port = sock.getsockname()[1]
         loop = asyncio.new_event_loop()
         ready: list[BaseException | None] = []
@@ -206,27 +232,6 @@ class WebServer:
             why = ready[0] if ready else 'timeout'
             raise WebError(f'display port {self.port}: the server did not start ({why})')
         return self.port
-
-    def _bind(self) -> socket.socket:
-        try:
-            infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM)
-        except OSError as exc:
-            raise WebError(f'display host {self.host!r}: {exc.strerror or exc}') from None
-        family, kind, proto, _, addr = infos[0]
-        sock = socket.socket(family, kind, proto)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT after a restart
-        try:
-            sock.bind(addr)
-            sock.listen(64)
-        except OSError as exc:
-            sock.close()
-            if exc.errno == errno.EADDRINUSE:
-                raise WebError(f'display port {self.port}: already in use (choose another: '
-                               'nodes.display.port)') from None
-            raise WebError(f'display address {self.host}:{self.port}: '
-                           f'{exc.strerror or exc}') from None
-        sock.setblocking(False)
-        return sock
 
     async def _serve(self, sock: socket.socket) -> None:
         app = web.Application()
