@@ -188,7 +188,7 @@ def list_devices() -> list[dict]:
 
 # --- the UDP feed of a virtual device --------------------------------------------------------
 
-_UNPLUG = ({}, None)  # what _parse returns for an unplug datagram (identity-compared)
+_UNPLUG: tuple[dict[int, int], int | None] = ({}, None)  # _parse: unplug (by identity)
 
 
 def _parse(data: bytes, naxes: int, nbuttons: int) -> tuple[dict[int, int], int | None] | None:
