@@ -24,6 +24,7 @@ from nms_nodes import config as C
 from nms_nodes.graph.person import coupling_moment
 from nms_nodes.joystick import AxisMap, send_virtual, unplug_virtual
 
+from lsl_amplifier import Amplifier
 from test_estop import safe_tail
 
 EXP = C.config_dir() / 'experiments'
@@ -460,43 +461,6 @@ def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id,
     stick = B.read_records(out / 'run01')['/nms/stick/state']
     status = stick[:, STICK_STATE.index['status']].astype(int)
     assert status[-1] & 32 and abs(stick[-1, STICK_STATE.index['xd_s']]) < 1e-2
-
-
-class Amplifier:
-    """An EMG amplifier's LSL outlet: ``channels`` channels of Gaussian noise (V) at ``rate``,
-    its sd 20 uV plus 200 uV in bursts (0.8 s on, 0.8 s off), so that calibrations see rest
-    and contraction; pushed in real time."""
-
-    def __init__(self, channels: int, rate: float):
-        import uuid
-        import pylsl
-        self.pylsl, self.rate, self.channels = pylsl, rate, channels
-        self.name = f'nms-amp-{uuid.uuid4().hex[:8]}'
-        info = pylsl.StreamInfo(self.name, 'EMG', channels, rate, 'float32',
-                                f'src-{self.name}')
-        self.outlet = pylsl.StreamOutlet(info, chunk_size=10)
-        self.rng = np.random.default_rng(3)
-        self.stop = threading.Event()
-        self.t0 = pylsl.local_clock()
-        self.n = 0
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        while not self.stop.is_set():
-            due = int((self.pylsl.local_clock() - self.t0) * self.rate)
-            if due > self.n:
-                i = np.arange(self.n, due)
-                on = (i / self.rate) % 1.6 >= 0.8
-                sd = 20e-6 + 200e-6 * on
-                x = (sd[:, None] * self.rng.standard_normal((len(i), self.channels)))
-                self.outlet.push_chunk(x.astype(np.float32), self.t0 + (due - 1) / self.rate)
-                self.n = due
-            self.stop.wait(0.005)
-
-    def close(self):
-        self.stop.set()
-        self.thread.join(5)
 
 
 @pytest.mark.ros

@@ -4,15 +4,15 @@ LSL outlet in this process), the loop paced by the amplifier's clock."""
 
 import subprocess
 import sys
-import threading
 import time
-import uuid
 
 import numpy as np
 import pytest
 
 from nms_nodes import bag as B
 from nms_nodes import config as C
+
+from lsl_amplifier import Amplifier
 
 pylsl = pytest.importorskip('pylsl')
 
@@ -24,44 +24,9 @@ SHORT = ['trials=1', 'calib_settle_s=0.3', 'calib_rest_s=0.5', 'calib_gap_s=0.3'
          'stop_timeout_s=2.0', 'nodes.virtual_limb_task.max_voided=0']
 
 
-class Amplifier:
-    """An EMG amplifier's LSL outlet (1 channel, V, 1500 Hz): Gaussian noise whose sd is
-    5 uV plus 300 uV times a square wave of excitation (0 and 0.8, 0.8 s each), so the
-    calibration sees rest and contraction and the limb gets bursts; every sample sent is
-    kept, in order."""
-
-    def __init__(self):
-        self.name = f'nms-amp-{uuid.uuid4().hex[:8]}'
-        info = pylsl.StreamInfo(self.name, 'EMG', 1, RATE, 'float32', f'src-{self.name}')
-        self.outlet = pylsl.StreamOutlet(info, chunk_size=15)
-        self.rng = np.random.default_rng(7)
-        self.sent: list = []
-        self._stop = threading.Event()
-        self.t0 = pylsl.local_clock()
-        self.n = 0
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            due = int((pylsl.local_clock() - self.t0) * RATE)
-            if due > self.n:
-                i = np.arange(self.n, due)
-                e = 0.8 * ((i / RATE) % 1.6 >= 0.8)
-                x = ((5e-6 + 300e-6 * e) * self.rng.standard_normal(len(i))).astype(np.float32)
-                self.outlet.push_chunk(x[:, None], self.t0 + (due - 1) / RATE)
-                self.sent.append(x)
-                self.n = due
-            self._stop.wait(0.005)
-
-    def close(self):
-        self._stop.set()
-        self.thread.join(5.0)
-
-
 @pytest.mark.ros
 def test_a_persons_session_runs_with_the_same_nodes_and_protocol(tmp_path, domain_id):
-    amp = Amplifier()
+    amp = Amplifier(1, RATE, rest_sd=5e-6, burst_sd=240e-6, seed=7, chunk=15)
     try:
         out = tmp_path / 'person'
         args = ['experiment', str(VL_FILE), '--out', str(out), '--set',
@@ -91,7 +56,7 @@ def test_a_persons_session_runs_with_the_same_nodes_and_protocol(tmp_path, domai
     assert (task[:, TI['trial']] < 0).sum() == 300  # 4.0 s of calibration at 75 Hz
     assert (task[:, TI['result']] == 1).sum() >= 1  # the trial ended: a result
     # the raw EMG in the bag is the amplifier's stream, sample for sample, in order
-    sent = np.concatenate(amp.sent).astype(float)
+    sent = np.concatenate(amp.sent)[:, 0].astype(float)
     raw = recs['/nms/emg/raw'][:, 2]
     start = int(np.flatnonzero(sent == raw[0])[0])
     np.testing.assert_array_equal(raw, sent[start:start + len(raw)])
