@@ -74,7 +74,10 @@ def _config_key(bag, m: dict) -> str:
                        'stick': _get(bag, m, 'config', 'experiment', 'stick'),
                        'nodes': {n: _get(bag, m, 'config', 'node_parameters', n)
                                  for n in CORE_NODES},
-                       'subject': c.get('subject')}, sort_keys=True, default=str)
+                       'subject': c.get('subject'),
+                       # two people on the same subject file are two configurations
+                       'participant': (c.get('experiment') or {}).get('participant')},
+                      sort_keys=True, default=str)
 
 
 @dataclass(frozen=True)
@@ -438,6 +441,9 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         'format': 'nms-identification/1', 'software': __version__,
         'analysis': 'roll_tracking', 'bags': [str(r[0]) for r in runs], 'n_runs': len(runs),
         'configuration': {'subject_file': m0['config']['subject_file'],
+                          # a person's session: who it was (the subject file is the model
+                          # that gave the fixed values, not them)
+                          'participant': subject_name(m0) if m0.get('person') else None,
                           'stick': stick_no,
                           'hardware_source': source,
                           'fixed': {k: v for k, v in fixed.items() if k not in res.names}},
@@ -485,10 +491,12 @@ def _below_bound(res, cr, criterion) -> list:
 
 
 def label(result: dict) -> str:
-    """'subject4 st1': the subject file's name and the stick (``label`` if set)."""
+    """'subject4 st1': the subject file's name and the stick; a person's participant
+    ('P07 st1'); ``label`` if set."""
     if result.get('label'):
         return result['label']
-    name = Path(result['configuration']['subject_file']).stem.split('_stick')[0]
+    name = result['configuration'].get('participant') or \
+        Path(result['configuration']['subject_file']).stem.split('_stick')[0]
     return f'{name} st{result["configuration"]["stick"]}'
 
 
