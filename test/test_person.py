@@ -144,9 +144,10 @@ def browser2():
 def _person_sets(domain_id, port, extra=()):
     # the guards of a person's loop at 16 ms and 25 % late cycles stop a run on this
     # 2-core machine with two browsers now and then (a stall, not a fault of what is
-    # tested here); test_safety tests them
+    # tested here: 100 ms stalls seen in CI; 100 cycles is the most allowed); test_safety
+    # tests them
     return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
-            'nodes.stick_servo.watchdog_cycles=50', 'nodes.stick_servo.rate_fault_fraction=0.9',
+            'nodes.stick_servo.watchdog_cycles=100', 'nodes.stick_servo.rate_fault_fraction=1.0',
             f'nodes.joystick.virtual_port={port}', 'nodes.display.port=0',
             'nodes.display.experimenter_port=0', *extra]
 

@@ -112,8 +112,9 @@ def test_a_persons_roll_tracking_session_is_identified_like_a_model_subjects(tmp
         sd = np.sqrt([c['var'] for c in result['H_e'][dist]])
         ok = sd < 1.5
         well += ok.sum()
-        assert np.all(np.abs(np.abs(h[ok]) - PILOT_NM) < 3 * sd[ok] + 0.3), np.abs(h[ok])
-        tau = -np.angle(h[ok]) / w[ok]
-        assert np.all((DELAY_S - 0.02 < tau) & (tau < DELAY_S + 0.05)), tau
+        # within 3 sd (+0.3 Nm/rad) of the law for a path delay of 0 to 40 ms
+        law = PILOT_NM * np.exp(-1j * np.outer(w[ok], DELAY_S + np.linspace(0, 0.04, 9)))
+        off = np.abs(h[ok, None] - law).min(axis=1)
+        assert np.all(off < 3 * sd[ok] + 0.3), (w[ok], h[ok], sd[ok])
     assert well >= 10
     assert any((tmp_path / 'report').iterdir())
