@@ -253,14 +253,15 @@ LIMB_EMG_ADC = Layout('nms/limb_emg_adc/1', _head() + (
 ), doc='Published by emg_acquisition in the virtual-limb study once per frame.')
 
 # --- a person in the loop ------------------------------------------------------------------
-PERSON_INPUT = Layout('nms/person_input/1', _head() + (
+PERSON_INPUT = Layout('nms/person_input/2', _head() + (
     Field('raw', '1', 'device axis deflection read for step k, -1 ... 1'),
     Field('value', 'Nm | rad', 'after dead band, gain and sign: the moment (moment mode) or '
                                'the commanded stick position (position mode)'),
     Field('m_s', 'Nm', 'pilot moment put on the simulated stick for step k'),
     Field('x_dev', 'rad', 'commanded stick position (position mode; NaN in moment mode)'),
     Field('buttons', '1', 'device buttons, bit mask'),
-    Field('read_s', 's', 'time the device read took'),
+    Field('age_s', 's', 'age of the device sample used: since the reader thread took it '
+                        'from SDL'),
 ), doc='Published by joystick for tick k, with the arm state it stands in for.')
 
 DISPLAY_FRAMES = Layout('nms/display_frames/1', _head() + (

@@ -5,13 +5,16 @@ Anything SDL 2 sees as a joystick works (USB HID joysticks, gamepads). One axis 
 rad), with a dead band, a gain and an optional sign flip. SDL is initialised once per process,
 lazily, for its joystick subsystem only (``SDL_VIDEODRIVER=dummy``, no signal handlers: SDL
 would otherwise take over SIGTERM and the orchestrator could not stop the node). Every SDL call
-is made under one module lock, from the caller's thread.
+is made under one module lock. One reader thread per process samples the open devices every
+millisecond (:data:`POLL_S`); :meth:`Device.read` takes the newest sample without calling SDL,
+so SDL's hot-plug scan (inside SDL_JoystickUpdate, every 3 s) cannot stall the caller; a sample
+older than ``max_age_s`` reads as a lost device.
 
 The virtual device (``open_device('virtual', ...)``) is an SDL virtual gamepad attached in this
 process (6 axes, 16 buttons, named ``nms virtual joystick``); since it exists only inside the
 process that attached it, it is fed from outside over UDP on ``127.0.0.1:port``. A daemon
-thread receives the datagrams and only stores the newest values; :meth:`Device.read` applies
-them to the virtual device and then reads it back through the same SDL calls as a real device.
+thread receives the datagrams and only stores the newest values; the reader thread applies them
+to the virtual device and then reads it back through the same SDL calls as a real device.
 
 Datagram format (one UTF-8 JSON object per datagram; :func:`send_virtual` writes it)::
 
@@ -23,8 +26,8 @@ Datagram format (one UTF-8 JSON object per datagram; :func:`send_virtual` writes
 ``axes`` values are numbers in [-1, 1] (full deflection; they are stored as the int16
 ``round(a * 32767)``), ``buttons`` is the bit mask of pressed buttons (bit i = button i,
 0 <= mask < 2**16). Both keys are optional: what a datagram does not name keeps its value.
-``unplug`` detaches the virtual device at the next :meth:`Device.read`, which then finds it
-gone through SDL as it would a real one (``DeviceLost``).
+``unplug`` detaches the virtual device at the reader's next look, which then finds it gone
+through SDL as it would a real one (``DeviceLost`` from the next :meth:`Device.read`).
 A datagram that is not such an object (not JSON, another key, an axis or a bit the device does
 not have, a value outside [-1, 1] or not finite) is ignored and counted in
 :attr:`Device.bad_datagrams`.
@@ -39,6 +42,7 @@ import math
 import os
 import socket
 import threading
+import time
 from typing import Any
 import warnings
 
@@ -55,6 +59,11 @@ VIRTUAL_AXES = 6
 VIRTUAL_BUTTONS = 16
 VIRTUAL_NAME = 'nms virtual joystick'
 _VIRTUAL_NAME_C = VIRTUAL_NAME.encode()  # module-lifetime bytes: SDL gets a pointer to them
+
+#: The reader thread's period (s): a sample is about this old when read.
+POLL_S = 0.001
+#: :func:`open_device`'s max_age_s.
+DEFAULT_MAX_AGE_S = 0.25
 
 _RECV_TIMEOUT_S = 0.1  # how often the feed thread looks at its stop flag
 _MAX_DATAGRAM = 65507
@@ -228,7 +237,7 @@ def _parse(data: bytes, naxes: int, nbuttons: int) -> tuple[dict[int, int], int 
 
 
 class _Feed:
-    """Receives a virtual device's datagrams; keeps the newest values until read() applies
+    """Receives a virtual device's datagrams; keeps the newest values until the reader applies
     them (the thread makes no SDL call)."""
 
     def __init__(self, port: int, naxes: int, nbuttons: int, label: str):
@@ -372,7 +381,8 @@ def _detach_virtual(sdl, instance_id: int):
             return
 
 
-def open_device(device: str, axis_map: AxisMap, *, virtual_port: int = 0) -> Device:
+def open_device(device: str, axis_map: AxisMap, *, virtual_port: int = 0,
+                max_age_s: float = DEFAULT_MAX_AGE_S) -> Device:
     """Open the joystick that ``device`` names.
 
     Parameters
@@ -384,6 +394,7 @@ def open_device(device: str, axis_map: AxisMap, *, virtual_port: int = 0) -> Dev
     axis_map : the axis read and its mapping.
     virtual_port : UDP port of a virtual device on 127.0.0.1 (0: a free one; see
         :attr:`Device.port`).
+    max_age_s : a sample older than this when read is a lost device (see :meth:`Device.read`).
 
     Raises
     ------
@@ -391,6 +402,8 @@ def open_device(device: str, axis_map: AxisMap, *, virtual_port: int = 0) -> Dev
     """
     if not isinstance(device, str):
         raise DeviceError(f'joystick device {device!r}: not a string')
+    if not 0.0 < max_age_s < math.inf:
+        raise DeviceError(f'joystick max_age_s {max_age_s!r}: not a positive time')
     with _LOCK:
         sdl = _lib()
         virtual = device.strip().lower() == 'virtual'
@@ -419,7 +432,57 @@ def open_device(device: str, axis_map: AxisMap, *, virtual_port: int = 0) -> Dev
                 _detach_virtual(sdl, dev._instance)
                 raise
             dev.port = dev._feed.port
+        dev.max_age_s = float(max_age_s)
+        _READER.add(dev)  # sampled once now: read() has a sample from the start
         return dev
+
+
+class _Reader:
+    """The process's one SDL reader: every :data:`POLL_S` it applies the virtual devices'
+    feeds, calls SDL_JoystickUpdate once and stores each open device's state. SDL's hot-plug
+    detection runs inside SDL_JoystickUpdate every 3 s and may scan /dev/input: whatever it
+    costs delays the samples here, not the node's tick (read() only takes the newest one).
+    The thread runs while a device is open."""
+
+    def __init__(self):
+        self._devices: list[Device] = []
+        self._thread: threading.Thread | None = None
+
+    def add(self, dev: Device):
+        """Register ``dev`` and sample it (caller holds _LOCK)."""
+        self._devices.append(dev)
+        self._poll([dev])
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name='joystick-reader',
+                                            daemon=True)
+            self._thread.start()
+
+    def remove(self, dev: Device):
+        """Caller holds _LOCK; the thread ends at its next look if no device is left."""
+        if dev in self._devices:
+            self._devices.remove(dev)
+
+    def _poll(self, devices: list[Device]):
+        sdl = devices[0]._sdl
+        for d in devices:
+            if d._feed is not None:
+                d._apply_feed()
+        sdl.SDL_JoystickUpdate()
+        t_ns = time.monotonic_ns()
+        for d in devices:
+            d._sample(t_ns)
+
+    def _run(self):
+        while True:
+            with _LOCK:
+                if not self._devices:
+                    self._thread = None
+                    return
+                self._poll(self._devices)
+            time.sleep(POLL_S)
+
+
+_READER = _Reader()
 
 
 class Device:
@@ -451,6 +514,12 @@ class Device:
         self._applied_axes = [1 << 16] * self.axes  # not an int16: unknown, set them all
         self._applied_buttons: int | None = None  # unknown: set them all
         self._closed = False
+        self.max_age_s = DEFAULT_MAX_AGE_S
+        self.age_s = 0.0  # of the sample the last read() returned
+        self.max_seen_age_s = 0.0
+        self._slock = threading.Lock()  # the sample: the reader writes, read() takes
+        self._lost = False
+        self._last = (0, 0, time.monotonic_ns())
 
     @property
     def bad_datagrams(self) -> int:
@@ -463,58 +532,77 @@ class Device:
         return self._feed.datagrams if self._feed is not None else 0
 
     def read(self) -> tuple[float, float, int]:
-        """Sample the device now: ``(raw, value, buttons)``.
+        """The newest sample: ``(raw, value, buttons)``; :attr:`age_s` is set to its age.
 
         ``raw`` is the axis' deflection in [-1, 1] (SDL's int16 / 32767, clipped), ``value``
         is ``axis_map.value(raw)``, ``buttons`` the bit mask of pressed buttons (bit i =
-        button i). SDL's joystick state is updated first (SDL_JoystickUpdate).
+        button i). The process's reader thread samples every open device each
+        :data:`POLL_S`; read() makes no SDL call, so it never waits on SDL.
 
         Raises
         ------
-        DeviceLost : the joystick is no longer attached.
+        DeviceLost : the joystick is no longer attached, or the newest sample is older than
+            ``max_age_s`` (SDL stalled: the value is not the person's any more).
         DeviceError : read after :meth:`close`.
         """
-        sdl = self._sdl
-        with _LOCK:
-            if self._closed:
-                raise DeviceError(f'joystick device {self.device!r}: read after close')
-            js = self._js
-            if self._feed is not None:
-                new = self._feed.take()
-                if new is not None:  # set only what changed: each SDL call costs ~2 us
-                    axes, buttons = new
-                    for k, v in enumerate(axes):
-                        if v != self._applied_axes[k]:
-                            sdl.SDL_JoystickSetVirtualAxis(js, k, v)
-                    changed = (1 << self.buttons) - 1 if self._applied_buttons is None \
-                        else buttons ^ self._applied_buttons
-                    for b in range(self.buttons):
-                        if changed >> b & 1:
-                            sdl.SDL_JoystickSetVirtualButton(js, b, buttons >> b & 1)
-                    self._applied_axes, self._applied_buttons = axes, buttons
-                if self._feed.unplugged and sdl.SDL_JoystickGetAttached(js):
-                    _detach_virtual(sdl, self._instance)
-            sdl.SDL_JoystickUpdate()
-            if not sdl.SDL_JoystickGetAttached(js):
-                raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): '
-                                 f'disconnected')
-            a = sdl.SDL_JoystickGetAxis(js, self.axis_map.axis)
-            buttons = 0
-            for b in range(self.buttons):
-                if sdl.SDL_JoystickGetButton(js, b):
-                    buttons |= 1 << b
+        with self._slock:
+            closed, lost, (a, buttons, t_ns) = self._closed, self._lost, self._last
+        if closed:
+            raise DeviceError(f'joystick device {self.device!r}: read after close')
+        if lost:
+            raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): disconnected')
+        self.age_s = age = (time.monotonic_ns() - t_ns) * 1e-9
+        self.max_seen_age_s = max(self.max_seen_age_s, age)
+        if age > self.max_age_s:
+            raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): no sample '
+                             f'for {age * 1e3:.0f} ms (max_age_s {self.max_age_s:g})')
         raw = max(-1.0, min(1.0, a / AXIS_FULL))
         return raw, self.axis_map.value(raw), buttons
 
+    def _apply_feed(self):
+        """A virtual device: the feed's newest values onto SDL's device (under _LOCK)."""
+        sdl, js = self._sdl, self._js
+        new = self._feed.take()
+        if new is not None:  # set only what changed: each SDL call costs ~2 us
+            axes, buttons = new
+            for k, v in enumerate(axes):
+                if v != self._applied_axes[k]:
+                    sdl.SDL_JoystickSetVirtualAxis(js, k, v)
+            changed = (1 << self.buttons) - 1 if self._applied_buttons is None \
+                else buttons ^ self._applied_buttons
+            for b in range(self.buttons):
+                if changed >> b & 1:
+                    sdl.SDL_JoystickSetVirtualButton(js, b, buttons >> b & 1)
+            self._applied_axes, self._applied_buttons = axes, buttons
+        if self._feed.unplugged and sdl.SDL_JoystickGetAttached(js):
+            _detach_virtual(sdl, self._instance)
+
+    def _sample(self, t_ns: int):
+        """Take the state SDL_JoystickUpdate left (under _LOCK)."""
+        sdl, js = self._sdl, self._js
+        if not sdl.SDL_JoystickGetAttached(js):
+            with self._slock:
+                self._lost = True
+            return
+        a = sdl.SDL_JoystickGetAxis(js, self.axis_map.axis)
+        buttons = 0
+        for b in range(self.buttons):
+            if sdl.SDL_JoystickGetButton(js, b):
+                buttons |= 1 << b
+        with self._slock:
+            self._last = (a, buttons, t_ns)
+
     def _release(self):
         self._sdl.SDL_JoystickClose(self._js)
-        self._closed = True
+        with self._slock:
+            self._closed = True
 
     def close(self):
         """Close the joystick; a virtual one is detached and its feed stopped. Idempotent."""
         with _LOCK:
             if self._closed:
                 return
+            _READER.remove(self)
             self._release()
             if self._feed is not None:
                 _detach_virtual(self._sdl, self._instance)

@@ -258,6 +258,9 @@ SPECS: dict[str, dict[str, Spec]] = {
                                           default=60.0),
         'coupling_damping_Nms_rad': Spec('double', 'position mode: damping of the coupling '
                                          '(Nm s/rad)', 0.0, 1000.0, default=3.0),
+        'max_sample_age_s': Spec('double', 'a device sample older than this (s) when the '
+                                 'tick reads it ends the run as a lost device (SDL stalled)',
+                                 0.005, 5.0, default=0.25),
         'virtual_port': Spec('int', "device='virtual': UDP port of its feed on 127.0.0.1 "
                              '(0: a free one, in the log)', 0, 65535, default=47611),
     }),

@@ -42,6 +42,19 @@ def _wait(cond, timeout=5.0, what='condition'):
         time.sleep(0.001)
 
 
+def _wait_lost(dev, timeout=5.0) -> str:
+    """Poll ``dev.read()`` until it raises DeviceLost (the reader's next look); its line."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            dev.read()
+        except js.DeviceLost as exc:
+            return _one_line(exc)
+        if time.monotonic() > deadline:
+            pytest.fail(f'{dev!r}: not lost in {timeout} s')
+        time.sleep(0.001)
+
+
 def _virtual_indices():
     return [d['index'] for d in js.list_devices() if d['virtual']]
 
@@ -130,7 +143,8 @@ def test_virtual_values_that_arrive_before_the_first_read_are_all_applied(vdev):
     mask = (1 << 0) | (1 << 1) | (1 << 9)
     js.send_virtual(vdev.port, [0.25], buttons=mask)
     _wait(lambda: vdev.datagrams == 1, what='datagram received')
-    raw, _, buttons = vdev.read()  # the first read applies the rest state and this at once
+    # the reader's first look applies the rest state and this at once
+    raw, _, buttons = _wait_read(vdev, lambda s: s[2] != 0)
     assert buttons == mask and raw == pytest.approx(0.25, abs=Q)
 
 
@@ -316,10 +330,8 @@ def test_a_joystick_that_goes_away_raises_device_lost_in_one_line():
     try:
         other.read()
         owner.close()  # detaches the joystick that `other` still holds
-        with pytest.raises(js.DeviceLost) as exc:
-            other.read()
-        assert _one_line(exc.value).endswith('disconnected')
-        assert str(owner.index) in str(exc.value)
+        line = _wait_lost(other)
+        assert line.endswith('disconnected') and str(owner.index) in line
         with pytest.raises(js.DeviceLost):
             other.read()  # and stays lost
     finally:
@@ -327,17 +339,14 @@ def test_a_joystick_that_goes_away_raises_device_lost_in_one_line():
         owner.close()
 
 
-def test_an_unplugged_virtual_device_is_lost_at_its_next_read_through_sdl():
+def test_an_unplugged_virtual_device_is_lost_through_sdl():
     before = len(js.list_devices())
     dev = js.open_device('virtual', js.AxisMap())
     try:
         js.send_virtual(dev.port, [0.5])
         _wait_read(dev, lambda s: s[0] > 0.4)
         js.unplug_virtual(dev.port)
-        _wait(lambda: dev._feed.unplugged, what='the unplug datagram')
-        with pytest.raises(js.DeviceLost) as exc:
-            dev.read()
-        assert _one_line(exc.value).endswith('disconnected')
+        assert _wait_lost(dev).endswith('disconnected')
         assert len(js.list_devices()) == before  # SDL has no such device any more
         with pytest.raises(js.DeviceLost):
             dev.read()
@@ -376,3 +385,57 @@ def test_read_is_cheap_enough_for_500_hz(vdev):
         vdev.read()
     per_read = (time.perf_counter() - t0) / n
     assert per_read < 200e-6, f'{per_read * 1e6:.0f} us per read'
+
+
+def test_read_does_not_wait_on_a_stalled_sdl_and_a_stale_sample_is_a_lost_device():
+    """SDL stalled (its lock held, as a slow hot-plug scan inside SDL_JoystickUpdate holds
+    it): read() still answers at once with the newest sample and its age; past max_age_s
+    the device reads as lost."""
+    with js.open_device('virtual', js.AxisMap(), max_age_s=0.15) as dev:
+        js.send_virtual(dev.port, [0.5])
+        _wait_read(dev, lambda s: s[0] > 0.4)
+        assert dev.age_s < 0.05
+        worst, ages = 0.0, []
+        with js._LOCK:  # the reader cannot sample while this is held
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.1:
+                a = time.perf_counter()
+                raw, _, _ = dev.read()
+                worst = max(worst, time.perf_counter() - a)
+                ages.append(dev.age_s)
+                assert raw == pytest.approx(0.5, abs=Q)
+                time.sleep(0.002)
+            time.sleep(0.1)
+            with pytest.raises(js.DeviceLost) as exc:
+                dev.read()
+        assert 'no sample for' in _one_line(exc.value) and 'max_age_s 0.15' in str(exc.value)
+        assert worst < 0.01, f'a read took {worst * 1e3:.1f} ms'
+        assert ages[-1] > 0.08 and ages == sorted(ages)  # the same sample, growing older
+        def fresh():  # SDL back: fresh samples again
+            try:
+                dev.read()
+            except js.DeviceLost:
+                return False
+            return dev.age_s < 0.05
+        _wait(fresh, what='a fresh sample')
+        assert dev.max_seen_age_s > 0.15
+
+
+def test_one_reader_thread_while_a_device_is_open():
+    def readers():
+        return [t for t in threading.enumerate() if t.name == 'joystick-reader']
+    _wait(lambda: not readers(), what='no reader before')
+    a = js.open_device('virtual', js.AxisMap())
+    b = js.open_device('virtual', js.AxisMap())
+    assert len(readers()) == 1
+    a.close()
+    assert len(readers()) == 1
+    b.close()
+    _wait(lambda: not readers(), timeout=1.0, what='the reader gone with the last device')
+
+
+def test_max_age_must_be_a_positive_time():
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(js.DeviceError) as exc:
+            js.open_device('virtual', js.AxisMap(), max_age_s=bad)
+        assert 'max_age_s' in _one_line(exc.value)

@@ -21,10 +21,12 @@ class Scripted:
 
     def __init__(self, raws, amap=AxisMap(gain=5.0, dead_band=0.05)):
         self.raws, self.amap, self.reads = list(raws), amap, 0
+        self.age_s = 0.0
 
     def read(self):
         raw = self.raws[self.reads]
         self.reads += 1
+        self.age_s = 0.001 * self.reads  # the sample's age, recorded
         return raw, self.amap.value(raw), 3
 
 
@@ -50,7 +52,7 @@ def test_moment_mode_answers_each_stick_state_with_the_axis_maps_moment():
         assert arm[A['tick']] == k and arm[A['x_l']] == pytest.approx(0.01 * k)
         assert (arm[A['ms1']:A['ms4'] + 1] == arm[A['m_s']]).all()  # held over the step
         assert math.isnan(arm[A['x_m']]) and math.isnan(dev_rec[D['x_dev']])
-        assert dev_rec[D['buttons']] == 3 and dev_rec[D['read_s']] >= 0.0
+        assert dev_rec[D['buttons']] == 3 and dev_rec[D['age_s']] == 0.001 * (k + 1)
     # the stick's state after the last step is not answered
     assert core.offer('/nms/stick/state', stick(4)) == []
 

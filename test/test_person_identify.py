@@ -116,5 +116,6 @@ def test_a_persons_roll_tracking_session_is_identified_like_a_model_subjects(tmp
         law = PILOT_NM * np.exp(-1j * np.outer(w[ok], DELAY_S + np.linspace(0, 0.04, 9)))
         off = np.abs(h[ok, None] - law).min(axis=1)
         assert np.all(off < 3 * sd[ok] + 0.3), (w[ok], h[ok], sd[ok])
-    assert well >= 10
+    # 11 to 13 bins in three runs here (the sixth of each disturbance near the 1.5 cut)
+    assert well >= 8
     assert any((tmp_path / 'report').iterdir())

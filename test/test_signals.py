@@ -168,9 +168,13 @@ def test_describing_function_variance_from_runs(noise_free):
     one = D.estimate([noise_free], k1, k2)
     same = D.estimate([noise_free] * 2, k1, k2)
     for name in ('H_e1', 'H_x1', 'H_e2', 'H_x2'):
-        assert_array_equal(getattr(same, name), getattr(one, name), err_msg=name)
-    for var in (same.var_e1, same.var_x1, same.var_e2, same.var_x2):
-        assert_array_equal(var, 0.0)
+        # to rounding: the FFT's SIMD path depends on the array's alignment (a 6e-13 relative
+        # difference seen on one CPU)
+        assert_allclose(getattr(same, name), getattr(one, name), rtol=1e-11, atol=0.0,
+                        err_msg=name)
+    for name in ('e1', 'x1', 'e2', 'x2'):  # zero to rounding, relative to |H|^2
+        var, H = getattr(same, 'var_' + name), getattr(same, 'H_' + name)
+        assert np.all((var >= 0.0) & (var <= (1e-11 * np.abs(H)) ** 2)), name
     small = D.estimate(_noisy_copies(noise_free, 1.0, 2), k1, k2)
     large = D.estimate(_noisy_copies(noise_free, 2.0, 2), k1, k2)
     for name in ('var_e1', 'var_x1', 'var_e2', 'var_x2'):

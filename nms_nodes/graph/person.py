@@ -17,7 +17,6 @@ any object with the same ``read()``): tests drive it with a scripted one.
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -65,9 +64,7 @@ class JoystickCore:
             raise ValueError(f'{topic}: expected tick {self.k}, got {tick}')
         S = STICK_STATE.index
         x_s, xd_s = float(rec[S['x_s']]), float(rec[S['xd_s']])
-        t0 = time.perf_counter()
         raw, value, buttons = self.device.read()
-        read_s = time.perf_counter() - t0
         if self.position:
             x_dev = value
             m = coupling_moment(x_dev, x_s, xd_s, self.k_c, self.b_c)
@@ -78,6 +75,7 @@ class JoystickCore:
         # the hand is on the stick: the limb is where the stick is; the moment held over
         # the step (all four RK4 stage values)
         arm = np.array([k, t, x_s, xd_s, math.nan, m, m, m, m, m])
-        dev = np.array([k, t, raw, value, m, x_dev, float(buttons), read_s])
+        dev = np.array([k, t, raw, value, m, x_dev, float(buttons),
+                        self.device.age_s])
         assert arm.size == ARM_STATE.size and dev.size == PERSON_INPUT.size
         return [(ARM_T, arm), (INPUT_T, dev)]

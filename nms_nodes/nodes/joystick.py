@@ -5,7 +5,8 @@ and exit 2, before any run (the orchestrator checks it before it starts any proc
 Per stick state the core (:class:`nms_nodes.graph.person.JoystickCore`) reads the device
 and answers with the arm state (the pilot's moment on the simulated stick) and the raw
 reading (``/nms/person/input``). A device lost in a run is a fault: the run ends, the stick
-brakes to rest. SDL is called from the executor's thread only.
+brakes to rest, and so is a device sample older than ``max_sample_age_s`` (SDL is read by
+the device layer's reader thread; the tick takes its newest sample and records its age).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ def open_joystick(v: dict):
     from nms_nodes.joystick import AxisMap, open_device
     amap = AxisMap(axis=v['axis'], gain=v['gain'], dead_band=v['dead_band'],
                    invert=v['invert'])
-    return open_device(v['device'], amap, virtual_port=v['virtual_port'])
+    return open_device(v['device'], amap, virtual_port=v['virtual_port'],
+                       max_age_s=v['max_sample_age_s'])
 
 
 class JoystickNode(CoreNode):
@@ -44,7 +46,8 @@ class JoystickNode(CoreNode):
     def done_stats(self) -> dict:
         return {**super().done_stats(), 'device': {
             'name': self.device.name, 'guid': self.device.guid, 'index': self.device.index,
-            'axis': self.values['axis'], 'input_mode': self.values['input_mode']}}
+            'axis': self.values['axis'], 'input_mode': self.values['input_mode'],
+            'max_sample_age_s': self.device.max_seen_age_s}}
 
     def destroy_node(self):
         self.device.close()
