@@ -143,7 +143,7 @@ SPECS: dict[str, dict[str, Spec]] = {
         'servo_bandwidth_hz': Spec('double', 'position-mode loop bandwidth (Hz)', 1.0, 200.0),
         'servo_zeta': Spec('double', 'position-mode loop damping ratio', 0.1, 5.0),
         'watchdog_cycles': Spec('int', 'realtime: cycles without a pilot moment before the '
-                                'safe state', 1, 100, default=8),
+                                'safe state', 1, 500, default=8),
         'rate_fault_fraction': Spec('double', 'realtime: fraction of late cycles in any 1 s '
                                     'that stops the run (the loop misses its rate)', 0.01,
                                     1.0, default=0.25),

@@ -169,7 +169,7 @@ def test_help_config_documents_every_key(capsys):
         for key in specs:
             assert f'\n    {key} (' in out, (node, key)
     assert 'runs (int, [1, 1000], default 8)' in out
-    assert 'watchdog_cycles (int, [1, 100], default 8)' in out
+    assert 'watchdog_cycles (int, [1, 500], default 8)' in out
 
 
 def test_config_check_validates_without_running(tmp_path, capsys):

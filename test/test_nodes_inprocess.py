@@ -225,7 +225,7 @@ def test_parameters_declared_with_descriptors(ros, name):
 @pytest.mark.parametrize('name, key, bad, good', [
     pytest.param('stick_servo', 'position_limit_deg', 30.0, 20.0,
                  marks=_needs_context('stick_servo')),
-    pytest.param('stick_servo', 'watchdog_cycles', 101, 50, marks=_needs_context('stick_servo')),
+    pytest.param('stick_servo', 'watchdog_cycles', 501, 50, marks=_needs_context('stick_servo')),
     pytest.param('arm_plant', 'K_c', 2e5, 2500.0, marks=_needs_context('arm_plant')),
     pytest.param('nms_controller', 'dt_n', 0.6, 0.03, marks=_needs_context('nms_controller')),
     pytest.param('pilot_display', 'K_a', 0.001, 3.0, marks=_needs_context('pilot_display')),
