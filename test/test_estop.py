@@ -140,7 +140,10 @@ def test_estop_from_another_shell_within_a_second(tmp_path, domain_id, clock):
 def test_estop_watch_within_50_ms(tmp_path, domain_id, clock):
     """A long-lived client (nms estop --watch): Enter -> first safe sample < 50 ms."""
     proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}', *RELAXED)
-    watch = subprocess.Popen(ESTOP + ['--domain-id', str(domain_id), '--watch'],
+    # discovery took over the default 3 s once in CI (the local port stops the stick without
+    # it; the figure measured here is the connected client's)
+    watch = subprocess.Popen(ESTOP + ['--domain-id', str(domain_id), '--watch', '--timeout',
+                                      '20'],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert 'stick servo connected' in watch.stdout.readline()
