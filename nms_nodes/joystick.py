@@ -516,7 +516,6 @@ class Device:
         self._closed = False
         self.max_age_s = DEFAULT_MAX_AGE_S
         self.age_s = 0.0  # of the sample the last read() returned
-        self.max_seen_age_s = 0.0
         self._slock = threading.Lock()  # the sample: the reader writes, read() takes
         self._lost = False
         self._last = (0, 0, time.monotonic_ns())
@@ -552,7 +551,6 @@ class Device:
         if lost:
             raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): disconnected')
         self.age_s = age = (time.monotonic_ns() - t_ns) * 1e-9
-        self.max_seen_age_s = max(self.max_seen_age_s, age)
         if age > self.max_age_s:
             raise DeviceLost(f'joystick device {self.device!r} ({self.name!r}): no sample '
                              f'for {age * 1e3:.0f} ms (max_age_s {self.max_age_s:g})')

@@ -408,6 +408,7 @@ def test_read_does_not_wait_on_a_stalled_sdl_and_a_stale_sample_is_a_lost_device
             time.sleep(0.1)
             with pytest.raises(js.DeviceLost) as exc:
                 dev.read()
+            assert dev.age_s > 0.15  # the refused read's age
         assert 'no sample for' in _one_line(exc.value) and 'max_age_s 0.15' in str(exc.value)
         assert worst < 0.01, f'a read took {worst * 1e3:.1f} ms'
         assert ages[-1] > 0.08 and ages == sorted(ages)  # the same sample, growing older
@@ -418,7 +419,6 @@ def test_read_does_not_wait_on_a_stalled_sdl_and_a_stale_sample_is_a_lost_device
                 return False
             return dev.age_s < 0.05
         _wait(fresh, what='a fresh sample')
-        assert dev.max_seen_age_s > 0.15
 
 
 def test_one_reader_thread_while_a_device_is_open():

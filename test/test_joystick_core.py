@@ -53,6 +53,7 @@ def test_moment_mode_answers_each_stick_state_with_the_axis_maps_moment():
         assert (arm[A['ms1']:A['ms4'] + 1] == arm[A['m_s']]).all()  # held over the step
         assert math.isnan(arm[A['x_m']]) and math.isnan(dev_rec[D['x_dev']])
         assert dev_rec[D['buttons']] == 3 and dev_rec[D['age_s']] == 0.001 * (k + 1)
+    assert core.oldest_s == 0.004  # the run's oldest sample (the node's done status)
     # the stick's state after the last step is not answered
     assert core.offer('/nms/stick/state', stick(4)) == []
 

@@ -298,6 +298,10 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
     assert np.array_equal(frames[:, 0], np.arange(len(frames)))
     assert 0.004 < m['display']['refresh_hz'] ** -1 < 0.05
     assert m['display']['samples'] > 0 and m['display']['latency_ms']['p50'] > 0
+    # each tick's sample age is in the bag; the run's oldest in the joystick's report
+    age = dev[:, PERSON_INPUT.index['age_s']]
+    assert np.all((age >= 0.0) & (age < 1.0))
+    assert m['nodes']['joystick']['stats']['device']['oldest_sample_s'] == age.max()
     assert m['topics']['/nms/display/frames']['lost'] == 0
 
 

@@ -36,8 +36,9 @@ def coupling_moment(x_dev: float, x_s: float, xd_s: float, k: float, b: float) -
 class JoystickCore:
     """Answers stick state k with arm state k (the person's moment) and the device's record.
 
-    ``device``: ``read() -> (raw, value, buttons)``; ``v``: the joystick node's validated
-    parameters; ``run``: the run (``n_ticks``, ``h``)."""
+    ``device``: ``read() -> (raw, value, buttons)``, and ``age_s``, the age of the sample the
+    last read returned; ``v``: the joystick node's validated parameters; ``run``: the run
+    (``n_ticks``, ``h``). ``oldest_s`` is the oldest sample the run used."""
 
     inputs = (STICK_T,)
 
@@ -49,6 +50,7 @@ class JoystickCore:
         self.k_c = v['coupling_stiffness_Nm_rad']
         self.b_c = v['coupling_damping_Nms_rad']
         self.k = 0
+        self.oldest_s = 0.0
 
     @property
     def done(self) -> bool:
@@ -65,6 +67,8 @@ class JoystickCore:
         S = STICK_STATE.index
         x_s, xd_s = float(rec[S['x_s']]), float(rec[S['xd_s']])
         raw, value, buttons = self.device.read()
+        age = self.device.age_s
+        self.oldest_s = max(self.oldest_s, age)
         if self.position:
             x_dev = value
             m = coupling_moment(x_dev, x_s, xd_s, self.k_c, self.b_c)
@@ -75,7 +79,6 @@ class JoystickCore:
         # the hand is on the stick: the limb is where the stick is; the moment held over
         # the step (all four RK4 stage values)
         arm = np.array([k, t, x_s, xd_s, math.nan, m, m, m, m, m])
-        dev = np.array([k, t, raw, value, m, x_dev, float(buttons),
-                        self.device.age_s])
+        dev = np.array([k, t, raw, value, m, x_dev, float(buttons), age])
         assert arm.size == ARM_STATE.size and dev.size == PERSON_INPUT.size
         return [(ARM_T, arm), (INPUT_T, dev)]

@@ -47,7 +47,7 @@ class JoystickNode(CoreNode):
         return {**super().done_stats(), 'device': {
             'name': self.device.name, 'guid': self.device.guid, 'index': self.device.index,
             'axis': self.values['axis'], 'input_mode': self.values['input_mode'],
-            'max_sample_age_s': self.device.max_seen_age_s}}
+            'oldest_sample_s': self.core.oldest_s}}
 
     def destroy_node(self):
         self.device.close()
