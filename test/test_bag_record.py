@@ -150,8 +150,10 @@ def test_record_all_until_ctrl_c(talker, tmp_path, domain_id):
     """-a records every topic that is not hidden; Ctrl-C ends it with the bag closed."""
     bag = tmp_path / 'all'
     proc = start_record(domain_id, '-o', str(bag), '-a')
-    # the writer flushes its chunk every 0.25 s: the file grows once messages come in
-    talk_until(talker, lambda: sum(f.stat().st_size for f in bag.glob('*.mcap')) > 20000,
+    # the writer flushes its chunk every 0.25 s: the file grows once messages come in; 60 kB
+    # hold some 250 stick states, several skipped ticks (20 kB held 71 and one skip in CI:
+    # the other topics share the bytes)
+    talk_until(talker, lambda: sum(f.stat().st_size for f in bag.glob('*.mcap')) > 60000,
                'messages in the bag')
     proc.send_signal(signal.SIGINT)
     talk_until(talker, lambda: proc.poll() is not None, 'the recording to end', timeout=20)
