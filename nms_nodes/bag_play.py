@@ -19,7 +19,8 @@ the reader's queue, not yet taken: a subscriber whose callback is slower than th
 more than its queue depth (4000 for nms data topics) still drops, as with ``ros2 bag
 play``. Before the first message
 the player waits up to ``--wait-for-subscribers`` s for a subscriber on every topic (a
-volatile topic's messages before discovery are lost), then plays regardless. At the end it
+volatile topic's messages before discovery are lost), then plays regardless, or with
+``--require-subscribers`` stops with an error (the orchestrator's replay). At the end it
 waits for every reliable publisher's messages to be acknowledged before the node goes.
 
 ``--clock [HZ]`` publishes ``/clock`` (``rosgraph_msgs/msg/Clock``, the playback's bag time)
@@ -35,7 +36,7 @@ from pathlib import Path
 import sys
 import time
 
-from nms_nodes.errors import BagError, ConfigError
+from nms_nodes.errors import BagError, ConfigError, GraphError
 
 __all__ = ['add_play_command', 'parse_rate', 'parse_remaps', 'play', 'qos_from_bag']
 
@@ -117,7 +118,7 @@ class _Out:
 
 def play(path, *, rate: float = 1.0, topics=None, remap=None, loop: bool = False,
          clock_hz: float | None = None, domain_id: int | None = None,
-         wait_s: float = WAIT_S, echo=print) -> dict:
+         wait_s: float = WAIT_S, require_subscribers: bool = False, echo=print) -> dict:
     """Play the bag at ``path`` into the graph on ``domain_id``.
 
     Parameters
@@ -137,6 +138,9 @@ def play(path, *, rate: float = 1.0, topics=None, remap=None, loop: bool = False
         ROS domain (default ROS_DOMAIN_ID or 0).
     wait_s : float
         Longest wait for a subscriber on every topic before the first message (s).
+    require_subscribers : bool
+        A topic without a subscriber after ``wait_s`` is a GraphError, not played into the
+        void.
 
     Returns
     -------
@@ -169,12 +173,13 @@ def play(path, *, rate: float = 1.0, topics=None, remap=None, loop: bool = False
         if not conns:
             raise BagError(f'{path}: nothing to play (no topics)')
         return _play(path, reader, conns, rate, remap, loop, clock_hz, domain_id, wait_s,
-                     echo)
+                     require_subscribers, echo)
     finally:
         reader.close()
 
 
-def _play(path, reader, conns, rate, remap, loop, clock_hz, domain_id, wait_s, echo):
+def _play(path, reader, conns, rate, remap, loop, clock_hz, domain_id, wait_s, require,
+          echo):
     from rclpy.duration import Duration
     from nms_nodes.ros_cli import GraphSession, message_type
     by_topic: dict[str, list] = {}
@@ -204,6 +209,9 @@ def _play(path, reader, conns, rate, remap, loop, clock_hz, domain_id, wait_s, e
         if wait_s > 0:
             g.wait(lambda: all(o.pub.get_subscription_count() for o in outs.values()), wait_s)
             alone = [o.name for o in outs.values() if not o.pub.get_subscription_count()]
+            if alone and require:
+                raise GraphError(f'no subscriber on {", ".join(alone)} after {wait_s:g} s '
+                                 f'(--require-subscribers)')
             if alone:
                 print(f'nms bag play: no subscriber on {", ".join(alone)} after {wait_s:g} s; '
                       f'playing regardless', file=sys.stderr)
@@ -290,7 +298,8 @@ def _clock(pub, t_ns: int):
 def _play_cmd(args) -> int:
     play(Path(args.bag), rate=parse_rate(args.rate), topics=args.topics,
          remap=parse_remaps(args.remap), loop=args.loop, clock_hz=args.clock,
-         domain_id=args.domain_id, wait_s=args.wait_for_subscribers)
+         domain_id=args.domain_id, wait_s=args.wait_for_subscribers,
+         require_subscribers=args.require_subscribers)
     return 0
 
 
@@ -316,6 +325,9 @@ def add_play_command(bsub: argparse._SubParsersAction) -> None:
     p.add_argument('--wait-for-subscribers', type=float, default=WAIT_S, metavar='S',
                    help='wait up to S s for a subscriber on every topic before the first '
                    f'message (default {WAIT_S:g}; 0: do not wait)')
+    p.add_argument('--require-subscribers', action='store_true',
+                   help='a topic still without a subscriber after the wait is an error '
+                   '(default: play regardless)')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS domain (default: ROS_DOMAIN_ID or 0)')
     p.set_defaults(func=_play_cmd)

@@ -294,7 +294,7 @@ ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'dis
                                             'leave_timeout_s', 'stop_timeout_s')}}
 #: A replay runs the stick servo (and the recorder) only.
 REPLAY_ABSENT = ('arm_plant', 'nms_controller', 'pilot_display')
-REPLAY_WATCHDOG_S = 30.0  # lock-step watchdog of a replay's stick (the player's discovery)
+REPLAY_WATCHDOG_S = 30.0  # a replay stick's lock-step watchdog beyond the player's discovery
 
 
 def replay_ticks(bag: str) -> int:
@@ -742,8 +742,10 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
     e = params.get('emg_acquisition')
     if v.get('replay') and 'lockstep_watchdog_s' not in v['nodes'].get(
             'stick_servo', {}).get('ros__parameters', {}):
-        # the player is a new participant: its discovery takes seconds, not a fault
-        params['stick_servo']['lockstep_watchdog_s'] = REPLAY_WATCHDOG_S
+        # the player is a new participant: its discovery takes seconds, not a fault; it
+        # waits for the stick up to connect_timeout_s and then fails with its own line
+        params['stick_servo']['lockstep_watchdog_s'] = min(
+            600.0, v['connect_timeout_s'] + REPLAY_WATCHDOG_S)
     if v.get('person') and e is not None and e['source'] == 'model':
         src = str(exp.source) if exp.source else 'defaults'
         raise ConfigError(f'{src}: person=true needs the EMG of the person: '

@@ -224,6 +224,45 @@ def test_topics_and_remap_and_max_rate(probe, tmp_path, domain_id):
     assert 'remap' not in err  # the FROM:=TO is the player's, not a global rcl remap
 
 
+def test_a_late_subscriber_gets_every_message(probe, tmp_path, domain_id):
+    """--rate max --require-subscribers: the player waits for a subscriber that appears 5 s
+    after it started (longer than the default 3 s wait after which it would have played
+    into the void), then delivers every message to it."""
+    bag = tmp_path / 'bag'
+    sent = write_bag(bag, span_s=0.5)
+    proc = start_play(bag, domain_id, '--rate', 'max', '--topics', REC_T,
+                      '--require-subscribers')
+    try:
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        probe.listen(REC_T, Float64MultiArray)
+        probe.spin_while(lambda: proc.poll() is None, 'the player to end', 60.0)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err + out
+    probe.spin_while(lambda: len(probe.got[REC_T]) < len(sent[REC_T]), 'every message', 10.0)
+    assert [raw for _, raw in probe.got[REC_T]] == [raw for _, raw in sent[REC_T]]
+    assert 'no subscriber' not in err
+
+
+def test_a_required_subscriber_that_never_comes_is_one_line(tmp_path, domain_id):
+    bag = tmp_path / 'bag'
+    write_bag(bag, span_s=0.1)
+    res = subprocess.run([sys.executable, '-m', 'nms_nodes.cli', 'bag', 'play', str(bag),
+                          '--domain-id', str(domain_id), '--topics', REC_T,
+                          '--wait-for-subscribers', '0.5', '--require-subscribers'],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr == (
+        f'nms: error: no subscriber on {REC_T} after 0.5 s (--require-subscribers)\n'), \
+        res.stderr
+    assert 'played' not in res.stdout
+
+
 def test_loop_until_interrupted(probe, tmp_path, domain_id):
     """--loop plays the bag again and again; Ctrl-C ends it cleanly (exit 0, a summary)."""
     bag = tmp_path / 'bag'

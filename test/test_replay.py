@@ -34,6 +34,12 @@ def test_a_replayed_run_reproduces_the_recorded_stick(tmp_path, domain_id):
     b = B.read_records(tmp_path / 'rep' / 'run01', {STICK})[STICK]
     np.testing.assert_array_equal(a, b)
     assert m['records_lost'] == 0
+    # the player waited for the stick (its messages are volatile: none played into the
+    # void), and the stick's watchdog outlasts that wait (connect_timeout_s + 30 s)
+    log = (tmp_path / 'rep' / 'logs' / 'replay.log').read_text()
+    assert 'no subscriber' not in log and 'played 1250 messages' in log, log
+    assert m['config']['node_parameters']['stick_servo']['lockstep_watchdog_s'] == \
+        m['config']['experiment']['connect_timeout_s'] + 30.0
 
 
 def test_a_replay_needs_a_recorded_roll_tracking_run(tmp_path):

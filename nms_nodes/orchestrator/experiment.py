@@ -16,6 +16,7 @@ import json
 import os
 from pathlib import Path
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -42,6 +43,7 @@ CLOSE_WAIT_S = 5.0   # longest wait for the recorder to close the bag
 DISPLAY_WAIT_S = 2.0  # longest wait for the display's last frame reports of a run
 CLOCK_PROBES = 5     # clock probes per node before each run of a multi-host experiment
 PROBE_WAIT_S = 1.0   # longest wait for one probe's answers
+REPLAY_END_S = 5.0   # longest wait for a replay's player to end on its own after the run
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
@@ -449,12 +451,16 @@ class Orchestrator:
         self.run_id, self.started_at = uuid.uuid4().hex, None
         self.clocks = self._measure_clocks()
 
+        # a replay's first tick waits for the player to discover the stick (it waits up to
+        # connect_timeout_s for it, then fails with its own line)
+        grace = v['connect_timeout_s'] if v.get('replay') else 0.0
+
         def progress():
             tick = min((self.procs[c].status.get('tick') or 0) for c in self.core_nodes)
             if tick != last['tick']:
                 last.update(tick=tick, t=time.monotonic())
                 bar.update(tick / v['rate_hz'])
-            return last['t'] + v['stall_timeout_s']
+            return last['t'] + v['stall_timeout_s'] + (grace if tick <= 0 else 0.0)
 
         def finished():
             return all(self.procs[c].status.get('state') == 'done'
@@ -481,6 +487,7 @@ class Orchestrator:
             try:
                 self._wait(f'run {r}', lambda: self._replay_ok(player) and finished(),
                            v['stall_timeout_s'], progress)
+                self._stop_replay(REPLAY_END_S)  # played all: its last acks, its summary
             finally:
                 self._stop_replay()
             wall = time.monotonic() - t0
@@ -532,14 +539,17 @@ class Orchestrator:
         """DUECA-style replay: the recorded run's pilot moments (/nms/arm/state) played
         into the stick servo as fast as it takes them (the stick paces the graph), by
         ``nms bag play`` in a process of its own (a player thread would hold this process'
-        interpreter, and supervision with it)."""
-        import subprocess
+        interpreter, and supervision with it). Its messages are volatile: played before
+        the stick servo was discovered they would be lost, so it waits for the subscriber as
+        long as the graph may take to connect, and fails if there is none."""
         log = open(self.out / 'logs' / 'replay.log', 'w')
         cmd = [sys.executable, '-m', 'nms_nodes.cli', 'bag', 'play', self.exp.values['replay'],
                '--rate', '0', '--topics', '/nms/arm/state', '--domain-id',
-               str(self.exp.values['domain_id'])]
+               str(self.exp.values['domain_id']), '--wait-for-subscribers',
+               str(self.exp.values['connect_timeout_s']), '--require-subscribers']
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+                                stdin=subprocess.DEVNULL, start_new_session=True,
+                                env={**os.environ, 'PYTHONUNBUFFERED': '1'})
         self._replayer = (proc, log)
         return proc
 
@@ -555,9 +565,12 @@ class Orchestrator:
                                   + (f': {lines[-1]}' if lines else ''))
         return True
 
-    def _stop_replay(self):
+    def _stop_replay(self, grace_s: float = 0.0):
         proc, log = getattr(self, '_replayer', (None, None))
         if proc is not None:
+            end = time.monotonic() + grace_s
+            while proc.poll() is None and time.monotonic() < end:
+                self._spin(0.05)  # the nodes' status goes on arriving
             if proc.poll() is None:
                 proc.terminate()
                 try:
