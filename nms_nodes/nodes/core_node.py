@@ -22,7 +22,7 @@ from nms_msgs_py import CONTROL_TOPIC
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes.graph.roll_tracking import Blocker
-from nms_nodes.nodes.diagnostics import GcPauses, page_faults, Stats
+from nms_nodes.nodes.diagnostics import GcPauses, page_faults, STALL_S, StallWatch, Stats
 from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.node_params import absent_nodes, graph_of
@@ -77,6 +77,9 @@ class CoreNode(StatusReporter, Node):
         self.exit_code = 0
         self.stats = Stats()
         self.gc_pauses = GcPauses()
+        # a real-time run's quiet data path: what the executor thread was doing (logged)
+        self.stall = StallWatch(lambda: self.state == 'running' and self.core is not None,
+                                self.get_logger().warning)
         self.counts: dict[str, int] = {}
         self.blocker = Blocker({}, 0)
         self.sched = 'SCHED_OTHER'
@@ -101,6 +104,7 @@ class CoreNode(StatusReporter, Node):
 
     def destroy_node(self):
         self.gc_pauses.close()
+        self.stall.close()
         super().destroy_node()
 
     # ------------------------------------------------------------------ status
@@ -149,6 +153,7 @@ class CoreNode(StatusReporter, Node):
             self.cpu_go = time.process_time()
             self.faults_go = page_faults()
             self.gc_pauses.reset()
+            self._arm_stall_watch()
             self.status('running')
             self.go(cmd)
             self._check_done()
@@ -166,6 +171,17 @@ class CoreNode(StatusReporter, Node):
     def prepare(self, cmd: dict):
         """Hook: per-run set-up beyond the core (e.g. pacing)."""
 
+    def _arm_stall_watch(self):
+        """In real time, a node fed every tick or block watches for a gap longer than
+        ``STALL_S`` past its inputs' longest block (lock-step waits for the slowest node)."""
+        self.stall.disarm()
+        self.stall.reset()
+        if self.run.get('clock') != 'realtime' or not self.inputs:
+            return
+        blocks = self.run.get('blocks', {})
+        block = max(int(blocks.get(tp.name, 1)) for tp in self.inputs)
+        self.stall.arm(STALL_S + block / float(self.values.get('rate_hz', 500.0)))
+
     def go(self, cmd: dict):
         if hasattr(self.core, 'start'):
             self.emit(self.core.start())
@@ -173,6 +189,7 @@ class CoreNode(StatusReporter, Node):
     def stop_run(self, cmd: dict):
         """The run is stopped (aborted by the orchestrator, or after it ended)."""
         self.core, self.run = None, None
+        self.stall.disarm()
         if self.state != 'error':
             self.status('ready')
 
@@ -180,6 +197,7 @@ class CoreNode(StatusReporter, Node):
         layout = self.layouts[topic]
 
         def cb(raw: bytes):
+            self.stall.beat()
             if self.core is None:
                 return
             t0 = time.perf_counter()
@@ -205,6 +223,7 @@ class CoreNode(StatusReporter, Node):
 
     def model_fault(self, reason: str):
         """The core failed (a lost record, a model fault): the run ends with an error."""
+        self.stall.disarm()
         self.status('error', reason=reason)
         self.core = None
 
@@ -236,12 +255,13 @@ class CoreNode(StatusReporter, Node):
                 # page faults in the run: a major one is a disk read inside a tick
                 'page_faults': dict(zip(('major', 'minor'), np.subtract(
                     page_faults(), self.faults_go).tolist())),
-                'gc': self.gc_pauses.as_dict()}
+                'gc': self.gc_pauses.as_dict(), 'stalls': self.stall.as_dict()}
 
     def _check_done(self):
         if self.core is not None and self.core.done and self.state == 'running' \
                 and self.output_flushed():
             self.t_done = time.monotonic()
+            self.stall.disarm()
             if self.end_run():
                 self.status('done', stats=self.done_stats())
 

@@ -647,6 +647,13 @@ class Orchestrator:
             line += (f'; real-time loop: {lt["missed_cycles"]} missed cycles '
                      f'({100 * lt["missed_cycles"] / cycles:.3f} %), jitter p99 '
                      f'{lt["jitter_p99_ms"]:.3f} ms, {lt["late_ticks"]} late ticks')
+            stalls = {k: st['stalls'] for k, st in
+                      ((k, nd.get('stats') or {}) for k, nd in m['nodes'].items())
+                      if (st.get('stalls') or {}).get('count')}
+            if stalls:  # each in the node's log, with what its executor was doing
+                k, st = max(stalls.items(), key=lambda kv: kv[1]['max_ms'])
+                line += (f'; {sum(x["count"] for x in stalls.values())} input stalls, the '
+                         f'longest {st["max_ms"]:.0f} ms in {k} (see logs/{k}.log)')
         return line + f' -> {bag}'
 
     def _abort(self, r: int, exc: ExperimentError):
