@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+import re
 
 import numpy as np
 
@@ -274,6 +275,10 @@ SPECS: dict[str, dict[str, Spec]] = {
                 'experimenter_port': Spec('int', "the experimenter's view's port "
                                           '(/experimenter; 0: a free one)', 0, 65535,
                                           default=8761),
+                'experimenter_token': Spec('string', "the experimenter's view's access "
+                                           'token, in the address printed (8-64 letters, '
+                                           "digits, - or _; '': a new random one per "
+                                           'session)', default=''),
                 'refresh_hz': Spec('double', "the display's refresh rate (0: measured by the "
                                    'page)', 0.0, 500.0, default=0.0),
                 'forward_hz': Spec('double', 'most samples per second sent to the subject '
@@ -349,6 +354,10 @@ def _check(node: str, key: str, sp: Spec, val):
 
 
 def _cross_checks(node: str, v: dict) -> None:
+    tok = v.get('experimenter_token')
+    if tok and not re.fullmatch(r'[A-Za-z0-9_-]{8,64}', tok):
+        raise _keyed(f'{node}: experimenter_token={tok!r} must be 8-64 letters, digits, - '
+                     f"or _ ('': a random one)", 'experimenter_token')
     if v.get('mode') == 'position':
         # a value validation accepts must run: a fixed position mode has no command to
         # follow; the stick-perturbation experiment switches it per test

@@ -338,6 +338,8 @@ def test_node_parameters_validate_for_every_node():
     ('pilot_display', 'remnant', 'yes', ('remnant', "'yes'")),
     ('nms_controller', 'dt_n', 0.001, ('dt_n', 'out of range')),
     ('arm_plant', 'K_c', True, ('K_c=True',)),
+    ('display', 'experimenter_token', 'a b&c=d', ('experimenter_token', "'a b&c=d'", '8-64')),
+    ('display', 'experimenter_token', 'short', ('experimenter_token', "'short'")),
 ])
 def test_validate_rejects(node, key, value, words):
     """validate() raises a ParamError naming the node, key and value."""

@@ -18,6 +18,7 @@ from nms_nodes.web.server import WebServer
 
 pytestmark = pytest.mark.browser
 
+TOKEN = 'experimenter-token-1'
 NODES = ['stick_servo', 'arm_plant', 'nms_controller', 'pilot_display']
 SIGNALS = [('/nms/stick/state', 'x_s', 'rad'), ('/nms/arm/state', 'm_s', 'Nm')]
 N_TICKS = 100_000
@@ -69,7 +70,7 @@ def served():
     model.on_control({'cmd': 'prepare', 'run': 2, 'n_ticks': N_TICKS, 'trial': None}, 0.0)
     model.on_session({'state': 'running', 'run': 2, 'runs': 3, 'message': 'run 2 going'},
                      time.monotonic())
-    server = WebServer()
+    server = WebServer(token=TOKEN)  # as the display node serves it
     server.add_page('/experimenter', STATIC / 'experimenter.html')
     server.add_static('/static', STATIC)
     channel = ExperimenterChannel(server, model).start()
@@ -205,7 +206,7 @@ def test_disconnect_banner_and_reconnect(browser, served):  # noqa: F811 (the fi
     assert 'NOT sent' in _text(d, '#ack')
     screenshot(d, 'experimenter-disconnected')
     # a server on the same port again: the page reconnects by itself
-    again = WebServer(port=port)
+    again = WebServer(port=port, token=TOKEN)  # the cookie carries it
     again.add_page('/experimenter', STATIC / 'experimenter.html')
     again.add_static('/static', STATIC)
     channel = ExperimenterChannel(again, model).start()

@@ -330,3 +330,53 @@ def test_frame_reports_of_the_wrong_shape_are_records_errors():
         as_array(np.zeros((3, 11)))
     with pytest.raises(RecordsError, match='not a table'):
         as_array([[0, 'x'] + [0] * 10])
+
+
+def test_a_token_guards_the_pages_and_channels_not_the_static_files(tmp_path):
+    """With a token (the experimenter's view): a page or channel without it, or with
+    another, is 403; the page with it in its address sets this port's cookie, and the
+    cookie alone then opens the channel, as the page's own WebSocket does; static files
+    need nothing."""
+    page = tmp_path / 'page.html'
+    page.write_text('<p>view</p>')
+    static = tmp_path / 'static'
+    static.mkdir()
+    (static / 'app.js').write_text('console.log(1);')
+    s = WebServer(token='tok-123456')
+    s.add_page('/experimenter', page)
+    s.add_static('/static', static)
+    s.add_channel('experimenter', on_connect=lambda cid: [{'type': 'hello'}])
+    port = s.start()
+    base = f'http://127.0.0.1:{port}'
+    assert s.url('/experimenter') == f'{base}/experimenter?token=tok-123456'
+
+    async def main():
+        out = {}
+        async with aiohttp.ClientSession() as bare:
+            for name, path in (('none', '/experimenter'), ('wrong', '/experimenter?token=x'),
+                               ('ws', '/ws/experimenter'), ('static', '/static/app.js')):
+                async with bare.get(base + path) as r:
+                    out[name] = (r.status, await r.text())
+        jar = aiohttp.CookieJar(unsafe=True)  # keeps cookies of an IP address
+        async with aiohttp.ClientSession(cookie_jar=jar) as sess:
+            async with sess.get(s.url('/experimenter')) as r:
+                out['page'] = (r.status, await r.text(), r.cookies.get(f'nms_token_{port}'))
+            async with sess.ws_connect(f'ws://127.0.0.1:{port}/ws/experimenter') as ws:
+                out['hello'] = await ws.receive_json()
+        async with aiohttp.ClientSession() as bare:
+            async with bare.ws_connect(s.url('/ws/experimenter')) as ws:
+                out['query'] = await ws.receive_json()
+        return out
+
+    try:
+        out = run(main())
+    finally:
+        s.stop()
+    for name in ('none', 'wrong', 'ws'):
+        assert out[name][0] == 403 and 'needs its token' in out[name][1], (name, out[name])
+    assert out['static'][0] == 200
+    status, text, cookie = out['page']
+    assert status == 200 and '<p>view</p>' in text
+    assert cookie.value == 'tok-123456' and cookie['httponly'] and \
+        cookie['samesite'] == 'Strict'
+    assert out['hello'] == {'type': 'hello'} and out['query'] == {'type': 'hello'}

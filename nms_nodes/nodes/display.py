@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections import deque
 import json
 import os
+import secrets
 import threading
 import time
 
@@ -88,8 +89,10 @@ class DisplayNode(StatusReporter, Node):
         self.web.add_channel('display', on_message=self._page_message,
                              on_connect=lambda cid: [self._hello(), self._run_state()])
         # the experimenter's view
+        # its commands run the session: only for the address with the token
         self.xweb = WebServer(v['host'], v['experimenter_port'],
-                              key='nodes.display.experimenter_port')
+                              key='nodes.display.experimenter_port',
+                              token=v['experimenter_token'] or secrets.token_urlsafe(16))
         self.xweb.add_page('/experimenter', STATIC / 'experimenter.html')
         self.xweb.add_page('/', STATIC / 'experimenter.html')
         self.xweb.add_static('/static', STATIC)

@@ -9,6 +9,13 @@ socket's unsent bytes) exceeds ``max_backlog_bytes`` misses messages (counted in
 
 Every channel answers the page's clock-sync pings at once, from the server thread:
 ``{"type": "ping", "t_page": x}`` -> ``{"type": "pong", "t_page": x, "t_server": time.time()}``.
+
+A server with a ``token`` (the experimenter's view: its commands run the session) serves its
+pages and channels only to a request that carries it, as Jupyter does: in the address
+(``?token=...``, :meth:`WebServer.url` adds it), after which the page's cookie (this port's,
+``SameSite=Strict``: a page of another site cannot use it) carries it for the page's
+WebSocket; anything else gets 403. Static files (scripts, styles) hold no secret and need no
+token.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import asyncio
 from collections import deque
 from collections.abc import Callable
 import errno
+import hmac
 import itertools
 import json
 import logging
@@ -148,13 +156,17 @@ class WebServer:
         A client with more than this many bytes unsent misses further messages.
     key : str
         The setting that gave the port, for the one line of an error.
+    token : str, optional
+        Pages and channels only for requests that carry it (see the module docstring).
 
     Pages, static directories and channels may be registered before or after :meth:`start`.
     """
 
     def __init__(self, host: str = '127.0.0.1', port: int = 0, *,
-                 max_backlog_bytes: int = MAX_BACKLOG_BYTES, key: str = 'nodes.display.port'):
+                 max_backlog_bytes: int = MAX_BACKLOG_BYTES, key: str = 'nodes.display.port',
+                 token: str | None = None):
         self.host = host
+        self.token = token or None
         self.port = int(port)
         self.key = key
         self.max_backlog_bytes = int(max_backlog_bytes)
@@ -265,7 +277,21 @@ class WebServer:
             host = '127.0.0.1'
         elif ':' in host:
             host = f'[{host}]'
-        return f'http://{host}:{self.port}/{route.lstrip("/")}'
+        query = f'?token={self.token}' if self.token else ''
+        return f'http://{host}:{self.port}/{route.lstrip("/")}{query}'
+
+    def _cookie(self) -> str:
+        return f'nms_token_{self.port}'  # cookies are per host, not per port
+
+    def _authorised(self, request: web.Request) -> tuple[bool, bool]:
+        """(the request may have the page or channel, it carried the token in its address)."""
+        if self.token is None:
+            return True, False
+        given = request.query.get('token')
+        if given is not None and hmac.compare_digest(given, self.token):
+            return True, True
+        cookie = request.cookies.get(self._cookie())
+        return cookie is not None and hmac.compare_digest(cookie, self.token), False
 
     def stop(self) -> None:
         """Close every socket and join the server thread (idempotent; at most ~2 s)."""
@@ -325,11 +351,20 @@ class WebServer:
 
     async def _handle(self, request: web.Request) -> web.StreamResponse:
         path = request.path
-        if path.startswith('/ws/') and path[4:] in self._channels:
-            return await self._websocket(request, path[4:])
         page = self._pages.get(path.rstrip('/') or '/')
-        if page is not None:
-            return self._file(page)
+        channel = path.startswith('/ws/') and path[4:] in self._channels
+        if page is not None or channel:
+            ok, in_address = self._authorised(request)
+            if not ok:
+                raise web.HTTPForbidden(text='nms: this page needs its token: open the '
+                                        'address that nms experiment printed (...?token=...)\n')
+            if page is None:
+                return await self._websocket(request, path[4:])
+            res = self._file(page)
+            if in_address and self.token:
+                res.set_cookie(self._cookie(), self.token, httponly=True, samesite='Strict',
+                               path='/')
+            return res
         for prefix, directory in self._static.items():
             if path.startswith(prefix):
                 target = (directory / path[len(prefix):]).resolve()
