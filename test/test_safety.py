@@ -91,8 +91,25 @@ def finish(proc, timeout=30):
         _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
-        raise
+        out, err = proc.communicate()
+        raise AssertionError(f'the experiment did not end within {timeout} s; its output: '
+                             f'{out[-1500:]!r}, errors: {err[-1500:]!r}; '
+                             + _log_tails(proc.args)) from None
     return proc.returncode, err
+
+
+def _log_tails(args, lines=6) -> str:
+    """The last lines of each node's log of the experiment started with ``args`` (a CI
+    run's temporary directories are gone by the time its failure is read)."""
+    try:
+        logs = Path(args[args.index('--out') + 1]) / 'logs'
+    except (ValueError, IndexError):
+        return 'no --out'
+    tails = []
+    for log in sorted(logs.glob('*.log')):
+        text = log.read_text(errors='replace').splitlines()[-lines:]
+        tails.append(f'{log.name}: ' + ' | '.join(text))
+    return '; '.join(tails) or f'no logs in {logs}'
 
 
 def assert_no_orphans(out):
