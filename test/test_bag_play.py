@@ -127,10 +127,13 @@ def start_play(bag, domain_id, *args):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def run_play(probe, bag, domain_id, *args, timeout=60.0):
-    """Play while the probe spins; (stdout, stderr) of the finished player (exit 0)."""
+def run_play(probe, bag, domain_id, *args, timeout=60.0, before=None):
+    """Play while the probe spins (after ``before(proc)``, if given); (stdout, stderr) of the
+    finished player (exit 0)."""
     proc = start_play(bag, domain_id, *args)
     try:
+        if before is not None:
+            before(proc)
         probe.spin_while(lambda: proc.poll() is None, 'the player to end', timeout)
         out, err = proc.communicate(timeout=10)
     finally:
@@ -230,21 +233,16 @@ def test_a_late_subscriber_gets_every_message(probe, tmp_path, domain_id):
     into the void), then delivers every message to it."""
     bag = tmp_path / 'bag'
     sent = write_bag(bag, span_s=0.5)
-    proc = start_play(bag, domain_id, '--rate', 'max', '--topics', REC_T,
-                      '--require-subscribers')
-    try:
+
+    def subscribe_late(proc):
         end = time.monotonic() + 5.0
         while time.monotonic() < end:
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.1)
         probe.listen(REC_T, Float64MultiArray)
-        probe.spin_while(lambda: proc.poll() is None, 'the player to end', 60.0)
-        out, err = proc.communicate(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, err + out
+
+    _, err = run_play(probe, bag, domain_id, '--rate', 'max', '--topics', REC_T,
+                      '--require-subscribers', before=subscribe_late)
     probe.spin_while(lambda: len(probe.got[REC_T]) < len(sent[REC_T]), 'every message', 10.0)
     assert [raw for _, raw in probe.got[REC_T]] == [raw for _, raw in sent[REC_T]]
     assert 'no subscriber' not in err
