@@ -395,10 +395,14 @@ def test_a_joystick_in_position_mode_drags_the_simulated_stick_to_it(tmp_path, d
     # the stick follows the commanded position (the person moves it in steps of +-PUSH):
     # in the middle of each step it is on the command's side, short of it by what its own
     # spring takes of the coupling's moment (about 60 % of the command here)
+    # Steps are the person's SWAP_S of wall time; a stall of the graph's pace-maker shortens
+    # one in ticks (a CI run's 340 ms stall left a step of 35 ticks, too short to cross in),
+    # so the steps judged are those of at least 3/4 of SWAP_S.
     x_dev = dev[:, P['x_dev']]
     steps = np.flatnonzero(np.diff(x_dev) != 0) + 1
-    assert len(steps) > 8
-    mid = (steps[:-1] + steps[1:]) // 2
+    whole = np.diff(steps) >= 0.75 * SWAP_S * 500
+    assert whole.sum() >= 8, np.diff(steps)
+    mid = ((steps[:-1] + steps[1:]) // 2)[whole]
     ratio = x_s[mid] / x_dev[mid]
     assert (0.3 < ratio).all() and (ratio < 1.0).all(), ratio
     assert np.corrcoef(x_s, x_dev)[0, 1] > 0.5

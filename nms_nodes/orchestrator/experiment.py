@@ -30,8 +30,8 @@ from nms_nodes.errors import ConfigError, ExperimentError
 from nms_nodes.orchestrator.hosts import host_clocks, multihost
 from nms_nodes.orchestrator.manifest import finalise_manifests, write_manifest
 from nms_nodes.orchestrator.placement import place, restore
-from nms_nodes.orchestrator.processes import (FASTDDS_PROFILE, kill_all, Proc, PROFILE_VARS,
-                                              ros_env, spawn)
+from nms_nodes.orchestrator.processes import (exit_problems, FASTDDS_PROFILE, kill_all, Proc,
+                                              PROFILE_VARS, ros_env, spawn)
 from nms_nodes.orchestrator.progress import RunProgress
 
 __all__ = ['Orchestrator', 'run_experiment']
@@ -767,7 +767,10 @@ class Orchestrator:
         self._send(cmd='shutdown')
         self._spin_until_exited(timeout)
         kill_all(self.procs.values())
-        bad = {n: p.popen.returncode for n, p in self.procs.items() if p.popen.returncode}
+        bad, hung = exit_problems(self.procs)
+        for n in hung:
+            self.warn(f'warning: {n}: its ROS teardown hung after its last run; its exit '
+                      f'deadline ended it (its stack: {self.procs[n].log})')
         if bad:
             raise ExperimentError('nodes exited with errors: ' + ', '.join(
                 f'{n} ({c})' for n, c in bad.items()))

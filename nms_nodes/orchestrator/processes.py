@@ -99,6 +99,17 @@ def spawn(out: Path, names, params: dict, env: dict, experiment: str,
     return procs
 
 
+def exit_problems(procs: dict) -> tuple[dict, list]:
+    """The nodes that ended badly once asked to shut down ({name: returncode}), and those
+    their exit deadline ended (``process.exit_deadline``'s SIGALRM, its last resort when a
+    hung ROS teardown holds the GIL): armed only by the shutdown, after the node's last run,
+    so their work is whole; their stack is in their log."""
+    hung = [n for n, p in procs.items() if p.popen.returncode == -signal.SIGALRM]
+    bad = {n: p.popen.returncode for n, p in procs.items()
+           if p.popen.returncode and n not in hung}
+    return bad, hung
+
+
 def kill_all(procs) -> None:
     """SIGINT, then SIGTERM, then SIGKILL to every process still alive."""
     for sig, wait in ((signal.SIGINT, 3.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
