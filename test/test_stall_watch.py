@@ -124,14 +124,18 @@ def test_a_stopped_node_reports_its_stall_in_the_manifest_log_and_run_line(tmp_p
     from nms_nodes import bag as B
     from test_safety import node_pids, start_running
     proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
-                         'measure_s=5.0', 'nodes.stick_servo.watchdog_cycles=500',
-                         'nodes.stick_servo.rate_fault_fraction=1.0', recorded=100_000)
+                         'measure_s=8.0', 'nodes.stick_servo.watchdog_cycles=500',
+                         'nodes.stick_servo.rate_fault_fraction=1.0', recorded=30_000)
     pid = node_pids(tmp_path)['pilot_display']
     os.kill(pid, signal.SIGSTOP)
     try:
         time.sleep(0.3)
     finally:
         os.kill(pid, signal.SIGCONT)
+    # the stop must have come within the run (in one CI run 100 kB of bag came after its
+    # end, when no watch is armed)
+    log = (tmp_path / 'logs' / 'pilot_display.log').read_text()
+    assert 'running -> done' not in log, log
     try:
         out, err = proc.communicate(timeout=60)
     finally:
