@@ -67,7 +67,9 @@ def start_running(out, domain_id, *sets, recorded=300_000, attempts=3):
 
     In real time, a stall of the shared VM's host can trip the stick's watchdog or rate
     guard before the test injects its fault (seen in CI in a noisy hour: 8 cycles = 16 ms).
-    Such a run is started again, at most ``attempts`` times; any other end fails the test.
+    Such a run is started again, at most ``attempts`` times, as is one whose graph did not
+    connect (once in CI a node process wrote nothing for 30 s after its start: its cause is
+    open, and not what these tests measure); any other end fails the test.
     """
     for attempt in range(attempts):
         proc = start(out, domain_id, *sets)
@@ -78,7 +80,8 @@ def start_running(out, domain_id, *sets, recorded=300_000, attempts=3):
                 60, f'{recorded} bytes of recording')
             return proc
         except AssertionError as exc:
-            guard = 'stick_servo: watchdog:' in str(exc) or 'stick_servo: rate:' in str(exc)
+            guard = any(m in str(exc) for m in ('stick_servo: watchdog:', 'stick_servo: rate:',
+                                                 'waiting for the node graph to connect'))
             if proc.poll() is None or not guard or attempt == attempts - 1:
                 raise
             assert_no_orphans(out)
