@@ -68,6 +68,7 @@ from nms_msgs_py.contract import (
     Topic,
     topic_by_name,
     TOPICS,
+    VIEWER_QOS,
 )
 
 __all__ = [
@@ -126,6 +127,7 @@ __all__ = [
     'Topic',
     'topic_by_name',
     'TOPICS',
+    'VIEWER_QOS',
 ]
 
 

@@ -15,7 +15,7 @@ __all__ = ['ALL_DATA_TOPICS', 'ALL_NODE_NAMES', 'ARM_STATE', 'CONTROL_TOPIC', 'C
            'Layout', 'LAYOUTS', 'LOCKSTEP_WINDOW', 'LOOP_NODES', 'NODE_NAMES',
            'PERTURBATION_STATE', 'PILOT_COMMAND', 'QosSpec', 'RECORDER_PROGRESS_TOPIC',
            'STATUS_TOPIC', 'STICK_STATE', 'STRING', 'SUBJECT_STATE', 'Topic', 'topic_by_name',
-           'TOPICS']
+           'TOPICS', 'VIEWER_QOS']
 
 FLOAT64_MULTI_ARRAY = 'std_msgs/msg/Float64MultiArray'
 
@@ -319,6 +319,13 @@ class Topic:
 # Lock-step depth: the pilot runs up to dt_p / dt ticks ahead of the stick (dt_p <= 2 s)
 # and KEEP_LAST drops when a reader falls behind, so depth must exceed the lead.
 DATA_QOS = QosSpec(depth=4000)
+# QoS by role: the loop's partners and the recorder take the data reliable (DATA_QOS);
+# a viewer (the display node, its Foxglove bridge, ``nms topic echo``) takes it best effort,
+# keep last, as ros2's demos do (the sensor-data profile). A reliable reader frozen for 5 s
+# asked, when it woke, for the 2500 samples it had missed, and the stick's writer, busy
+# repairing them, held the loop's publish for over a second (docs/safety.md); a best-effort
+# reader costs a writer no acknowledgement and no repair.
+VIEWER_QOS = QosSpec('best_effort', 'volatile', 100)
 
 TOPICS = (
     Topic('/nms/stick/state', FLOAT64_MULTI_ARRAY, STICK_STATE, DATA_QOS, 'stick_servo',

@@ -36,6 +36,7 @@ import sys
 import time
 from typing import Any, Callable
 
+from nms_msgs_py import ALL_DATA_TOPICS
 from nms_nodes.errors import ConfigError, GraphError, NmsError, ParamError
 
 __all__ = ['add_commands', 'GraphSession', 'message_to_dict', 'message_type',
@@ -426,7 +427,8 @@ def _common(p: argparse.ArgumentParser, spin: bool = False, hidden: bool = False
 def _qos_args(p: argparse.ArgumentParser, publisher: bool = False) -> None:
     p.add_argument('--qos-reliability', choices=('system_default', 'reliable', 'best_effort'),
                    help='default: reliable' if publisher else
-                   "default: the publishers' (reliable if all are)")
+                   "default: best_effort on nms's data topics (a viewer must not cost the "
+                   "loop a repair), else the publishers' (reliable if all are)")
     p.add_argument('--qos-durability', choices=('system_default', 'volatile',
                                                 'transient_local'),
                    help='default: volatile' if publisher else
@@ -434,12 +436,16 @@ def _qos_args(p: argparse.ArgumentParser, publisher: bool = False) -> None:
     p.add_argument('--qos-depth', type=int, default=None, help='queue depth (default 100)')
 
 
-def _qos(args, publishers=()) -> Any:
-    """Profile from the --qos-* options; unset ones follow ``publishers`` like ros2's."""
+def _qos(args, publishers=(), viewer: bool = False) -> Any:
+    """Profile from the --qos-* options; unset ones follow ``publishers`` like ros2's, but
+    a ``viewer`` of the loop's data is best effort (``VIEWER_QOS``: a reliable reader that
+    is stopped, then resumes, makes the stick's writer repair every sample it missed)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     if args.qos_depth is not None and args.qos_depth < 1:
         raise ConfigError(f'--qos-depth {args.qos_depth}: must be at least 1')
     rel = args.qos_reliability
+    if rel is None and viewer:
+        rel = 'best_effort'
     if rel is None:
         rel = 'reliable' if publishers and all(
             p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers) \
@@ -658,7 +664,8 @@ def _topic_echo(args) -> int:
                 return
             stream.n += 1
             show(raw)
-        g.node.create_subscription(cls, name, callback, _qos(args, pubs), raw=True)
+        viewer = name in {tp.name for tp in ALL_DATA_TOPICS}
+        g.node.create_subscription(cls, name, callback, _qos(args, pubs, viewer), raw=True)
         return _run_stream(g, stream, watch=None if args.times is None else
                            (name, args.timeout))
 

@@ -139,18 +139,16 @@ def _node_pids(out: Path) -> list[int]:
 
 
 class Experiment:
-    """A real-time experiment of 600 s in the background, started again if the loaded
-    machine makes it abort (its safety guards are widened, but a host stall can still trip
-    them)."""
+    """A real-time experiment of 600 s in the background, with the shipped guards, that the
+    commands under test join and leave (each a new DDS participant): it must not end."""
 
-    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime', 'hang_timeout_s=30',
-            'nodes.stick_servo.rate_fault_fraction=1.0', 'nodes.stick_servo.watchdog_cycles=100')
+    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime', 'hang_timeout_s=30')
 
     def __init__(self, root: Path, domain_id: int):
         self.root, self.domain_id, self.starts, self.proc = root, domain_id, 0, None
         self.ended: list[str] = []  # the end of each ended experiment's stderr
 
-    MAX_STARTS = 6  # for the whole module
+    MAX_STARTS = 1  # for the whole module: a run the commands stopped fails
 
     def ensure(self):
         """Wait until a run is under way (started again, at most MAX_STARTS times in all, if it

@@ -12,7 +12,6 @@ tick 0.6 s past the test signal's start; the bag then shows that the first safe 
 fell inside the test signal with the stick in position mode until it."""
 
 import json
-import shutil
 import signal
 import subprocess
 import sys
@@ -89,28 +88,16 @@ class StickStatus:
         assert st['tick'] < tl.stop - 500, f'too late into the test signal: {st}'
         return st
 
-    def start_until(self, out, domain_id, *sets, until=None, attempts: int = 3):
-        """start_hw, then ``until(proc)`` (default: wait_into_signal); a run that the stick's
-        watchdog or rate guard stopped before (a host stall of the shared VM: 200 ms seen
-        with normal scheduling, as test_safety.start_running) is started again, at most
-        ``attempts`` times."""
-        for attempt in range(attempts):
-            proc = start_hw(out, domain_id, *sets)
-            try:
-                (until or self.wait_into_signal)(proc)
-                return proc
-            except AssertionError as exc:
-                guard = 'stick_servo: watchdog:' in str(exc) or 'stick_servo: rate:' in str(exc)
-                if proc.poll() is None or not guard or attempt == attempts - 1:
-                    stop(proc)
-                    raise
-                assert_no_orphans(out)
-                for f in out.iterdir():
-                    shutil.rmtree(f) if f.is_dir() else f.unlink()
-                self.last = {}
-            except BaseException:
-                stop(proc)
-                raise
+    def start_until(self, out, domain_id, *sets, until=None):
+        """start_hw, then ``until(proc)`` (default: wait_into_signal), with the shipped
+        guards: a run that the stick's watchdog or rate guard stopped before fails."""
+        proc = start_hw(out, domain_id, *sets)
+        try:
+            (until or self.wait_into_signal)(proc)
+        except BaseException:
+            stop(proc)
+            raise
+        return proc
 
     def close(self):
         self.session.close()

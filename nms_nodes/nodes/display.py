@@ -31,7 +31,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import (CONTROL_TOPIC, DISPLAY_FRAMES, DISPLAY_FRAMES_TOPIC, EXPERIMENTER_TOPIC,
-                         STATUS_TOPIC)
+                         STATUS_TOPIC, VIEWER_QOS)
 from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import node_params as NP
 from nms_nodes.errors import RecordsError
@@ -124,8 +124,10 @@ class DisplayNode(StatusReporter, Node):
                 host=v['host'], port=v['foxglove_port'])
             self.fox.start()
             self.urls['foxglove'] = self.fox.url
+        # a viewer: best effort (VIEWER_QOS), so that a page or Foxglove client that stops
+        # reading never makes the loop's writers repair what it missed
         self.subs = [self.create_subscription(
-            Float64MultiArray, tp.name, self._data_cb(tp), qos_profile(tp.qos), raw=True)
+            Float64MultiArray, tp.name, self._data_cb(tp), qos_profile(VIEWER_QOS), raw=True)
             for tp in self.graph.topics if tp in self.sources or tp.name in plotted
             or (self.fox is not None and tp.name != DISPLAY_FRAMES_TOPIC.name)]
         self.create_subscription(String, STATUS_TOPIC.name, self._on_status,

@@ -30,7 +30,7 @@ from nms_nodes.errors import ConfigError, ExperimentError
 from nms_nodes.orchestrator.hosts import host_clocks, multihost
 from nms_nodes.orchestrator.manifest import finalise_manifests, write_manifest
 from nms_nodes.orchestrator.placement import place, restore
-from nms_nodes.orchestrator.processes import (exit_problems, FASTDDS_PROFILE, kill_all, Proc,
+from nms_nodes.orchestrator.processes import (exit_problems, fastdds_profile, kill_all, Proc,
                                               PROFILE_VARS, ros_env, spawn)
 from nms_nodes.orchestrator.progress import RunProgress
 
@@ -177,11 +177,12 @@ class Orchestrator:
         if v['person']:
             self.echo(f'a person takes part, as {self.exp.graph.person_role.role}')
         profile = self.out / 'params' / 'fastdds.xml'
-        profile.write_text(FASTDDS_PROFILE)
         self.hosts = self.exp.values['hosts']
         self.multihost = multihost(self.hosts)
+        transport = self.exp.values['dds_transport']
+        profile.write_text(fastdds_profile(transport, self.multihost))
         env = ros_env(self.exp.values['domain_id'], profile,
-                      'SUBNET' if self.multihost else 'LOCALHOST')
+                      'SUBNET' if self.multihost else 'LOCALHOST', transport)
         os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                                'RMW_IMPLEMENTATION', *PROFILE_VARS)
                            if k in env})

@@ -15,7 +15,8 @@ from nms_nodes import config as C
 from nms_nodes.nodes.process import EXPERIMENT_ENV, PARENT_ENV
 from nms_nodes.orchestrator.hosts import Host, launcher, LOCAL, parse_host
 
-__all__ = ['FASTDDS_PROFILE', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'spawn']
+__all__ = ['fastdds_profile', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'spawn',
+           'TRANSPORTS']
 
 # Fast DDS repairs a lost reliable sample when the writer's periodic heartbeat makes the
 # reader ask for it: every 3 s by default. A status sample dropped under full load then
@@ -25,27 +26,67 @@ __all__ = ['FASTDDS_PROFILE', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'sp
 # the default: a short period on them cost real-time cycles, and their own flow carries
 # piggy-backed heartbeats.
 _FAST_TOPICS = (STATUS_TOPIC.name, CONTROL_TOPIC.name, ESTOP_TOPIC.name)
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<!-- written by nms for every participant of this experiment -->
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-""" + ''.join(f"""  <data_writer profile_name="{topic}">
+_WRITERS = ''.join(f"""  <data_writer profile_name="{topic}">
     <times>
       <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
     </times>
   </data_writer>
-""" for topic in _FAST_TOPICS) + '</profiles>\n'
+""" for topic in _FAST_TOPICS)
+# The experiment's participants talk UDP only (``dds_transport: udp``, the default): with
+# Fast DDS's shared memory (2.14), every process that discovers a new participant opens its
+# port and runs a health check that waits about 333 ms with the GIL held inside publish
+# (eProsima/Fast-DDS#6535); each `nms topic echo` that joined stalled the whole graph at
+# once, and a frozen reader's port stalled its writers. rmw_fastrtps' LOCALHOST range forces
+# shared memory on, so the nodes run with the SUBNET range and this profile keeps them on
+# the loopback interface (any host's interfaces when nodes run on several hosts). A tool
+# with LOCALHOST (ros2, nms topic) still reaches them, over UDP.
+_UDP = """  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>nms_udp</transport_id>
+      <type>UDPv4</type>{whitelist}
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="nms_participant" is_default_profile="true">
+    <rtps>
+      <userTransports><transport_id>nms_udp</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+"""
+_LOOPBACK = '\n      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>'
+_HEAD = """<?xml version="1.0" encoding="UTF-8" ?>
+<!-- written by nms for every participant of this experiment -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+"""
+TRANSPORTS = ('udp', 'shm')
+
+
+def fastdds_profile(transport: str = 'udp', multihost: bool = False) -> str:
+    """The Fast DDS profile of an experiment's participants (``TRANSPORTS``)."""
+    if transport not in TRANSPORTS:
+        raise ValueError(f'dds_transport {transport!r}: not one of {TRANSPORTS}')
+    udp = _UDP.format(whitelist='' if multihost else _LOOPBACK) if transport == 'udp' else ''
+    return _HEAD + udp + _WRITERS + '</profiles>\n'
+
 PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
-def ros_env(domain_id: int, profile: Path | None = None, discovery: str = 'LOCALHOST') -> dict:
+def ros_env(domain_id: int, profile: Path | None = None, discovery: str = 'LOCALHOST',
+            transport: str = 'shm') -> dict:
     """Environment of the experiment's processes: its domain, its discovery range
     (LOCALHOST; SUBNET when a node runs on another host, see ``hosts``), Fast DDS, and nms'
-    Fast DDS profile unless the user names one."""
+    Fast DDS profile unless the user names one. ``transport`` 'udp': ``profile`` keeps the
+    participants on UDP (and, with LOCALHOST, on the loopback interface), so the range
+    given to rmw is SUBNET, which does not force shared memory on; a profile of the user's
+    own keeps LOCALHOST (and Fast DDS's transports)."""
     env = dict(os.environ)
+    own = any(env.get(k) for k in PROFILE_VARS)
+    if transport == 'udp' and profile is not None and not own:
+        discovery = 'SUBNET'
     env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE=discovery,
                RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
     env.pop('ROS_STATIC_PEERS', None)
-    if profile is not None and not any(env.get(k) for k in PROFILE_VARS):
+    if profile is not None and not own:
         env.update({k: str(profile) for k in PROFILE_VARS})
     return env
 
