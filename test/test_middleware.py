@@ -26,9 +26,8 @@ def test_the_udp_profile_keeps_every_participant_on_the_loopback_interface():
     assert '<interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>' in text
     assert '<useBuiltinTransports>false</useBuiltinTransports>' in text
     assert 'is_default_profile="true"' in text
-    # on several hosts: UDP on every interface, still no shared memory
-    multi = fastdds_profile('udp', multihost=True)
-    assert '<type>UDPv4</type>' in multi and 'interfaceWhiteList' not in multi
+    # on several hosts: Fast DDS's own transports (docs/multihost.md)
+    assert 'transport_descriptor' not in fastdds_profile('udp', multihost=True)
     # shm: Fast DDS's own transports, the heartbeat profiles alone
     shm = fastdds_profile('shm')
     assert 'transport_descriptor' not in shm and shm.count('<data_writer') == 3

@@ -24,7 +24,7 @@ from nms_nodes.orchestrator.experiment import CLOCK_PROBES
 from nms_nodes.orchestrator.hosts import clock_sample, launcher, multihost, parse_host
 from nms_nodes.orchestrator.processes import spawn
 
-from test_estop import RELAXED, react_ns, safe_tail
+from test_estop import react_ns, safe_tail
 from test_safety import assert_no_orphans, finish, LONG, node_pids, wait_for
 
 SHORT = ('runs=1', 'run_in_s=0.5', 'measure_s=2.0')
@@ -257,6 +257,14 @@ def test_two_host_experiment_records_one_bag(two_hosts, tmp_path, domain_id):
           f'{a["round_trip_ms"]:.3f} ms ({a["samples"]} probes)')
 
 
+#: The guards widened for this test alone: its loop nodes run with normal scheduling
+#: (rt_priority=0, above) on the two CPUs both "hosts" share, and with the shipped guards
+#: the run was stopped before the e-stop came (2026-12-22). A known limit, in the issue's
+#: note: real time with a person needs rt_priority, which this set-up cannot give.
+NORMAL_SCHEDULING_GUARDS = ('nodes.stick_servo.watchdog_cycles=100',
+                            'nodes.stick_servo.rate_fault_fraction=1.0')
+
+
 @pytest.mark.ros
 @pytest.mark.slow
 def test_estop_from_the_orchestrators_host_stops_a_stick_on_another(two_hosts, tmp_path,
@@ -270,7 +278,8 @@ def test_estop_from_the_orchestrators_host_stops_a_stick_on_another(two_hosts, t
     (docs/multihost.md); separate hosts do not share their CPUs."""
     cmd = _in(two_hosts['B'], *_experiment(tmp_path, domain_id,
                                            {n: two_hosts['A'] for n in ON_A}, *LONG,
-                                           'clock=realtime', 'rt_priority=0', *RELAXED))
+                                           'clock=realtime', 'rt_priority=0',
+                                           *NORMAL_SCHEDULING_GUARDS))
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         def recording():

@@ -27,7 +27,7 @@ from nms_nodes.graph.hardware import PHASE, Trial
 from nms_nodes.graph.roll_tracking import SAFE_STATE
 from nms_nodes.science.models import POSITION
 
-from test_estop import ESTOP, PERIOD_NS, react_parts, RELAXED, safe_tail, strings
+from test_estop import ESTOP, PERIOD_NS, react_parts, safe_tail, strings
 from test_safety import assert_no_orphans, finish
 
 pytestmark = pytest.mark.ros
@@ -38,7 +38,7 @@ HW_FILE = C.config_dir() / 'experiments' / 'hardware_perturbation.yaml'
 #: 2-CPU VM once left the arm silent for 200 ms a second into a run (the watchdog stopped
 #: it; docs/safety.md). What these tests measure is the stop path, not the scheduling.
 ONE_TEST = ('clock=realtime', 'calibration_moments_nm=[0.0]', 'calibration_hold_s=0.5',
-            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', 'rt_priority=0', *RELAXED)
+            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', 'rt_priority=0')
 #: The stop goes out this far into the test signal (it lasts 2.9 s).
 INTO_SIGNAL_S = 0.6
 

@@ -48,7 +48,8 @@ __all__ = ['StickServoNode', 'parse_estop']
 
 STICK_T = '/nms/stick/state'
 MAX_TAIL_S = 3.0       # longest safe tail on the wire; the hold settles within ~0.1 s,
-# but a publish to a stopped subscriber was seen to block for about 1 s (see docs/safety.md)
+# but a publish to a stopped subscriber blocked for about 1 s over shared memory
+# (dds_transport: shm, docs/safety.md)
 REST_SAMPLES = 5       # consecutive samples at rest that end the tail
 
 

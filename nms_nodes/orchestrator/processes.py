@@ -38,8 +38,11 @@ _WRITERS = ''.join(f"""  <data_writer profile_name="{topic}">
 # (eProsima/Fast-DDS#6535); each `nms topic echo` that joined stalled the whole graph at
 # once, and a frozen reader's port stalled its writers. rmw_fastrtps' LOCALHOST range forces
 # shared memory on, so the nodes run with the SUBNET range and this profile keeps them on
-# the loopback interface (any host's interfaces when nodes run on several hosts). A tool
-# with LOCALHOST (ros2, nms topic) still reaches them, over UDP.
+# the loopback interface. A tool with LOCALHOST (ros2, nms topic) still reaches them, over
+# UDP. With nodes on several hosts (``hosts:``) Fast DDS keeps its own transports: in the
+# network namespaces that stand for hosts in the tests, a UDP-only stick never answered
+# an e-stop client of another namespace (same kernel: Fast DDS took it for the same host
+# and tried its loopback address), and shared memory between them worked.
 _UDP = """  <transport_descriptors>
     <transport_descriptor>
       <transport_id>nms_udp</transport_id>
@@ -65,7 +68,7 @@ def fastdds_profile(transport: str = 'udp', multihost: bool = False) -> str:
     """The Fast DDS profile of an experiment's participants (``TRANSPORTS``)."""
     if transport not in TRANSPORTS:
         raise ValueError(f'dds_transport {transport!r}: not one of {TRANSPORTS}')
-    udp = _UDP.format(whitelist='' if multihost else _LOOPBACK) if transport == 'udp' else ''
+    udp = _UDP.format(whitelist=_LOOPBACK) if transport == 'udp' and not multihost else ''
     return _HEAD + udp + _WRITERS + '</profiles>\n'
 
 PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
@@ -81,7 +84,7 @@ def ros_env(domain_id: int, profile: Path | None = None, discovery: str = 'LOCAL
     own keeps LOCALHOST (and Fast DDS's transports)."""
     env = dict(os.environ)
     own = any(env.get(k) for k in PROFILE_VARS)
-    if transport == 'udp' and profile is not None and not own:
+    if transport == 'udp' and profile is not None and not own and discovery == 'LOCALHOST':
         discovery = 'SUBNET'
     env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE=discovery,
                RMW_IMPLEMENTATION='rmw_fastrtps_cpp', PYTHONUNBUFFERED='1')
