@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from nms_msgs_py import ALL_DATA_TOPICS, EXPORT_COLUMNS, export_columns, LAYOUTS
+from nms_msgs_py import (ALL_DATA_TOPICS, DISPLAY_FRAMES_TOPIC, EXPORT_COLUMNS, export_columns,
+                         LAYOUTS)
 from nms_msgs_py.cdr import multiarray_header
 from nms_msgs_py.contract import topic_by_name
 from nms_msgs_py.convert import signals_from_records
@@ -358,20 +359,26 @@ def column_units(spec=EXPORT_COLUMNS) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------------------ export
+def units_sidecar(csv: Path, units: dict) -> Path:
+    """Write ``<csv stem>.units.json`` beside an exported CSV: {column: unit}, in column
+    order (a CSV holds numbers only, which every table tool reads as numbers)."""
+    side = Path(csv).with_suffix('.units.json')
+    side.write_text(json.dumps(units, indent=1) + '\n')
+    return side
+
+
 def export(path: Path, out: Path) -> Path:
     """Write the signals of a bag to ``out`` (.npz or .csv): the export columns of the
     contract (``nms_msgs_py.EXPORT_COLUMNS``), one row per servo tick 0..N-1, SI units.
 
-    CSV: a header row of the column names, then one comment line of their units, then the
-    rows (``%.17g``: the doubles exactly)::
+    CSV: a header row of the column names, then the rows (``%.17g``: the doubles exactly),
+    numbers only, so that ``pandas.read_csv(f)``, MATLAB's ``readtable(f)``, Excel and
+    ``numpy.loadtxt(f, delimiter=',', skiprows=1)`` read every column as numbers; the units
+    go beside it, in ``<name>.units.json`` (``units_sidecar``: {column: unit} in column
+    order)::
 
         t,x_s,xd_s,m_s,...
-        # units: t [s], x_s [rad], xd_s [rad/s], m_s [Nm], ...
         0,0.0012,...
-
-    ``numpy.loadtxt(f, delimiter=',', skiprows=1)`` reads it (the units line is a comment;
-    ``skiprows=2`` works too), as do ``numpy.genfromtxt(f, delimiter=',', names=True)`` and
-    ``pandas.read_csv(f, comment='#')``.
 
     NPZ: one float64 array per column, and ``units``, a (columns, 2) string array of
     (column, unit) rows in column order: ``dict(np.load(f)['units'])['x_s'] == 'rad'``
@@ -420,12 +427,12 @@ def export(path: Path, out: Path) -> Path:
             if kind == '.npz':
                 np.savez(f, **sig, **extra, units=np.array([[c, units[c]] for c in names]))
             else:
-                head = ','.join(names) + '\n# units: ' + ', '.join(
-                    f'{c} [{units[c]}]' for c in names)
                 np.savetxt(f, np.column_stack([sig[c] for c in names]), delimiter=',',
-                           header=head, comments='', fmt='%.17g')
+                           header=','.join(names), comments='', fmt='%.17g')
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, out)
+        if kind == '.csv':
+            units_sidecar(out, {c: units[c] for c in names})
     except OSError as exc:
         raise BagError(f'{out}: cannot write: {exc.strerror or exc}')
     finally:
@@ -500,7 +507,10 @@ def _topic_records(recs, tp, m) -> dict:
     (after the last tick received, when the run stopped early)."""
     n_ticks = _int(_get(m, 'n_ticks'))
     planned = _int(_get(m, 'topics', tp.name, 'expected')) if tp is not None else None
-    if planned is None:  # the recorder's own count, else the contract's for the run
+    if tp is not None and tp.name == DISPLAY_FRAMES_TOPIC.name:
+        # one record per frame the page drew: no plan but the display's own count
+        planned = _int(_get(m, 'display', 'frames')) if planned in (None, 0) else planned
+    elif planned is None:  # the recorder's own count, else the contract's for the run
         planned = tp.records_per_run(n_ticks) if tp is not None and n_ticks is not None \
             else None
     distinct, span, dup, bad = _ticks(recs) if recs is not None else (0, 0, 0, 0)
@@ -653,6 +663,7 @@ def info(path: Path) -> str:
                          f'{_get(m, "config", "experiment", "stick")}')
         lines += _status_lines(m)
         lines += _clock_lines(m)
+        lines += _display_lines(m)
     t = s['totals']
     if s['n_data_topics']:
         planned = f' of {t["planned"]} planned' if t['planned'] is not None else ''
@@ -679,6 +690,31 @@ def info(path: Path) -> str:
         rows.append(row)
     lines.append('Topic information: ' + ('\n' + ' ' * 19).join(rows or ['(none)']))
     return '\n'.join(lines)
+
+
+def _display_lines(m: dict) -> list[str]:
+    """The subject display's frame timing (the manifest's ``display``), if it had one."""
+    d = _get(m, 'display')
+    if not isinstance(d, dict):
+        return []
+    if d.get('error'):
+        return [f'Display:           not summarised ({d["error"]})']
+    if not d.get('frames'):
+        return ['Display:           no frame reported by the page']
+
+    def pct(x):
+        return f'{100 * x:.1f} %' if isinstance(x, (int, float)) else 'n/a'
+    hz = _num(d.get('refresh_hz'))
+    lat = d.get('latency_ms') or {}
+    line = (f'Display:           {d["frames"]} frames' + (f' at {hz:.2f} Hz' if hz else '')
+            + f', {pct(d.get("dropped_fraction"))} dropped, {pct(d.get("on_time_fraction"))}'
+            ' of samples on screen within 2 frame periods'
+            + (f', latency p50 {lat["p50"]:.1f} / p95 {lat["p95"]:.1f} ms'
+               if _num(lat.get('p50')) is not None and _num(lat.get('p95')) is not None
+               else '')
+            + ('; meets the target (95 %, < 1 % dropped)' if d.get('meets_target')
+               else '; misses the target (95 %, < 1 % dropped)'))
+    return [line]
 
 
 def _status_lines(m: dict) -> list[str]:

@@ -291,8 +291,10 @@ def add_record_command(bsub: argparse._SubParsersAction) -> None:
                    'also those that appear while recording')
     p.add_argument('-o', '--output', help='the bag directory to create (default '
                    'rosbag2_<date>-<time>)')
-    p.add_argument('-d', '--duration', type=float, default=None, metavar='S',
-                   help='stop after S s (default: until Ctrl-C)')
+    # no -d: ros2 bag record's -d splits the bag (--max-bag-duration), and a user of ros2
+    # typing it would otherwise get a recording that stops
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help='stop after S s (default: until Ctrl-C); bags are not split')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS domain (default: ROS_DOMAIN_ID or 0)')
     p.set_defaults(func=_record_cmd)

@@ -92,7 +92,25 @@ def _identify(args) -> int:
     return 0
 
 
+def _estop_domain(args) -> int:
+    """--domain-id, else ROS_DOMAIN_ID, as every other command; with neither, no default:
+    an e-stop sent to domain 0 would stop nothing of an experiment on another."""
+    from nms_nodes.errors import ConfigError
+    if args.domain_id is None:
+        text = os.environ.get('ROS_DOMAIN_ID', '').strip()
+        if not text:
+            raise ConfigError("estop: no ROS domain: give --domain-id (printed when the "
+                              "experiment's graph connects) or set ROS_DOMAIN_ID")
+        if not text.isdigit():
+            raise ConfigError(f'ROS_DOMAIN_ID={text!r}: not a ROS domain (0..232)')
+        args.domain_id = int(text)
+    if not 0 <= args.domain_id <= 232:
+        raise ConfigError(f'--domain-id {args.domain_id}: not a ROS domain (0..232)')
+    return args.domain_id
+
+
 def _estop(args) -> int:
+    _estop_domain(args)
     if args.watch:
         return _estop_watch(args)
     from nms_nodes.estop import send_estop
@@ -172,22 +190,41 @@ def _joystick_watch(args) -> int:
     return 0
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version('nms_nodes')
+    except PackageNotFoundError:  # run from a source tree that was not installed
+        return 'unknown (not installed)'
+
+
 def _keys() -> str:
     from nms_nodes.config import EXPERIMENT_KEYS
     return ', '.join(k for k in EXPERIMENT_KEYS if k != 'nodes') + \
         ', nodes.<node>.<parameter>'
 
 
-def _export_columns() -> str:
-    from nms_msgs_py import EXPORT_COLUMNS
-    return ', '.join(c[0] for c in EXPORT_COLUMNS)
+def _export_columns(which: str) -> str:
+    import nms_msgs_py
+    return ', '.join(c[0] for c in getattr(nms_msgs_py, which))
+
+
+def _limb_columns() -> tuple:
+    from nms_nodes.analysis.virtual_limb import SAMPLE_COLUMNS
+    return SAMPLE_COLUMNS
 
 
 def _add_estop(sub) -> None:
     s = sub.add_parser('estop', help='emergency stop: put the stick of a running experiment '
-                       'into its safe state')
-    s.add_argument('--domain-id', type=int, required=True, help="the experiment's "
-                   'ROS_DOMAIN_ID (printed when the graph connects)')
+                       'into its safe state',
+                       description="Emergency stop: the stick servo of the experiment on the "
+                       'ROS domain given enters its safe state at once (a position hold, the '
+                       "pilot's moment ignored), brakes to rest and the run ends with the "
+                       "reason in its manifest. The request goes to the stick's local port "
+                       '(same host, no discovery) and over /nms/estop; exit 0 once a stick '
+                       'acknowledged, 1 if none answered.')
+    s.add_argument('--domain-id', type=int, default=None, help="the experiment's "
+                   'ROS_DOMAIN_ID (printed when the graph connects; default: ROS_DOMAIN_ID)')
     s.add_argument('--reason', default='experimenter',
                    help='why (recorded unchanged in the run manifest)')
     s.add_argument('--watch', action='store_true', help='stay connected; every Enter stops '
@@ -207,6 +244,7 @@ def _estop_parser() -> argparse.ArgumentParser:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
+    p.add_argument('--version', action='version', version=f'nms {_version()}')
     sub = p.add_subparsers(dest='command', required=True)
     e = sub.add_parser('experiment', help='run an experiment file through the node graph')
     e.add_argument('file', nargs='?', help='experiment YAML (default: the shipped '
@@ -273,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
                     'non-excited bins, or both (auto: noise for noise-free runs, runs with '
                     '6+ runs x periods, else pooled)')
     rt.add_argument('--criterion', choices=('spec', 'ml'), default='spec',
-                    help="fit criterion: SPEC A6's J over the describing functions (spec), "
+                    help="fit criterion (default spec): SPEC A6's J over the describing "
+                    'functions (spec), '
                     'or the likelihood of the stick responses (ml: reaches the Cramer-Rao '
                     'bound, several times tighter for some parameters)')
     rt.add_argument('--no-bias-correction', action='store_true',
@@ -303,10 +342,15 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser('bag', help='inspect and export recorded bags')
     bsub = b.add_subparsers(dest='bag_command', required=True)
     x = bsub.add_parser('export', help='signals as .npz or .csv (SI units, one row per tick)',
-                        description="Export a run's signals, one row per tick, SI units: "
-                        + _export_columns() + '. The format follows --out: .npz (arrays by '
-                        'name, a units array) or .csv (a header row, then a units comment '
-                        'line).')
+                        description="Export a run's signals, one row per tick, SI units. "
+                        'Roll tracking: ' + _export_columns('EXPORT_COLUMNS') + '. Stick '
+                        'perturbation: ' + _export_columns('HW_EXPORT_COLUMNS') + ' (and, in '
+                        'the .npz, the raw EMG emg_raw, emg_raw_t). Virtual limb: per frame '
+                        + ', '.join(_limb_columns()) + ', and a per-trial table '
+                        '(NAME_trials.csv; the .npz is the session file nms analyze reads). '
+                        'The format follows --out: .npz (arrays by name, a units array) or '
+                        '.csv (a header row, then numbers only; the units in NAME.units.json '
+                        'beside it).')
     x.add_argument('bag', help='a run directory (runNN)')
     x.add_argument('--out', required=True, help='FILE.npz or FILE.csv')
     x.set_defaults(func=_bag_export)
@@ -360,9 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     vl = asub.add_parser('virtual-limb', help='SPEC B5: learning curves, generalisation, '
                          'dynamics switches, corrective submovements, group statistics',
                          description='Study B analysis (SPEC B5) of virtual-limb session '
-                         'files (.npz, as nms bag export writes them; a directory is searched '
-                         'for *.npz). Bad sessions and voided trials are skipped with a '
-                         'reason.')
+                         'sessions: run directories (bags, as nms experiment and nms study '
+                         'write them) or .npz files (as nms bag export writes them); a '
+                         'directory is searched for both. Bad sessions and voided trials are '
+                         'skipped with a reason.')
     vl.add_argument('inputs', nargs='+', metavar='DIR_OR_FILE')
     vl.add_argument('--out', required=True, help='results.json')
     vl.add_argument('--report', help='directory for figures (PNG) and summary.md/.html')
@@ -376,10 +421,12 @@ def build_parser() -> argparse.ArgumentParser:
                          '(with its axis map), 20 lines a second, until Ctrl-C')
     jw.add_argument('device', nargs='?', default='', help="'' the first, an index, part of "
                     'the name, or the GUID')
-    jw.add_argument('--axis', type=int, default=0)
-    jw.add_argument('--gain', type=float, default=5.0)
-    jw.add_argument('--dead-band', type=float, default=0.05)
-    jw.add_argument('--invert', action='store_true')
+    jw.add_argument('--axis', type=int, default=0, help='SDL axis index (default 0)')
+    jw.add_argument('--gain', type=float, default=5.0, help='output at full deflection: Nm '
+                    'in moment mode, rad in position mode (default 5)')
+    jw.add_argument('--dead-band', type=float, default=0.05, help='fraction of the '
+                    'deflection read as 0 (default 0.05)')
+    jw.add_argument('--invert', action='store_true', help='reverse the axis')
     jw.add_argument('--seconds', type=float, default=0.0, help='stop after this long (0: '
                     'never)')
     jw.set_defaults(func=_joystick_watch)

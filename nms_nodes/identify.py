@@ -168,9 +168,12 @@ def excitation_problems(model: Model) -> list[str]:
     return out
 
 
-def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
+def load_runs(bags: list[Path], skipped: list | None = None
+              ) -> dict[str, list[tuple[Path, dict, dict]]]:
     """Group runs by configuration: {key: [(bag, manifest, window)]}, window the signals of
-    each whole period of the measurement (``_window``).
+    each whole period of the measurement (``_window``). An aborted run (an e-stop, a
+    fault) is left out with its reason in ``skipped`` ({bag, reason}) when that list is
+    given, as ``nms identify hardware`` does; else it is refused.
 
     Manifests are checked first (a bad run fails before any bag is read); the bags are then
     read in parallel processes: reading is Python-bound and dominates the analysis time.
@@ -186,10 +189,14 @@ def load_runs(bags: list[Path]) -> dict[str, list[tuple[Path, dict, dict]]]:
             raise IdentificationError(f'{bag}: experiment {m.get("experiment")!r} is not '
                                       f'roll_tracking')
         if m.get('aborted'):
-            raise IdentificationError(f'{bag}: run was aborted ('
-                                      f'{str(m["aborted"]).splitlines()[0]})')
+            why = f'{bag}: run was aborted ({str(m["aborted"]).splitlines()[0]})'
+            if skipped is None:
+                raise IdentificationError(why)
+            skipped.append({'bag': str(bag), 'reason': why})
+            continue
         _plan(bag, m)  # every check that needs no signals
         mans.append(m)
+    bags = [b for b in bags if str(b) not in {s['bag'] for s in skipped or ()}]
     if len(bags) > 1:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing
@@ -643,13 +650,21 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
     free = check_free(free)
     if hardware is not None and not Path(hardware).is_file():
         raise IdentificationError(f'{hardware}: no such file (--hardware)')
-    groups = load_runs(find_bags(paths))
+    skipped: list = []
+    groups = load_runs(find_bags(paths), skipped)
+    if not groups:
+        raise IdentificationError('no run to identify: ' + (
+            skipped[0]['reason'] + (f' (and {len(skipped) - 1} more)' if len(skipped) > 1
+                                    else '') if skipped else 'no bag given'))
     results = []
     for runs in groups.values():
         res = identify(runs, free=free, subject_file=subject_file,
                        bias_correction=bias_correction, variance=variance,
                        criterion=criterion, hardware=hardware)
+        res['skipped'] = skipped  # left out of every configuration, with the reason
         results.append(res)
+    for sk in skipped:
+        echo(f'skipped: {sk["reason"]}')
     labels = [label(r) for r in results]
     for r, lab in zip(results, labels):
         if labels.count(lab) > 1:  # same subject and stick, other settings (lever, rate...)

@@ -408,12 +408,14 @@ def _record_csv_row(layout, rec) -> str:
 
 # --- shared options ---------------------------------------------------------------------------
 
-def _common(p: argparse.ArgumentParser, spin: bool = False, hidden: bool = False) -> None:
+def _common(p: argparse.ArgumentParser, spin: bool = False, hidden: bool = False,
+            timeout: bool = True) -> None:
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS domain (default: ROS_DOMAIN_ID or 0)')
-    p.add_argument('--timeout', type=float, default=DEFAULT_TIMEOUT,
-                   help='longest wait for discovery of the node, topic or service named '
-                   f'(s, default {DEFAULT_TIMEOUT:g})')
+    if timeout:  # a list looks at the graph for --spin-time and names nothing to wait for
+        p.add_argument('--timeout', type=float, default=DEFAULT_TIMEOUT,
+                       help='longest wait for discovery of the node, topic or service named '
+                       f'(s, default {DEFAULT_TIMEOUT:g})')
     if spin:
         p.add_argument('--spin-time', type=float, default=DEFAULT_SPIN_TIME,
                        help='how long to look at the graph before answering: discovery of '
@@ -691,25 +693,34 @@ def _best_effort(depth: int = 1000):
 
 
 def _topic_hz(args) -> int:
+    """ros2 topic hz's report, from the time each message reached this process's DDS
+    reader (its ``received_timestamp``), not the time the executor got round to it: a
+    callback served late, then a backlog at once, read as 706 Hz for a 500 Hz topic. With
+    ``--window N`` the first report waits until N intervals are in; by default it comes
+    after a second, as ros2's does."""
     from collections import deque
+    window = args.window or 10000
     with GraphSession(args.domain_id) as g:
         name = _absolute(args.topic)
         cls = message_type(g.find_publishers(name, args.timeout)[0])
-        deltas: deque = deque(maxlen=args.window)
+        deltas: deque = deque(maxlen=window)
         last: list = []
         stream = _Stream(args)
 
-        def callback(_raw):
-            now = time.monotonic_ns()
+        def callback(_raw, info):
+            now = info.get('received_timestamp') or time.time_ns()
             if last:
-                deltas.append((now - last[0]) * 1e-9)
-                last[0] = now
+                if now > last[0]:  # a reordered stamp (another reader thread) is skipped
+                    deltas.append((now - last[0]) * 1e-9)
+                    last[0] = now
             else:
                 last.append(now)
             stream.n += 1
         printed = [0]
 
         def report():
+            if args.window is not None and len(deltas) < window:
+                return  # the window asked for is not full yet
             if stream.n != printed[0] and (line := _hz_line(list(deltas))):
                 printed[0] = stream.n
                 _out(line)
@@ -977,7 +988,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     n = sub.add_parser('node', help='nodes of a running ROS 2 graph (as ros2 node)')
     ns = n.add_subparsers(dest='node_command', required=True)
     p = ns.add_parser('list', help='names of the nodes')
-    _common(p, spin=True, hidden=True)
+    _common(p, spin=True, hidden=True, timeout=False)
     p.add_argument('-c', '--count-nodes', action='store_true', help='only their number')
     p.set_defaults(func=_command(_node_list))
     p = ns.add_parser('info', help="a node's subscribers, publishers, services and actions")
@@ -988,7 +999,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser('topic', help='topics of a running ROS 2 graph (as ros2 topic)')
     ts = t.add_subparsers(dest='topic_command', required=True)
     p = ts.add_parser('list', help='names of the topics')
-    _common(p, spin=True, hidden=True)
+    _common(p, spin=True, hidden=True, timeout=False)
     p.add_argument('-t', '--show-types', action='store_true', help='with their types')
     p.add_argument('-c', '--count-topics', action='store_true', help='only their number')
     p.add_argument('-v', '--verbose', action='store_true',
@@ -1016,8 +1027,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p = ts.add_parser('hz', help='rate of a topic (arrival times at this process)')
     p.add_argument('topic')
     _common(p)
-    p.add_argument('-w', '--window', type=_positive(int), default=10000,
-                   help='messages averaged over (default 10000)')
+    p.add_argument('-w', '--window', type=_positive(int), default=None,
+                   help='intervals averaged over; the first report waits until they are '
+                   'in (default: 10000, a report a second from the first second on)')
     p.add_argument('--duration', type=_positive(float),
                    help='stop after this many seconds (default: until Ctrl-C)')
     p.set_defaults(func=_command(_topic_hz))
@@ -1072,7 +1084,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser('service', help='services of a running ROS 2 graph (as ros2 service)')
     ss = s.add_subparsers(dest='service_command', required=True)
     p = ss.add_parser('list', help='names of the services')
-    _common(p, spin=True, hidden=True)
+    _common(p, spin=True, hidden=True, timeout=False)
     p.add_argument('-t', '--show-types', action='store_true', help='with their types')
     p.add_argument('-c', '--count-services', action='store_true', help='only their number')
     p.set_defaults(func=_command(_service_list))

@@ -429,15 +429,21 @@ def test_exports_carry_units(tmp_path):
     csv = B.export(bag, tmp_path / 's.csv')
     lines = csv.read_text().splitlines()
     assert lines[0] == ','.join(names)
-    assert lines[1] == '# units: ' + ', '.join(f'{c} [{units[c]}]' for c in names)
+    # numbers only below the header: a plain table tool reads every column as numbers
+    assert all(not ln.startswith('#') for ln in lines[1:])
+    side = json.loads(csv.with_suffix('.units.json').read_text())
+    assert side == units and list(side) == names
     sig = B.signals(bag)
     n = len(recs['/nms/arm/state'])  # the shortest topic
-    for skip in (1, 2):
-        a = np.loadtxt(csv, delimiter=',', skiprows=skip)
-        assert a.shape == (n, len(names))
-        np.testing.assert_array_equal(a, np.column_stack([sig[c] for c in names]))
+    a = np.loadtxt(csv, delimiter=',', skiprows=1)
+    assert a.shape == (n, len(names))
+    np.testing.assert_array_equal(a, np.column_stack([sig[c] for c in names]))
     g = np.genfromtxt(csv, delimiter=',', names=True)
     assert list(g.dtype.names) == names and len(g) == n
+    import pandas as pd
+    df = pd.read_csv(csv)  # the README's one line
+    assert list(df.columns) == names and all(df[c].dtype.kind == 'f' or df[c].dtype.kind == 'i'
+                                             for c in names)
     z = np.load(B.export(bag, tmp_path / 's.npz'))
     assert sorted(z.files) == sorted(names + ['units'])
     assert dict(z['units']) == units and [c for c, _ in z['units']] == names

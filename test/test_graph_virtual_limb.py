@@ -149,7 +149,11 @@ def test_a_session_bag_is_the_analysis_session_and_exports(session, tmp_path):
     res = nms('bag', 'export', str(session), '--out', str(tmp_path / 's.csv'))
     assert res.returncode == 0, res.stderr
     head = (tmp_path / 's.csv').read_text().splitlines()[:2]
-    assert head[0].split(',') == list(SAMPLE_COLUMNS) and head[1].startswith('# units')
+    assert head[0].split(',') == list(SAMPLE_COLUMNS) and not head[1].startswith('#')
+    import json
+    units = json.loads((tmp_path / 's.units.json').read_text())
+    assert list(units) == list(SAMPLE_COLUMNS) and units['theta'] == 'rad'
+    assert list(json.loads((tmp_path / 's_trials.units.json').read_text()))[0] == 'index'
     assert (tmp_path / 's_trials.csv').read_text().startswith('index,block,trial')
     res = nms('bag', 'export', str(session), '--out', str(tmp_path / 's.npz'))
     assert res.returncode == 0, res.stderr

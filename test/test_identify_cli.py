@@ -270,6 +270,25 @@ def test_the_tiny_run_identifies(tiny_run, tmp_path, capsys):
         'periods_per_run'] == [1]
 
 
+def test_an_aborted_run_is_skipped_with_its_reason(tiny_run, tmp_path, capsys):
+    """An experiment directory with one e-stopped run: the others are identified, the
+    aborted one is named with its reason and counted (as nms identify hardware does)."""
+    import shutil
+    exp = tmp_path / 'exp'
+    shutil.copytree(tiny_run, exp / 'run01')
+    stopped = _edited(tmp_path, tiny_run, _set('emergency stop: experimenter', 'aborted'))
+    shutil.copytree(stopped, exp / 'run02')
+    code, stdout, stderr = nms(capsys, 'identify', 'roll-tracking', exp, '--out',
+                               tmp_path / 'r.json')
+    assert code == 0, stderr
+    assert f'skipped: {exp / "run02"}: run was aborted (emergency stop: experimenter)' \
+        in stdout
+    res = json.loads((tmp_path / 'r.json').read_text())
+    assert res['n_runs'] == 1 and res['bags'] == [str(exp / 'run01')]
+    assert res['skipped'] == [{'bag': str(exp / 'run02'), 'reason': f'{exp / "run02"}: run '
+                               'was aborted (emergency stop: experimenter)'}]
+
+
 @pytest.mark.parametrize('edit, args, words', [
     (_drop('config'), (), 'manifest.json has no config'),
     (_drop('config', 'node_parameters', 'stick_servo', 'i1_k'), (), 'i1_k'),

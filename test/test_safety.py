@@ -337,11 +337,15 @@ def test_a_second_experiment_on_the_same_domain_is_refused(tmp_path, domain_id):
     refusal, and domain_id=-1 picks a free domain.)"""
     first = start(tmp_path / 'a', domain_id, 'runs=1', 'run_in_s=0.5', 'measure_s=20.0')
     wait_for(lambda: running(tmp_path / 'a', first), 60, 'the first run to start')
+    t0 = time.monotonic()
     second = start(tmp_path / 'b', domain_id, 'runs=1', 'run_in_s=0.5', 'measure_s=2.0')
     rc, err = finish(second, 120)
+    took = time.monotonic() - t0
     errors = [ln for ln in err.splitlines() if not ln.startswith('warning: ')]
-    assert rc == 1 and len(errors) == 1, err
+    # refused as bad input, before anything starts: no node, no log, no waiting for a graph
+    assert rc == 2 and len(errors) == 1, err
     assert f'another experiment runs on ROS domain {domain_id}' in errors[0]
+    assert not list((tmp_path / 'b').glob('logs/*.log')) and took < 10, took
     finish(first, 300)
     for node in ('stick_servo', 'arm_plant', 'recorder'):
         log = (tmp_path / 'a' / 'logs' / f'{node}.log').read_text()

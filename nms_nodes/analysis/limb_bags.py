@@ -136,9 +136,11 @@ def session_from_records(recs: dict, *, group: str | None, subject: str,
 def export_session(path, out: Path) -> Path:
     """``nms bag export`` of a virtual-limb bag: ``.npz`` -> the session file the analysis
     reads (:class:`SessionData`); ``.csv`` -> the per-frame samples at ``out`` and the
-    per-attempt table beside it (``<name>_trials.csv``), a header row, then one comment line
-    of units. SI units (rad, rad/s, N, m, m/s, s)."""
+    per-attempt table beside it (``<name>_trials.csv``), a header row, then the rows; the
+    units of each in ``<name>.units.json`` (``nms_nodes.bag.units_sidecar``). SI units
+    (rad, rad/s, N, m, m/s, s)."""
     from nms_nodes.analysis.virtual_limb import SAMPLE_UNITS, TRIAL_UNITS
+    from nms_nodes.bag import units_sidecar
     out = Path(out)
     data = session_from_bag(path)
     if out.suffix.lower() == '.npz':
@@ -147,11 +149,11 @@ def export_session(path, out: Path) -> Path:
             (SAMPLE_COLUMNS, SAMPLE_UNITS, data.samples, out),
             (TRIAL_COLUMNS, TRIAL_UNITS, data.trials, out.with_name(f'{out.stem}_trials.csv'))):
         with open(dest, 'w') as f:
-            f.write(','.join(cols) + '\n# units: '
-                    + ', '.join(f'{c} [{units[c]}]' for c in cols) + '\n')
+            f.write(','.join(cols) + '\n')
             n = len(table[cols[0]])
             for i in range(n):
                 f.write(','.join(_cell(table[c][i]) for c in cols) + '\n')
+        units_sidecar(dest, {c: units[c] for c in cols})
     return out
 
 

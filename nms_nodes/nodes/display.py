@@ -204,6 +204,11 @@ class DisplayNode(StatusReporter, Node):
 
         def cb(raw: bytes):
             arrival = time.time()
+            # a flood of samples can hold the executor's timers back for seconds (as in a
+            # core node): the display also reports from its data path, so supervision
+            # sees it alive
+            if time.monotonic() - self._last_status > HEARTBEAT_S:
+                self._heartbeat()
             if self.fox is not None:
                 self.fox.log(name, raw)
             # the plots keep 30 points a second: a record 1/60 s after the last is enough

@@ -168,6 +168,7 @@ class Orchestrator:
     # --------------------------------------------------------------- life cycle
     def run(self) -> list[Path]:
         check_out_dir(self.out)
+        self._check_domain_free()
         v = self.exp.values
         if v['experiment'] == 'roll_tracking' and not v['replay'] and not v['person']:
             from nms_nodes.design import identifiability_problems
@@ -228,6 +229,20 @@ class Orchestrator:
                 signal.signal(sig, handler)
         finalise_manifests(bags, self.procs)
         return bags
+
+    def _check_domain_free(self):
+        """Refuse, before anything starts (exit 2), a domain on which another experiment's
+        stick servo runs on this host: it holds the domain's local e-stop port. (One on
+        another host, or a graph without a stick, is found once the graph is up.)"""
+        import socket
+        domain = self.exp.values['domain_id']
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+            try:
+                sock.bind(estop_socket(domain))
+            except OSError:
+                raise ConfigError(f'domain_id={domain}: another experiment runs on ROS '
+                                  f'domain {domain} (its stick servo holds the local e-stop '
+                                  f'port): choose another domain_id, or -1') from None
 
     def _start_ros(self):
         import rclpy

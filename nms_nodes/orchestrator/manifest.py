@@ -103,7 +103,9 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
                     'not_started': list(exp.graph.person_role.replaces),
                     'truth_known': False} if v['person'] else None),
     }
-    if DISPLAY_FRAMES_TOPIC.name in topics:
+    # from the bag, whenever the graph had a display: a run that the display's silence
+    # ended has no recorder report of the topic, but its frames are recorded
+    if DISPLAY_FRAMES_TOPIC.name in topics or 'display' in procs:
         manifest['display'] = display_summary(bag)
     bag.mkdir(parents=True, exist_ok=True)
     with open(bag / 'manifest.json', 'w') as f:
