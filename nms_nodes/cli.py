@@ -198,6 +198,13 @@ def _version() -> str:
         return 'unknown (not installed)'
 
 
+def _joystick_virtual(args) -> int:
+    from nms_nodes.joystick_drive import run_virtual
+    return run_virtual(args.port, axis=args.axis, signal=args.signal,
+                       amplitude=args.amplitude, frequency_hz=args.frequency_hz,
+                       seconds=args.seconds, step=args.step)
+
+
 def _keys() -> str:
     from nms_nodes.config import EXPERIMENT_KEYS
     return ', '.join(k for k in EXPERIMENT_KEYS if k != 'nodes') + \
@@ -430,17 +437,108 @@ def build_parser() -> argparse.ArgumentParser:
     jw.add_argument('--seconds', type=float, default=0.0, help='stop after this long (0: '
                     'never)')
     jw.set_defaults(func=_joystick_watch)
+    jv = jsub.add_parser('virtual', help="drive the virtual joystick of a person's set-up "
+                         '(nodes.joystick.device=virtual) from the keyboard or a signal',
+                         description='Send the deflection of the virtual joystick that a '
+                         "person's experiment attaches with nodes.joystick.device=virtual, "
+                         '100 times a second: from the keyboard (left/right arrows or a/d '
+                         'step it, 0-9 set it, - flips it, space centres it, q quits) or '
+                         'from a test signal (--signal). Try a set-up without a device: '
+                         'nms experiment config/experiments/roll_tracking_person.yaml --out '
+                         'DIR --set nodes.joystick.device=virtual, then this in a second '
+                         'terminal.')
+    jv.add_argument('--port', type=int, default=47611, help='the feed port, '
+                    'nodes.joystick.virtual_port (default 47611)')
+    jv.add_argument('--axis', type=int, default=0, help='the axis to move, '
+                    'nodes.joystick.axis (default 0)')
+    jv.add_argument('--signal', choices=('sine', 'square', 'triangle'),
+                    help='a test signal instead of the keyboard')
+    jv.add_argument('--amplitude', type=float, default=0.5, help='of the signal, in full '
+                    'deflections (default 0.5)')
+    jv.add_argument('--frequency-hz', type=float, default=0.2, help='of the signal '
+                    '(default 0.2)')
+    jv.add_argument('--step', type=float, default=0.1, help='of an arrow key, in full '
+                    'deflections (default 0.1)')
+    jv.add_argument('--seconds', type=float, default=0.0, help='stop after this long (0: '
+                    'never)')
+    jv.set_defaults(func=_joystick_virtual)
     from nms_nodes.ros_cli import add_commands
     add_commands(sub)  # node, topic, param, service: the ros2 command line's
+    _add_daemon(sub)
     return p
+
+
+def _ros_parser() -> argparse.ArgumentParser:
+    """The node/topic/param/service commands alone: a command the graph daemon answers
+    starts in a fraction of a second (no numpy, no config, no rclpy in this process)."""
+    from nms_nodes.ros_cli import add_commands
+    p = argparse.ArgumentParser(prog='nms', description=__doc__.splitlines()[0])
+    add_commands(p.add_subparsers(dest='command', required=True))
+    return p
+
+
+def _via_daemon(args, argv) -> int:
+    """Run a graph command in the graph daemon of its domain (started if none runs)."""
+    from nms_nodes import ros_daemon
+    from nms_nodes.errors import NmsError
+    from nms_nodes.ros_cli import resolve_domain
+    domain = resolve_domain(args.domain_id)
+    try:
+        ans = ros_daemon.request(domain, [*argv, '--domain-id', str(domain)])
+    except (OSError, ValueError) as exc:
+        raise NmsError(f'the graph daemon of ROS domain {domain} did not answer ({exc}); '
+                       f'nms daemon stop --domain-id {domain}, or --no-daemon') from None
+    sys.stdout.write(ans['stdout'])
+    sys.stderr.write(ans['stderr'])
+    return int(ans['code'])
+
+
+def _daemon(args) -> int:
+    from nms_nodes import ros_daemon
+    from nms_nodes.ros_cli import resolve_domain
+    domain = resolve_domain(args.domain_id)
+    if args.daemon_command == 'start':
+        st = ros_daemon.start(domain)
+        print(f'graph daemon of ROS domain {domain} running (pid {st["pid"]})')
+    elif args.daemon_command == 'stop':
+        was = ros_daemon.stop(domain)
+        print(f'graph daemon of ROS domain {domain} ' + ('stopped' if was else 'not running'))
+    else:
+        st = ros_daemon.status(domain)
+        print(f'graph daemon of ROS domain {domain}: ' + (
+            f'running (pid {st["pid"]}, up {st["up_s"]:.0f} s, {st["requests"]} requests)'
+            if st else 'not running'))
+    return 0
+
+
+def _add_daemon(sub) -> None:
+    d = sub.add_parser('daemon', help='the graph daemon that nms node|topic|param|service '
+                       'answer from (as ros2 daemon)',
+                       description='One DDS participant per ROS domain that stays joined: '
+                       'the graph commands answer from a graph already discovered, in well '
+                       'under a second, instead of each joining the graph and looking for '
+                       '3.5 s. The first such command starts it; it leaves after two hours '
+                       'without a request.')
+    dsub = d.add_subparsers(dest='daemon_command', required=True)
+    for name, what in (('start', 'start it (if none runs)'), ('stop', 'stop it'),
+                       ('status', 'whether it runs')):
+        x = dsub.add_parser(name, help=what)
+        x.add_argument('--domain-id', type=int, default=None,
+                       help='ROS domain (default: ROS_DOMAIN_ID or 0)')
+        x.set_defaults(func=_daemon)
 
 
 def main(argv=None) -> int:
     from nms_nodes.errors import NmsError
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = _estop_parser() if argv[:1] == ['estop'] else build_parser()
+    from nms_nodes.ros_daemon import DAEMON_COMMANDS
+    graph = tuple(argv[:2]) in DAEMON_COMMANDS
+    parser = _estop_parser() if argv[:1] == ['estop'] else _ros_parser() if graph \
+        else build_parser()
     args = parser.parse_args(argv)
     try:
+        if graph and not args.no_daemon and os.environ.get('NMS_DAEMON', '1') != '0':
+            return _via_daemon(args, argv)
         return args.func(args)
     except NmsError as exc:  # exit 2: bad input, nothing run; 1: a run failed (bag closed)
         print(f'nms: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}',

@@ -587,31 +587,39 @@ def write_report(result: dict, out: Path) -> list[Path]:
                      '' if true is None else _z(p['value'], true, p['sd'], '{:+.2f}'),
                      f'{p["cramer_rao_sd"]:.2g}' if 'cramer_rao_sd' in p else ''))
     st = result['stability']
-    md = [f'# Roll-tracking identification: {label(result)}', '',
-          f'{result["n_runs"]} runs; free parameters {", ".join(result["method"]["free"])}; '
-          f'criterion {result["method"]["criterion"]} ({result["method"]["criterion_text"]}); '
-          f'J = {result["J"]:.1f} over {result["n_residuals"]} residuals.', '',
+    verdict = 'stable' if st['stable'] else 'UNSTABLE'
+    head = (f'{result["n_runs"]} runs; free parameters {", ".join(result["method"]["free"])}; '
+            f'criterion {result["method"]["criterion"]} ({result["method"]["criterion_text"]}); '
+            f'J = {result["J"]:.1f} over {result["n_residuals"]} residuals.')
+    loop = (f'Closed loop with the fitted values: {verdict} (largest real part of the roots '
+            f'{st["max_real_part"]:.3f} 1/s).')
+    # one list for both pages: what the terminal says, the html says too
+    items = ([('Fixed (hardware) values', _hardware_text(result)),
+              ('Fit', _starts_text(result))]
+             + ([('Cramer-Rao sd', 'the bound at the true values for these runs (the least '
+                  'sd any unbiased estimator can have)')]
+                if any('cramer_rao_sd' in q for q in result['parameters'].values()) else [])
+             + [('Note', n) for n in result.get('notes', [])]
+             + [('Warning', w) for w in result.get('warnings', [])]
+             + [('Skipped', k['reason']) for k in result.get('skipped', [])])
+    md = [f'# Roll-tracking identification: {label(result)}', '', head, '',
           '| parameter | estimate | sd | true | (est - true)/sd | Cramer-Rao sd |',
           '|---|---|---|---|---|---|']
     md += [f'| {" | ".join(r)} |' for r in rows]
-    verdict = 'stable' if st['stable'] else 'UNSTABLE'
-    md += ['', f'Closed loop with the fitted values: **{verdict}**'
-           f' (largest real part of the roots {st["max_real_part"]:.3f} 1/s).', '']
-    md += [f'- Fixed (hardware) values: {_hardware_text(result)}',
-           f'- {_starts_text(result)}', '']
-    md += [f'- Note: {n}' for n in result.get('notes', [])]
-    md += [f'- Warning: {w}' for w in result.get('warnings', [])]
+    md += ['', loop.replace(verdict, f'**{verdict}**', 1), '']
+    md += [f'- {k}: {v}' for k, v in items]
     md += ['', '![Bode plots](bode.png)', '']
     (out / 'summary.md').write_text('\n'.join(md))
     tr = ''.join('<tr>' + ''.join(f'<td>{html.escape(c)}</td>' for c in r) + '</tr>'
                  for r in rows)
+    li = ''.join(f'<li><b>{html.escape(k)}:</b> {html.escape(v)}</li>' for k, v in items)
     (out / 'summary.html').write_text(
         f'<!doctype html><meta charset="utf-8"><title>{html.escape(label(result))}</title>'
         f'<h1>Roll-tracking identification: {html.escape(label(result))}</h1>'
-        f'<p>{result["n_runs"]} runs, J = {result["J"]:.1f}; closed loop '
-        f'{"stable" if st["stable"] else "UNSTABLE"}.</p><table border="1" cellpadding="4">'
+        f'<p>{html.escape(head)}</p><table border="1" cellpadding="4">'
         f'<tr><th>parameter</th><th>estimate</th><th>sd</th><th>true</th>'
         f'<th>(est-true)/sd</th><th>Cramer-Rao sd</th></tr>{tr}</table>'
+        f'<p>{html.escape(loop)}</p><ul>{li}</ul>'
         f'<p><img src="bode.png" width="900"></p>')
     return [png, out / 'summary.md', out / 'summary.html']
 

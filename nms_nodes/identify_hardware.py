@@ -555,9 +555,14 @@ def write_report(result: dict, out: Path) -> list[Path]:
             f = np.array([r[0] for r in rows])
             mu = np.array([r[1]['mean'] for r in rows])
             sg = np.array([r[1]['sigma'] if r[1]['sigma'] is not None else np.nan
-                           for r in rows])
-            ax.errorbar(f, mu, yerr=np.nan_to_num(sg), fmt='o-', ms=4, capsize=3,
-                        label=name)
+                           for r in rows], float)
+            # discrete offsets: markers, no joining line; a bar only where sigma exists
+            # (two or more recordings at that offset)
+            (line,) = ax.plot(f, mu, 'o', ms=4, label=name)
+            has = np.isfinite(sg)
+            if has.any():
+                ax.errorbar(f[has], mu[has], yerr=sg[has], fmt='none', capsize=3,
+                            color=line.get_color())
             truth = (s.get('subject_file_values') or {}).get(p)
             if truth is not None:
                 ax.axhline(truth, ls=':', lw=0.8, color=ax.lines[-1].get_color())
@@ -566,8 +571,8 @@ def write_report(result: dict, out: Path) -> list[Path]:
     for ax in axes[1]:
         ax.set_xlabel('offset force (N)')
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle('Hardware per offset force: mean +- 1 sigma over accepted recordings '
-                 '(dotted: the subject file)')
+    fig.suptitle('Hardware per offset force: mean over accepted recordings, +- 1 sigma '
+                 'where 2 or more (dotted: the subject file)')
     fig.tight_layout()
     png = out / 'by_offset.png'
     fig.savefig(png, dpi=110)
@@ -579,7 +584,7 @@ def write_report(result: dict, out: Path) -> list[Path]:
     for name, s in result['subjects'].items():
         md += [f'## {name}', '',
                f'{s["n_accepted"]} accepted, {s["n_rejected"]} rejected (a negative '
-               f'physical value), {s["n_skipped"]} skipped; fixed {s["fixed"]}.', '',
+               f'physical value), {s["n_skipped"]} skipped; fixed {_fixed_text(s)}.', '',
                '| parameter | mean | sigma (n-1) | Cramer-Rao sd (rms) | n | subject file |',
                '|---|---|---|---|---|---|']
         for p in TABLE_PARAMS:
@@ -599,6 +604,16 @@ def write_report(result: dict, out: Path) -> list[Path]:
     md += ['![per offset force](by_offset.png)', '']
     (out / 'summary.md').write_text('\n'.join(md))
     return [png, out / 'summary.md']
+
+
+def _fixed_text(s: dict) -> str:
+    """The fixed values of a subject, as a person reads them (K_e 30 Nm/rad, ...)."""
+    from nms_nodes.science.hardware_id import UNITS
+    fixed = s.get('fixed') or {}
+    if not fixed:
+        return 'none known'
+    return ', '.join(f'{k} {v:g}' + (f' {UNITS[k]}' if k in UNITS else '')
+                     for k, v in fixed.items())
 
 
 def _g(x) -> str:

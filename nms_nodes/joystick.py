@@ -336,6 +336,11 @@ def send_virtual(port: int, axes: dict[int, float] | list[float], buttons: int =
 
 # --- devices ---------------------------------------------------------------------------------
 
+#: How to go on without a device (the end of the one line that says there is none).
+TRY_VIRTUAL = ('; to try without one: --set nodes.joystick.device=virtual, then nms joystick '
+               'virtual in a second terminal (docs/person.md)')
+
+
 def _select(sdl, device: str) -> int:
     """The device index that the device string names (see :func:`open_device`)."""
     found = _joysticks(sdl)
@@ -343,17 +348,19 @@ def _select(sdl, device: str) -> int:
     if key in ('', 'first'):
         if not found:
             raise DeviceError(f'joystick device {device!r}: no joystick connected '
-                              f'(SDL sees none)')
+                              f'(SDL sees none){TRY_VIRTUAL}')
         return 0
     hits = [f for f in found if f[2].lower() == key]  # a GUID first: it may be all digits
     if not hits and key.isdecimal():
         i = int(key)
         if i >= len(found):
-            raise DeviceError(f'joystick device {device!r}: not found ({_inventory(found)})')
+            raise DeviceError(f'joystick device {device!r}: not found ({_inventory(found)})'
+                              + (TRY_VIRTUAL if not found else ''))
         return i
     hits = hits or [f for f in found if key in f[1].lower()]
     if not hits:
-        raise DeviceError(f'joystick device {device!r}: not found ({_inventory(found)})')
+        raise DeviceError(f'joystick device {device!r}: not found ({_inventory(found)})'
+                          + (TRY_VIRTUAL if not found else ''))
     if len(hits) > 1:
         raise DeviceError(f'joystick device {device!r}: matches {len(hits)} joysticks ('
                           + ', '.join(f'{i} {nm!r}' for i, nm, _ in hits)

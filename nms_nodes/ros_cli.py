@@ -3,17 +3,20 @@ for any running ROS 2 graph on a chosen domain.
 
 The commands and their output follow ros2cli's (``ros2 topic hz`` prints ``average rate:
 500.012`` and ``min: ... max: ... std dev: ... window: ...``, ``ros2 param get`` prints
-``Double value is: 500.0``, ...). Differences, all because there is no ``ros2`` daemon that
-keeps a discovered graph:
+``Double value is: 500.0``, ...). As ros2's, the lists, infos and parameter calls are
+answered by a graph daemon (``nms_nodes.ros_daemon``: one participant per domain that stays
+joined, started by the first such command, ``nms daemon stop`` ends it), in well under a
+second. With ``--no-daemon`` (or ``NMS_DAEMON=0``), and for the streams:
 
-- every command starts its own DDS participant (a hidden node ``_nms_cli_<pid>``) on
+- the command starts its own DDS participant (a hidden node ``_nms_cli_<pid>``) on
   ``--domain-id`` (default ``ROS_DOMAIN_ID`` or 0), with ``ROS_AUTOMATIC_DISCOVERY_RANGE=
   LOCALHOST`` unless the environment sets it;
 - discovery of the other participants is spread over up to about 3 s on these machines
   (0.25 s or 2.3 s each): listings (``node list``, ``topic list``, ``service list``, ``topic
-  info``) look for ``--spin-time`` (3.5 s) before they answer; a command about one node, topic
-  or service goes on as soon as it is seen and gives up after ``--timeout`` (5 s) with one
-  line saying what was not found;
+  info``) look for ``--spin-time`` (3.5 s, counted from the participant's start: the
+  daemon's is long past) before they answer; a command about one node, topic or service
+  goes on as soon as it is seen and gives up after ``--timeout`` (5 s) with one line saying
+  what was not found;
 - streaming commands (``echo``, ``hz``, ``bw``) run until Ctrl-C, or for ``--duration`` s
   or (``echo``) ``--times`` messages; ``echo --once`` and ``--times`` give up once the topic
   has had no publisher for ``--timeout`` s.
@@ -29,6 +32,7 @@ contract: one YAML document per record (units as comments, so that the output st
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import math
 import os
@@ -49,6 +53,39 @@ TRUNCATE = 128            # array elements shown by echo, as ros2 echo's --trunc
 
 # --- the participant ----------------------------------------------------------------------
 
+def resolve_domain(domain_id: int | None) -> int:
+    """``--domain-id``, else ``ROS_DOMAIN_ID``, else 0; one line if it is no ROS domain."""
+    if domain_id is None:
+        text = os.environ.get('ROS_DOMAIN_ID', '').strip() or '0'
+        if not text.isdigit() or not 0 <= int(text) <= 232:
+            raise ConfigError(f'ROS_DOMAIN_ID={text!r}: not a ROS domain (0..232)')
+        domain_id = int(text)
+    if not 0 <= domain_id <= 232:
+        raise ConfigError(f'--domain-id {domain_id}: not a ROS domain (0..232)')
+    return domain_id
+
+
+_SHARED: list = []  # the graph daemon's session, while it runs a command (ros_daemon)
+
+
+@contextlib.contextmanager
+def shared_session(session):
+    """Within: commands on ``session``'s domain use it instead of a participant of their
+    own (the graph daemon)."""
+    _SHARED.append(session)
+    try:
+        yield session
+    finally:
+        _SHARED.pop()
+
+
+def _session(domain_id: int | None):
+    """The session a command runs on: the daemon's, else a new one (closed after)."""
+    if _SHARED and _SHARED[-1].domain_id == resolve_domain(domain_id):
+        return contextlib.nullcontext(_SHARED[-1])
+    return GraphSession(domain_id)
+
+
 class GraphSession:
     """A hidden rclpy node on ``domain_id`` with its own context and executor.
 
@@ -58,14 +95,8 @@ class GraphSession:
         ROS domain (0..232).
     """
 
-    def __init__(self, domain_id: int | None = None):
-        if domain_id is None:
-            text = os.environ.get('ROS_DOMAIN_ID', '').strip() or '0'
-            if not text.isdigit() or not 0 <= int(text) <= 232:
-                raise ConfigError(f'ROS_DOMAIN_ID={text!r}: not a ROS domain (0..232)')
-            domain_id = int(text)
-        if not 0 <= domain_id <= 232:
-            raise ConfigError(f'--domain-id {domain_id}: not a ROS domain (0..232)')
+    def __init__(self, domain_id: int | None = None, name: str | None = None):
+        domain_id = resolve_domain(domain_id)
         os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
@@ -77,8 +108,9 @@ class GraphSession:
         # args=[]: the command's own arguments are not rcl's (a FROM:=TO would be a remap)
         rclpy.init(args=[], context=self.ctx, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f'_nms_cli_{os.getpid()}', context=self.ctx,
+        self.node = rclpy.create_node(name or f'_nms_cli_{os.getpid()}', context=self.ctx,
                                       start_parameter_services=False)
+        self.clients: dict[str, Any] = {}  # service clients by service name, made once
         # SingleThreadedExecutor: spin_once of the EventsExecutor does not deliver service
         # responses reliably; 500 Hz of raw messages is well within this one's reach
         self.ex = SingleThreadedExecutor(context=self.ctx)
@@ -412,6 +444,9 @@ def _common(p: argparse.ArgumentParser, spin: bool = False, hidden: bool = False
             timeout: bool = True) -> None:
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS domain (default: ROS_DOMAIN_ID or 0)')
+    p.add_argument('--no-daemon', action='store_true',
+                   help="a participant of its own, not the graph daemon's (nms daemon; "
+                   'NMS_DAEMON=0 too); streams always have their own')
     if timeout:  # a list looks at the graph for --spin-time and names nothing to wait for
         p.add_argument('--timeout', type=float, default=DEFAULT_TIMEOUT,
                        help='longest wait for discovery of the node, topic or service named '
@@ -495,7 +530,7 @@ def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
 # --- node ------------------------------------------------------------------------------------
 
 def _node_list(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         g.settle(args.spin_time)
         names = g.node_names(args.include_hidden)
     if args.count_nodes:
@@ -508,7 +543,7 @@ def _node_list(args) -> int:
 def _node_info(args) -> int:
     from rclpy.action import (get_action_client_names_and_types_by_node,
                               get_action_server_names_and_types_by_node)
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         name, ns = g.find_node(args.node, args.timeout)
         nd = g.node
 
@@ -539,7 +574,7 @@ def _node_info(args) -> int:
 # --- topic -----------------------------------------------------------------------------------
 
 def _topic_list(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         g.settle(args.spin_time)
         topics = g.topics(args.include_hidden)
         counts = {t: (g.node.count_publishers(t), g.node.count_subscribers(t))
@@ -562,7 +597,7 @@ def _topic_list(args) -> int:
 
 
 def _topic_info(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         types = g.find_topic(args.topic, args.timeout)
         g.settle(args.spin_time)  # the counts need every participant, not the first one
         name = _absolute(args.topic)
@@ -632,7 +667,7 @@ def _topic_echo(args) -> int:
     from rclpy.serialization import deserialize_message
     if args.once:
         args.times = 1
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         name = _absolute(args.topic)
         types = g.find_publishers(name, args.timeout)
         cls = message_type(types[0])
@@ -700,7 +735,7 @@ def _topic_hz(args) -> int:
     after a second, as ros2's does."""
     from collections import deque
     window = args.window or 10000
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         name = _absolute(args.topic)
         cls = message_type(g.find_publishers(name, args.timeout)[0])
         deltas: deque = deque(maxlen=window)
@@ -746,7 +781,7 @@ def _bw_line(times: list[int], sizes: list[int], now_ns: int) -> str | None:
 
 def _topic_bw(args) -> int:
     from collections import deque
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         name = _absolute(args.topic)
         cls = message_type(g.find_publishers(name, args.timeout)[0])
         times: deque = deque(maxlen=args.window)
@@ -778,7 +813,7 @@ def _topic_pub(args) -> int:
         args.times = 1
     if args.times is not None and args.times < 1:
         raise ConfigError(f'--times {args.times}: must be at least 1')
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         name = _absolute(args.topic)
         qos = _qos(args)
         pub = g.node.create_publisher(cls, name, qos)
@@ -822,17 +857,17 @@ class _ParamClient:
         self.g, self.timeout, self.srv = g, timeout, srv
         name, ns = g.find_node(node, timeout)
         self.node = _join(ns, name)
-        self.clients: dict[str, Any] = {}
+        self.clients = g.clients  # the session's: a daemon makes each client once
 
     def call(self, service: str, **fields):
         kind = {'list_parameters': 'ListParameters', 'get_parameters': 'GetParameters',
                 'set_parameters': 'SetParameters',
                 'describe_parameters': 'DescribeParameters'}[service]
         cls = getattr(self.srv, kind)
-        client = self.clients.get(service)
+        key = f'{self.node}/{service}'
+        client = self.clients.get(key)
         if client is None:
-            client = self.clients[service] = self.g.node.create_client(
-                cls, f'{self.node}/{service}')
+            client = self.clients[key] = self.g.node.create_client(cls, key)
         if not self.g.wait(client.service_is_ready, self.timeout):
             raise GraphError(f'node {self.node} offers no {service} service on ROS domain '
                            f'{self.g.domain_id} (waited {self.timeout:g} s)')
@@ -870,7 +905,7 @@ _TYPE_NAMES = {0: 'not set', 1: 'boolean', 2: 'integer', 3: 'double', 4: 'string
 
 
 def _param_list(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         pc = _ParamClient(g, args.node, args.timeout)
         names = pc.names()
         types = [d.type for d in pc.describe(names)] if args.param_type and names else []
@@ -880,7 +915,7 @@ def _param_list(args) -> int:
 
 
 def _param_get(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         pc = _ParamClient(g, args.node, args.timeout)
         values = pc.get([args.name])
     if not values or values[0].type == 0:
@@ -894,7 +929,7 @@ def _param_set(args) -> int:
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rclpy.parameter import get_parameter_value
     value = get_parameter_value(args.value)
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         pc = _ParamClient(g, args.node, args.timeout)
         desc = pc.describe([args.name])
         declared = desc[0].type if desc else ParameterType.PARAMETER_NOT_SET
@@ -921,7 +956,7 @@ def _param_set(args) -> int:
 
 
 def _param_dump(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         pc = _ParamClient(g, args.node, args.timeout)
         names = pc.names()
         values = pc.get(names) if names else []
@@ -939,7 +974,7 @@ def _param_dump(args) -> int:
 # --- service ---------------------------------------------------------------------------------
 
 def _service_list(args) -> int:
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         g.settle(args.spin_time)
         services = g.services(args.include_hidden)
     if args.count_services:
@@ -954,7 +989,7 @@ def _service_call(args) -> int:
     cls = service_type(args.type)
     req = cls.Request()
     set_message_fields(req, _yaml_values(args.values, 'VALUES'))
-    with GraphSession(args.domain_id) as g:
+    with _session(args.domain_id) as g:
         name = _absolute(args.service)
         client = g.node.create_client(cls, name)
         want, other, looked = _type_name(cls), [], [0.0]

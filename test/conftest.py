@@ -17,6 +17,9 @@ def domain_id():
 @pytest.fixture(autouse=True)
 def _localhost(monkeypatch):
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    # the graph commands in their own process: a daemon started by a test would outlive
+    # it (test_daemon.py tests the daemon, and stops it)
+    monkeypatch.setenv('NMS_DAEMON', '0')
 
 
 @pytest.fixture(autouse=True, scope='module')

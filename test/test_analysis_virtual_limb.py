@@ -353,3 +353,41 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, study, case, msg):
     assert not out.exists()
     if case == 'all bad':
         assert 'calibration missing' in cap.out   # the reason, before the error
+
+
+def _learning_rows(per_group, bins, seed=1):
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s, g in enumerate([MUSCLE] * per_group + [FORCE_GENERATOR] * per_group):
+        for n in (5, 20, 50, 100, 200)[:bins]:
+            rows.append({'subject': f's{s}', 'group': g, 'practice': n,
+                         'performance': 0.1 * math.log(n) + 0.01 * rng.standard_normal()})
+    return rows
+
+
+def test_a_mixed_model_that_cannot_fit_says_why_and_what_would_let_it():
+    """One subject per group, two bins each (a small study): MixedLM's matrix is singular.
+    The result names the failure and what would let it fit, and the fallback's failure
+    too (no degrees of freedom), instead of an empty table with no reason."""
+    from nms_nodes.analysis.virtual_limb import mixed_model
+    mm = mixed_model(_learning_rows(1, 2), 'performance')
+    assert mm['problem'].startswith('the mixed model failed (Singular matrix)')
+    assert 'more subjects (10 or more per group) would let it fit' in mm['problem']
+    assert 'the fallback failed too' in mm['problem'] and mm['fixed_effects'] == []
+
+
+def test_a_mixed_model_that_fails_falls_back_to_clustered_ols(monkeypatch):
+    """Where MixedLM fails but the data hold enough observations, the simpler structure is
+    fitted and named: OLS of the same fixed effects, standard errors clustered by subject."""
+    import statsmodels.formula.api as smf
+    from nms_nodes.analysis.virtual_limb import mixed_model
+
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError('Singular matrix')
+    monkeypatch.setattr(smf, 'mixedlm', singular)
+    mm = mixed_model(_learning_rows(3, 5), 'performance')
+    assert mm['problem'].startswith('the mixed model failed (Singular matrix)')
+    assert mm['fallback'].startswith('ordinary least squares')
+    terms = {f['term']: f for f in mm['fixed_effects']}
+    assert terms['practice: per unit ln(trial)']['estimate'] == pytest.approx(0.1, abs=0.01)
+    assert all(f['test'] == 'Wald z-test (clustered OLS)' for f in mm['fixed_effects'])

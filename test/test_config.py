@@ -476,3 +476,36 @@ def test_a_key_in_two_sections_of_a_subject_file_is_refused(tmp_path):
     path.write_text(text.replace('remnant:\n', 'remnant:\n  I_a: 0.05\n', 1))
     with pytest.raises(C.ConfigError, match="'I_a' is given in both hardware and remnant"):
         C.load_subject(str(path), 1)
+
+
+def test_the_configuration_page_names_every_key_and_node():
+    """docs/configuration.md names every experiment key and every node that `nodes:` can
+    configure (it once lacked `participant` and `replay`, and five of the nine nodes)."""
+    from pathlib import Path
+    from nms_msgs_py import ALL_NODE_NAMES
+    from nms_nodes.config import EXPERIMENT_KEYS
+    doc = (Path(__file__).parents[1] / 'docs' / 'configuration.md').read_text()
+    assert [k for k in EXPERIMENT_KEYS if f'`{k}`' not in doc] == []
+    para = doc[doc.index('- `nodes:` is'):]
+    para = para[:para.index('\n\n')]
+    assert [n for n in ALL_NODE_NAMES if f'`{n}`' not in para] == []
+
+
+def test_the_experimenters_page_example_plots_a_persons_graph(tmp_path):
+    """docs/experimenter.md's plot_signals example validates on the person's roll-tracking
+    file it names (it once plotted /nms/controller/state, which a person's graph lacks)."""
+    from pathlib import Path
+    import yaml
+    root = Path(__file__).parents[1]
+    doc = (root / 'docs' / 'experimenter.md').read_text()
+    block = doc[doc.index('```yaml', doc.index('## Choosing the plotted signals')) + 7:]
+    block = yaml.safe_load(block[:block.index('```')])
+    data = yaml.safe_load((root / 'config' / 'experiments' / 'roll_tracking_person.yaml')
+                          .read_text())
+    data['nodes']['display']['ros__parameters']['plot_signals'] = \
+        block['nodes']['display']['plot_signals']
+    path = tmp_path / 'person.yaml'
+    path.write_text(yaml.safe_dump(data))
+    exp = C.load_experiment(path)
+    params = C.node_parameters(exp)
+    assert params['display']['plot_signals'] == block['nodes']['display']['plot_signals']

@@ -30,6 +30,7 @@ class Display:
                       'config': {'message': 'Please wait'}}
         self.lock = threading.Lock()
         self.frames = []  # (run, rows) per batch
+        self.periods = []  # (run, how the page found its frame period) per batch
         self.sounds = []
         self.server = WebServer()
         self.server.add_page('/', STATIC / 'display.html')
@@ -42,6 +43,7 @@ class Display:
         with self.lock:
             if msg['type'] == 'frames':
                 self.frames.append((msg['run'], msg['frames'], msg['offset_s'], msg['rtt_s']))
+                self.periods.append((msg['run'], msg.get('period')))
             elif msg['type'] == 'sound':
                 self.sounds.append(msg)
 
@@ -356,3 +358,82 @@ def test_debug_shows_fps_and_latency(page, browser):  # noqa: F811
     finally:
         browser.get(page.server.url('/'))
         wait_for(browser, 'window.nmsDisplay && nmsDisplay.connected')
+
+
+def test_the_frame_period_is_fixed_for_the_run_under_a_loaded_cpu(page):
+    """PsychoPy's way: the period is measured over many frames before the run, then fixed.
+    A CPU hog on every core during the run cannot move it (the page's own moving median
+    once wandered from 16.7 to 50 ms in one run and judged the frames by that); every
+    batch says how it was found."""
+    import os
+    import subprocess
+    import sys
+    d = page.driver
+    show_and_draw(page, 'pilot', 0, {'max_roll_deg': 90}, phi=0.0, e=0.0)
+    n0 = d.execute_script('return nmsDisplay.frames;')
+    wait_for(d, f'nmsDisplay.frames > {n0} + 250', timeout=20)  # a full window before
+    hog = 'import time\nend = time.monotonic() + 8\nwhile time.monotonic() < end:\n    pass\n'
+    hogs = [subprocess.Popen([sys.executable, '-c', hog]) for _ in range(os.cpu_count() or 2)]
+    try:
+        rows, last = stream_run(page, 31, 500.0, lambda t: {'phi': 0.1, 'e': 0.0}, 3.0, 1)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    T = rows[:, F['period_s']]
+    assert np.all(T == T[0]), np.unique(T)  # one period for the whole run
+    with page.lock:
+        how = [pp for r, pp in page.periods if r == 31]
+    assert how and all(h == how[0] for h in how)
+    assert how[0]['source'] == 'measured before the run' and how[0]['frames'] >= 240
+    assert how[0]['period_s'] == pytest.approx(T[0], abs=1e-12)
+    assert 0.012 < T[0] < 0.021  # a 60 Hz-class display, measured before the load
+    # dropped frames are counted in that period: an interval of k periods drops k - 1
+    k = np.floor(rows[1:, F['interval_s']] / T[0] + 0.5)  # as Math.round
+    assert np.array_equal(rows[1:, F['dropped']], np.maximum(k - 1, 0))
+
+
+def test_a_configured_refresh_is_the_runs_period(page):
+    d = page.driver
+    show_and_draw(page, 'pilot', 0, {'max_roll_deg': 90}, refresh_hz=60.0, phi=0.0, e=0.0)
+    rows, last = stream_run(page, 32, 500.0, lambda t: {'phi': 0.0, 'e': 0.0}, 1.0, 1)
+    assert np.all(rows[:, F['period_s']] == 1.0 / 60.0)
+    with page.lock:
+        how = [pp for r, pp in page.periods if r == 32]
+    assert how[0]['source'] == 'configured'
+    page.show('pilot', {'max_roll_deg': 90}, None)
+    wait_for(d, 'nmsDisplay.refreshHz === null')
+
+
+def test_the_subject_is_told_the_session_waits_has_ended_or_was_stopped(browser):  # noqa: F811
+    """Before Start the subject reads that the session waits (not a bare horizon); between
+    runs, that a run is done; at the end, that the session has ended, and that message
+    stays when the server goes away (it said a grey 'Connecting...' before)."""
+    disp = Display()
+    try:
+        browser.get(disp.server.url('/'))
+        wait_for(browser, 'window.nmsDisplay && nmsDisplay.connected && nmsDisplay.frames > 5')
+        disp.show('pilot', {'max_roll_deg': 90})
+        cue = {'type': 'session', 'state': 'waiting',
+               'text': 'Please wait: the experimenter will start the session'}
+        disp.server.broadcast('display', cue)
+        wait_for(browser, "nmsDisplay.elements.includes('cue') && "
+                 "nmsDisplay.shown.startsWith('Please wait: the experimenter')")
+        assert 'horizon' in browser.execute_script('return nmsDisplay.elements;')
+        disp.run('running', 1)
+        wait_for(browser, "nmsDisplay.running && !nmsDisplay.elements.includes('cue')")
+        disp.run('idle', 1)
+        disp.server.broadcast('display', {'type': 'session', 'state': 'between',
+                                          'text': 'Run 1 of 2 done. Please wait'})
+        wait_for(browser, "nmsDisplay.shown === 'Run 1 of 2 done. Please wait'")
+        disp.server.broadcast('display', {'type': 'session', 'state': 'done',
+                                          'text': 'The session has ended. Thank you!'})
+        wait_for(browser, "nmsDisplay.shown === 'The session has ended. Thank you!'")
+    finally:
+        disp.server.stop()
+    wait_for(browser, '!nmsDisplay.connected')
+    n = browser.execute_script('return nmsDisplay.frames;')
+    wait_for(browser, f'nmsDisplay.frames > {n} + 5')
+    assert browser.execute_script('return nmsDisplay.shown;') == \
+        'The session has ended. Thank you!'
+    browser.get('about:blank')

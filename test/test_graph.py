@@ -1,5 +1,6 @@
 """End-to-end tests of the roll-tracking node graph: separate processes, real DDS, bags."""
 
+import html
 import json
 import os
 import subprocess
@@ -319,3 +320,8 @@ def test_identify_end_to_end_both_criteria(tmp_path, domain_id):
         rep = tmp_path / f'rep_{crit}'
         assert (rep / 'bode.png').stat().st_size > 10000
         assert 'Cramer-Rao sd' in (rep / 'summary.md').read_text()
+        # the page setup.sh points to says what the terminal and summary.md say
+        page = (rep / 'summary.html').read_text()
+        assert 'Fixed (hardware) values' in page and f'criterion {crit}' in page
+        for text in r['warnings'] + r['notes']:
+            assert html.escape(text) in page, text

@@ -120,7 +120,9 @@ def test_clipped_missing_emg_cut_short_and_wrong_topics_are_reported_and_skipped
     rows = table.read_text().splitlines()
     assert rows[0].startswith('subject,B_m mean') and rows[1].startswith('subject3,')
     assert (report / 'by_offset.png').stat().st_size > 10000
-    assert 'clipped' in (report / 'summary.md').read_text()
+    md = (report / 'summary.md').read_text()
+    assert 'clipped' in md and "{'" not in md  # no Python dict printed
+    assert 'fixed K_e 30 Nm/rad, K_c 300 Nm/rad' in md
     assert r['calibrations'][0]['holds'] == 9
 
 

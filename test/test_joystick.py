@@ -273,11 +273,15 @@ def test_no_joystick_at_all_is_a_one_line_error():
     for spec in ('', 'first'):
         with pytest.raises(js.DeviceError) as exc:
             js.open_device(spec, js.AxisMap())
+        # the one line also says how to go on without a device
         assert _one_line(exc.value) == (f'joystick device {spec!r}: no joystick connected '
-                                        '(SDL sees none)')
+                                        '(SDL sees none)' + js.TRY_VIRTUAL)
+    assert 'nodes.joystick.device=virtual' in js.TRY_VIRTUAL and 'nms joystick virtual' in \
+        js.TRY_VIRTUAL
     with pytest.raises(js.DeviceError) as exc:
         js.open_device('0', js.AxisMap())
-    assert _one_line(exc.value) == "joystick device '0': not found (SDL sees no joystick)"
+    assert _one_line(exc.value) == ("joystick device '0': not found (SDL sees no joystick)"
+                                    + js.TRY_VIRTUAL)
 
 
 def test_axis_out_of_range_is_a_one_line_error(vdev):

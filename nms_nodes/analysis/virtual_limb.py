@@ -597,18 +597,26 @@ def mixed_model(rows: list, measure: str) -> dict:
         out['problem'] = f'needs 2 or more subjects, has {nsub}'
         return out
     import statsmodels.formula.api as smf
+    names = {'Intercept': 'intercept (muscle group at trial 1)' if len(groups) == 2
+             else 'intercept (trial 1)', 'fg': 'group: force generator - muscle',
+             'ln_practice': 'practice: per unit ln(trial)',
+             'fg:ln_practice': 'group x practice'}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         try:
             res = smf.mixedlm(formula, df, groups=df['subject']).fit(reml=True)
         except (ValueError, np.linalg.LinAlgError) as exc:
-            out['problem'] = f'fit failed: {str(exc).splitlines()[0]}'
-            return out
+            res = None
+            why = str(exc).splitlines()[0]
+    if res is None:
+        # the random intercept cannot be fitted (too few subjects, or a between-subject
+        # variance of zero): the simpler structure, fitted and named, and what would do
+        out['problem'] = (f'the mixed model failed ({why}); reported instead: ordinary least '
+                          f'squares with standard errors clustered by subject. With '
+                          f'{nsub} subjects the random intercept could not be estimated: '
+                          f'more subjects (10 or more per group) would let it fit')
+        return _clustered_ols(out, smf, formula, df, names)
     out['warnings'] += sorted({str(w.message).splitlines()[0] for w in caught})
-    names = {'Intercept': 'intercept (muscle group at trial 1)' if len(groups) == 2
-             else 'intercept (trial 1)', 'fg': 'group: force generator - muscle',
-             'ln_practice': 'practice: per unit ln(trial)',
-             'fg:ln_practice': 'group x practice'}
     for k, name in names.items():
         if k in res.fe_params.index:
             out['fixed_effects'].append({
@@ -617,6 +625,28 @@ def mixed_model(rows: list, measure: str) -> dict:
                 'statistic': float(res.tvalues[k]), 'p': float(res.pvalues[k])})
     out['random_intercept_var'] = float(res.cov_re.iloc[0, 0])
     out['converged'] = bool(res.converged)
+    return out
+
+
+def _clustered_ols(out: dict, smf, formula: str, df, names: dict) -> dict:
+    """The fallback of :func:`mixed_model`: OLS of the same fixed effects, its standard
+    errors clustered by subject (the repeated measures), Wald z-tests."""
+    out['fallback'] = ('ordinary least squares, the same fixed effects, standard errors '
+                       'clustered by subject; Wald z-tests')
+    try:
+        codes = df['subject'].astype('category').cat.codes
+        res = smf.ols(formula, df).fit(cov_type='cluster', cov_kwds={'groups': codes})
+    except (ValueError, ZeroDivisionError, np.linalg.LinAlgError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else 'no degrees of freedom left'
+        out['problem'] += (f'; the fallback failed too ({why}: {len(df)} observations '
+                           f'for the fixed effects)')
+        return out
+    for k, name in names.items():
+        if k in res.params.index:
+            out['fixed_effects'].append({
+                'term': name, 'estimate': float(res.params[k]), 'se': float(res.bse[k]),
+                'test': 'Wald z-test (clustered OLS)', 'df': None,
+                'statistic': float(res.tvalues[k]), 'p': float(res.pvalues[k])})
     return out
 
 
@@ -1131,8 +1161,10 @@ def _tables(res) -> list:
     st = res['statistics']
     rows = [[f['term'], _fmt(f['estimate']), _fmt(f['se']), f['test'], _fmt(f['statistic']),
              _fmt_p(f['p'])] for f in st['mixed_models'][0]['fixed_effects']]
-    t.append(('Mixed model: ' + st['mixed_models'][0]['test'],
-              ['term', 'estimate', 's.e.', 'test', 'z', 'p'], rows))
+    mm = st['mixed_models'][0]
+    t.append(('Mixed model: ' + mm['test'] + (f' -- {mm["problem"]}' if mm['problem'] else ''),
+              ['term', 'estimate', 's.e.', 'test', 'z', 'p'],
+              rows or [[f'no estimate: {mm["problem"] or "no data"}', '', '', '', '', '']]))
     tt = st['time_constant_t_test']
     rows = [[r['measure'] if 'measure' in r else '', str(r.get('block', '')), r['test'],
              _fmt(r['df'], '{:.1f}'), _fmt(r['statistic']), _fmt_p(r['p']),
@@ -1201,6 +1233,9 @@ def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams
     sessions, skipped = load_sessions(files)
     res = analyze(sessions, params, skipped=skipped)
     echo(summary_text(res))
+    for mm in (res.get('statistics') or {}).get('mixed_models', []):
+        if mm.get('problem'):  # said where the user reads, not only in results.json
+            echo(f'statistics: {mm["measure"]}: {mm["problem"]}')
     if res.get('problem'):   # the reasons are in the lines above; nothing is written
         raise AnalysisError(f'{res["problem"]}: {len(res["skipped"])} skipped')
     try:

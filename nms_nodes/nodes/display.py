@@ -74,6 +74,10 @@ class DisplayNode(StatusReporter, Node):
         self.sounds: list = []
         self.forwarded = 0.0  # arrival time of the last sample forwarded to the page
         self.forward_s = 1.0 / v['forward_hz']
+        # the subject's cue between runs (sent on connect too); before the orchestrator's
+        # first word: waiting
+        self.session_cue = self._cue({'state': 'waiting'})
+        self.period_source = None  # how the page found its frame period (its reports say)
         names = {tp.name for tp in self.graph.topics}
         plots = [tuple(s.split()) for s in v['plot_signals']] or [
             (tp, f) for tp, f, _ in DEFAULT_PLOTS[exp]]  # (a file's [] is not passed on)
@@ -87,7 +91,8 @@ class DisplayNode(StatusReporter, Node):
         self.web.add_page('/', STATIC / 'display.html')
         self.web.add_static('/static', STATIC)
         self.web.add_channel('display', on_message=self._page_message,
-                             on_connect=lambda cid: [self._hello(), self._run_state()])
+                             on_connect=lambda cid: [self._hello(), self._run_state(),
+                                                     self.session_cue])
         # the experimenter's view
         # its commands run the session: only for the address with the token
         self.xweb = WebServer(v['host'], v['experimenter_port'],
@@ -164,6 +169,19 @@ class DisplayNode(StatusReporter, Node):
                 'config': {'max_roll_deg': v['max_roll_deg'],
                            'full_scale_nm': v['full_scale_Nm']}}
 
+    def _cue(self, cmd: dict) -> dict:
+        """What the subject reads between runs (the orchestrator's session state): waiting
+        for the start, paused, a run done, the session ended or stopped. While a run goes
+        the page shows the task alone."""
+        state, run, runs = cmd.get('state'), cmd.get('run'), cmd.get('runs')
+        text = {'waiting': 'Please wait: the experimenter will start the session',
+                'paused': 'Paused: please wait',
+                'between': (f'Run {run} of {runs} done. Please wait for the next run'
+                            if run and runs and run < runs else 'Please wait'),
+                'done': 'The session has ended. Thank you!',
+                'aborted': 'The run was stopped. Please let go of the stick and wait'}.get(state)
+        return {'type': 'session', 'state': state, 'run': run, 'runs': runs, 'text': text}
+
     def _run_state(self) -> dict:
         """The run's state, for a page that connects while it goes on."""
         with self.lock:
@@ -178,6 +196,8 @@ class DisplayNode(StatusReporter, Node):
             with self.lock:
                 if self.recording:
                     self.frames_in.extend(msg['frames'])
+                    if isinstance(msg.get('period'), dict):
+                        self.period_source = msg['period']
         elif kind == 'sound':
             with self.lock:
                 self.sounds.append(msg)
@@ -262,6 +282,8 @@ class DisplayNode(StatusReporter, Node):
         op = cmd.get('cmd')
         if op == 'session':
             self.model.on_session(cmd, time.time())
+            self.session_cue = self._cue(cmd)
+            self.web.broadcast('display', self.session_cue)
         else:
             self.model.on_control(cmd, time.time())
         if op == 'prepare':
@@ -296,7 +318,10 @@ class DisplayNode(StatusReporter, Node):
         self.web.broadcast('display', {'type': 'run', 'state': 'idle', 'run': self.run['run']})
         with self.lock:
             sounds, self.sounds = self.sounds, []
+        with self.lock:
+            period, self.period_source = self.period_source, None
         self.status('done', stats={'published': {DISPLAY_FRAMES_TOPIC.name: self.n_frames},
+                                   'period': period,
                                    'clients': self.web.clients('display'),
                                    'skipped': dict(self.web.skipped), 'sounds': len(sounds)})
         self.run = None

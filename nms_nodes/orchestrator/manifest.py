@@ -107,6 +107,9 @@ def write_manifest(bag: Path, *, exp, params: dict, procs: dict, run: int, seed:
     # ended has no recorder report of the topic, but its frames are recorded
     if DISPLAY_FRAMES_TOPIC.name in topics or 'display' in procs:
         manifest['display'] = display_summary(bag)
+        # how the page found the frame period it judged this run by (fixed for the run)
+        period = (nodes.get('display', {}).get('stats') or {}).get('period')
+        manifest['display']['period'] = period if isinstance(period, dict) else None
     bag.mkdir(parents=True, exist_ok=True)
     with open(bag / 'manifest.json', 'w') as f:
         json.dump(manifest, f, indent=1, default=str)

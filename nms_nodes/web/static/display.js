@@ -7,7 +7,10 @@
 //
 // Frame timing, as PsychoPy does: while a run is running every frame is recorded (see
 // docs/displays.md and nms_nodes/web/frames.py for the fields) and sent in batches every
-// 250 ms. The presentation time of a frame is estimated as the next vsync after its rAF
+// 250 ms. The frame period T that latency and dropped frames are counted in is fixed for
+// the run when it starts: the configured refresh (hello's refresh_hz), else the median of
+// the last MEASURE_FRAMES intervals the page drew before the run (PsychoPy's
+// getActualFrameRate: once, over many frames, not while the run loads the machine). The presentation time of a frame is estimated as the next vsync after its rAF
 // callback, ts + T: what the callback draws is composited and scanned out at that vsync at
 // the earliest (if the callback itself ends after it, the first vsync after its end).
 'use strict';
@@ -48,7 +51,7 @@
     view: 'blank', config: {}, refreshHz: null, connected: false, frames: 0,
     lastTick: -1, drawn: {}, elements: elements, running: false, run: null, runFrames: 0,
     sent: 0, sounds: [], audio: 'none', fps: 0, latencyMs: null, periodMs: 1000 / 60,
-    offset: 0, rtt: null, geom: {},
+    offset: 0, rtt: null, geom: {}, session: {state: null, text: null}, period: null,
     pixel: function (x, y) {
       const d = ctx.getImageData(Math.round(x * dpr), Math.round(y * dpr), 1, 1).data;
       return [d[0], d[1], d[2]];
@@ -63,7 +66,8 @@
   let nNew = 0;
 
   // ---- frame timing ------------------------------------------------------------------------
-  const N_INTERVALS = 120;
+  const N_INTERVALS = 240;  // MEASURE_FRAMES
+  const MIN_MEASURED = 30;   // fewer before a run: 60 Hz assumed, and the run says so
   const intervals = new Float64Array(N_INTERVALS);
   const scratch = new Float64Array(N_INTERVALS);
   let nIntervals = 0;
@@ -77,14 +81,30 @@
   let fpsCount = 0;
   let fpsSince = null;
 
-  function periodMs() {
-    if (nms.refreshHz) return 1000 / nms.refreshHz;
-    if (nIntervals === 0) return 1000 / 60;
+  function measuredMs() {
+    if (nIntervals === 0) return null;
     const s = scratch.subarray(0, nIntervals);
     s.set(intervals.subarray(0, nIntervals));
     s.sort();
     const m = nIntervals >> 1;
     return nIntervals % 2 ? s[m] : (s[m - 1] + s[m]) / 2;
+  }
+
+  // the run's frame period: fixed when it starts (nms.period), else what it would be now
+  function choosePeriod() {
+    if (nms.refreshHz) {
+      return {ms: 1000 / nms.refreshHz, source: 'configured', frames: 0};
+    }
+    const m = measuredMs();
+    if (m !== null && nIntervals >= MIN_MEASURED) {
+      return {ms: m, source: 'measured before the run', frames: nIntervals};
+    }
+    return {ms: 1000 / 60, source: 'assumed 60 Hz (too few frames before the run)',
+      frames: nIntervals};
+  }
+
+  function periodMs() {
+    return nms.running && nms.period ? nms.period.ms : choosePeriod().ms;
   }
 
   function resetRun() {
@@ -94,8 +114,11 @@
 
   function flush() {
     if (batch.length === 0) return;
+    const p = nms.period;
     const ok = channel.send({
       type: 'frames', run: nms.run, offset_s: batchOffset, rtt_s: batchRtt, frames: batch,
+      period: p ? {period_s: p.ms / 1000, refresh_hz: 1000 / p.ms, source: p.source,
+        frames: p.frames} : null,
     });
     if (ok) nms.sent += batch.length;
     batch = [];
@@ -105,7 +128,7 @@
     requestAnimationFrame(onFrame);
     const interval = prevTs === null ? 0 : ts - prevTs;
     prevTs = ts;
-    if (interval > 0) {
+    if (interval > 0 && !nms.running) {  // measured between runs only: fixed within one
       intervals[iInterval] = interval;
       iInterval = (iInterval + 1) % N_INTERVALS;
       if (nIntervals < N_INTERVALS) nIntervals += 1;
@@ -175,13 +198,18 @@
         if (msg.state === 'running') {
           resetRun();
           nms.run = msg.run;
+          nms.period = choosePeriod();  // fixed for the run
           nms.running = true;
+          nms.session = {state: 'running', text: null};
         } else {
           nms.running = false;
           flush();  // the frames of the run that just ended
           resetRun();
           nms.run = msg.run;
         }
+        break;
+      case 'session':
+        nms.session = {state: msg.state || null, text: msg.text || null};
         break;
       default:
         break;
@@ -225,12 +253,16 @@
   function draw() {
     ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
     elements.length = 0;
+    const ended = ['done', 'aborted'].includes(nms.session.state);
     const view = nms.connected ? nms.view : 'blank';
     const data = latest ? latest.data || {} : null;
     if (view === 'pilot') drawPilot(data);
     else if (view === 'error_bar') drawErrorBar(data);
     else if (view === 'limb') drawLimb(data);
-    else drawBlank(nms.connected ? nms.config.message : 'Connecting…');
+    // a session that has ended keeps saying so when its server goes away
+    else drawBlank(nms.connected ? nms.config.message
+      : ended ? nms.session.text : 'Connecting…');
+    if (nms.connected && !nms.running && nms.session.text) drawCue(nms.session.text);
     nms.lastTick = latest ? latest.tick : -1;
     if (DEBUG) drawDebug();
   }
@@ -241,6 +273,18 @@
     elements.push('blank');
     text(message || 'Please wait', W / 2, H / 2, Math.round(Math.min(W, H) / 20), '#e8e8e8');
     elements.push('message');
+    nms.shown = message || 'Please wait';
+  }
+
+  // the subject's cue between runs (waiting, paused, a run done, ended, stopped): a banner
+  // over the view, which stays as it was
+  function drawCue(message) {
+    const size = Math.round(Math.min(W, H) / 22);
+    ctx.fillStyle = 'rgba(0, 0, 0, 0.72)';
+    ctx.fillRect(0, H / 2 - 1.6 * size, W, 3.2 * size);
+    text(message, W / 2, H / 2, size, '#ffffff');
+    elements.push('cue');
+    nms.shown = message;
   }
 
   function waiting(message) {
