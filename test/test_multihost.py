@@ -1,8 +1,8 @@
 """One experiment's nodes on several hosts (``hosts:``), the hosts stood in for by network
 namespaces joined by a veth pair: the stick servo and the arm plant in namespace A, the rest
-and the orchestrator in namespace B, one graph over UDP on the veth. The command lines of a
-node over ssh are checked by running their remote part here (ssh itself is not available
-to a test)."""
+and the orchestrator in namespace B, one graph over UDP on the veth. A node over ssh runs
+under a real sshd in namespace A (Debian's openssh-server, which .ci/run installs); its
+command line's remote part is also checked on its own."""
 
 import json
 import os
@@ -312,3 +312,105 @@ def test_estop_from_the_orchestrators_host_stops_a_stick_on_another(two_hosts, t
     assert_no_orphans(tmp_path)
     print(f'e-stop across hosts: {after / 1e6:.1f} ms from the request (discovery '
           f'included) to the first safe sample')
+
+
+# ------------------------------------------------------------------ a node placed by ssh
+@pytest.fixture
+def sshd(two_hosts, tmp_path):
+    """A real sshd (Debian's openssh-server, installed by .ci/run) in namespace A on port
+    2222, root's key of this test only; ``ssh`` on PATH is a wrapper that gives the client
+    the test's config (port, key, no host-key prompt): the launcher's ssh command line is
+    otherwise the one a lab's runs."""
+    import shutil
+    sshd_bin = shutil.which('sshd') or '/usr/sbin/sshd'
+    if not Path(sshd_bin).exists():
+        pytest.skip('multi-host ssh test: no sshd (apt-get install openssh-server)')
+    d = tmp_path / 'ssh'
+    d.mkdir()
+    for key in ('host', 'client'):
+        subprocess.run(['ssh-keygen', '-q', '-t', 'ed25519', '-N', '', '-f', str(d / key)],
+                       check=True)
+    (d / 'authorized_keys').write_text((d / 'client.pub').read_text())
+    os.chmod(d / 'authorized_keys', 0o600)
+    net = _ip('-n', two_hosts['A'], '-j', 'addr', 'show', two_hosts['veth_a']).stdout
+    addr = next(a['local'] for a in json.loads(net)[0]['addr_info'] if a['family'] == 'inet')
+    (d / 'sshd_config').write_text(
+        f'Port 2222\nListenAddress {addr}\nHostKey {d}/host\nPidFile {d}/sshd.pid\n'
+        f'AuthorizedKeysFile {d}/authorized_keys\nPermitRootLogin prohibit-password\n'
+        'StrictModes no\nUsePAM no\nPasswordAuthentication no\n'
+        'KbdInteractiveAuthentication no\n')
+    Path('/run/sshd').mkdir(exist_ok=True)  # sshd's privilege-separation directory
+    server = subprocess.Popen(_in(two_hosts['A'], sshd_bin, '-D', '-e', '-f',
+                                  str(d / 'sshd_config')), stderr=subprocess.PIPE, text=True)
+    (d / 'config').write_text(
+        f'Host {addr}\n  Port 2222\n  IdentityFile {d}/client\n  IdentitiesOnly yes\n'
+        '  StrictHostKeyChecking no\n  UserKnownHostsFile /dev/null\n  LogLevel ERROR\n')
+    bindir = d / 'bin'
+    bindir.mkdir()
+    (bindir / 'ssh').write_text(f'#!/bin/sh\nexec {shutil.which("ssh")} -F {d}/config "$@"\n')
+    os.chmod(bindir / 'ssh', 0o755)
+    env = {**os.environ, 'PATH': f'{bindir}:{os.environ["PATH"]}'}
+    try:
+        wait_for(lambda: subprocess.run(
+            _in(two_hosts['B'], 'ssh', addr, 'true'), env=env, capture_output=True,
+            timeout=10).returncode == 0, 20, 'sshd to accept the key')
+        yield {'addr': addr, 'env': env}
+    finally:
+        server.terminate()
+        server.wait(10)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_node_placed_by_ssh_records_its_clock_its_bag_and_takes_the_estop(
+        two_hosts, sshd, tmp_path, domain_id):
+    """hosts: arm_plant on ssh:root@A (a real sshd in namespace A), the rest and the
+    orchestrator in B. The arm runs there (started by sshd, not by the orchestrator), its
+    host's clock offset is in the manifest, the bag is complete; then a long run is stopped
+    by nms estop from B, and the arm's ssh session ends with the experiment."""
+    target = f'ssh:root@{sshd["addr"]}'
+
+    def experiment(out, *sets):
+        args = [sys.executable, '-m', 'nms_nodes.cli', 'experiment', '--out', str(out)]
+        for x in (f'domain_id={domain_id}', f'hosts.arm_plant={target}', *sets):
+            args += ['--set', x]
+        return _in(two_hosts['B'], *args)
+    res = subprocess.run(experiment(tmp_path / 'short', *SHORT), env=sshd['env'],
+                         capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    m = B.manifest(tmp_path / 'short' / 'run01')
+    assert m['nodes']['arm_plant']['host'] == target and not m['aborted']
+    assert m['records_lost'] == 0
+    assert all(t['count'] == t['expected'] for t in m['topics'].values()), m['topics']
+    h = m['hosts'][target]
+    assert h['nodes'] == ['arm_plant'] and h['samples'] >= CLOCK_PROBES
+    assert abs(h['offset_ms']) <= h['round_trip_ms'] / 2 + 1.0, h  # one kernel's clock
+    # the remote node's pid is its host's: the arm ran under sshd in A, not under us
+    remote = m['nodes']['arm_plant']['remote_pid']
+    assert remote and remote != m['nodes']['arm_plant']['pid']
+    # a long run stopped by nms estop from B, over DDS (the stick's port is B's)
+    out = tmp_path / 'long'
+    proc = subprocess.Popen(experiment(out, *LONG), env=sshd['env'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: proc.poll() is None and sum(
+            f.stat().st_size for f in (out / 'run01').glob('*.mcap')) >= 200_000
+            if (out / 'run01').is_dir() else False, 90, 'the long run to record')
+        res = subprocess.run(_in(two_hosts['B'], sys.executable, '-m', 'nms_nodes.cli',
+                                 'estop', '--domain-id', str(domain_id), '--reason',
+                                 'ssh host stop', '--timeout', str(ESTOP_TIMEOUT_S)),
+                             capture_output=True, text=True, timeout=30)
+        assert res.returncode == 0 and 'acknowledged' in res.stdout, res.stdout + res.stderr
+        rc, err = finish(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 1 and 'emergency stop: ssh host stop' in err, err
+    m = B.manifest(out / 'run01')
+    assert m['estop']['request_reason'] == 'ssh host stop'
+    # the arm's session ended with the experiment: nothing of it left in A
+    left = _ip('netns', 'pids', two_hosts['A'], check=False).stdout.split()
+    cmds = [Path(f'/proc/{p}/cmdline').read_bytes() for p in left
+            if Path(f'/proc/{p}/cmdline').exists()]
+    assert not [c for c in cmds if b'nms_nodes.nodes' in c], cmds
