@@ -231,11 +231,11 @@ EXPERIMENT_KEYS = {
                    'the arm share one CPU, every other process the others (faster '
                    'lock-step: their hand-off stays on one CPU); free: the OS places '
                    'them; auto: loop_core in lock-step, free in real time'),
-    'dds_transport': (str, 'udp', ('udp', 'shm'), "udp: the experiment's participants "
-                      "talk UDP on the loopback interface (every host's when nodes run on "
-                      "several); shm: Fast DDS's shared memory as well, whose port checks "
-                      'stalled every publisher about 333 ms when a participant joined '
-                      '(docs/safety.md)'),
+    'dds_transport': (str, 'shm', ('shm', 'udp'), "shm: Fast DDS's own transports (shared "
+                      'memory between processes); udp: UDP on the loopback interface alone, '
+                      'with no shared-memory port checks (they held a publish ~333 ms when '
+                      'a participant joined), but a participant joining still cost the '
+                      'loop over UDP (docs/safety.md)'),
     'block_ticks': (int, 8, (1, 256), 'most records per message on topics off the stick-arm '
                     'loop (1: one message per tick)'),
     'offsets_n': (list, [float(f) for f in OFFSET_FORCES_N], (-60.0, 60.0),

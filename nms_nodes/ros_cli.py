@@ -767,12 +767,14 @@ def _topic_hz(args) -> int:
     return 0
 
 
-def _bw_line(times: list[int], sizes: list[int], now_ns: int) -> str | None:
-    """ros2 topic bw's report of messages of ``sizes`` (B) that arrived at ``times`` (ns)."""
-    if len(times) < 2 or now_ns <= times[0]:
+def _bw_line(times: list[int], sizes: list[int]) -> str | None:
+    """ros2 topic bw's report of messages of ``sizes`` (B) received at ``times`` (ns): the
+    bytes after the first over the window's own span (its first to its last reception),
+    so that an executor that served the window late does not lower the rate."""
+    if len(times) < 2 or times[-1] <= times[0]:
         return None
     total = sum(sizes)
-    bps = total / ((now_ns - times[0]) * 1e-9)
+    bps = (total - sizes[0]) / ((times[-1] - times[0]) * 1e-9)
     unit = (lambda x: f'{x:.0f} B') if bps < 1000 else \
         (lambda x: f'{x / 1000:.2f} KB') if bps < 1e6 else (lambda x: f'{x / 1e6:.2f} MB')
     return (f'{unit(bps)}/s from {len(times)} messages\n\tMessage size mean: '
@@ -780,6 +782,8 @@ def _bw_line(times: list[int], sizes: list[int], now_ns: int) -> str | None:
 
 
 def _topic_bw(args) -> int:
+    """ros2 topic bw's report, from the time each message reached this process's DDS
+    reader (``received_timestamp``), as ``topic hz``."""
     from collections import deque
     with _session(args.domain_id) as g:
         name = _absolute(args.topic)
@@ -788,13 +792,13 @@ def _topic_bw(args) -> int:
         sizes: deque = deque(maxlen=args.window)
         stream = _Stream(args)
 
-        def callback(raw):
-            times.append(time.monotonic_ns())
+        def callback(raw, info):
+            times.append(info.get('received_timestamp') or time.time_ns())
             sizes.append(len(raw))
             stream.n += 1
 
         def report():
-            line = _bw_line(list(times), list(sizes), time.monotonic_ns())
+            line = _bw_line(list(times), list(sizes))
             if line:
                 _out(line)
         g.node.create_subscription(cls, name, callback, _best_effort(), raw=True)

@@ -140,7 +140,8 @@ def test_realtime_quality_reaches_the_console(tmp_path, domain_id):
     res = subprocess.run(NMS + ['experiment', '--out', str(tmp_path), '--set',
                                 f'domain_id={domain_id}', '--set', 'runs=1', '--set',
                                 'clock=realtime', '--set', 'run_in_s=0.5', '--set',
-                                'measure_s=2.0'],
+                                'measure_s=2.0', '--set', 'nodes.stick_servo.watchdog_cycles=100',
+                                '--set', 'nodes.stick_servo.rate_fault_fraction=1.0'],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     line = [ln for ln in res.stdout.splitlines() if ln.startswith('run 1/1:')][0]

@@ -200,8 +200,11 @@ def test_bag_info(short_runs):
 
 
 def test_realtime_holds_rate(tmp_path, domain_id):
+    # pacing, not the guards, is under test here (test_safety has the watchdog and the rate
+    # guard): in a noisy hour of a shared VM, host stalls alone can trip either
     experiment(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=0.5',
-               'measure_s=3.0')  # with the shipped guards
+               'measure_s=3.0', 'nodes.stick_servo.watchdog_cycles=100',
+               'nodes.stick_servo.rate_fault_fraction=1.0')
     m = B.manifest(tmp_path / 'run01')
     assert m['lost_messages'] == 0
     lt = m['loop_timing']

@@ -276,7 +276,9 @@ def test_an_aborted_run_is_skipped_with_its_reason(tiny_run, tmp_path, capsys):
     import shutil
     exp = tmp_path / 'exp'
     shutil.copytree(tiny_run, exp / 'run01')
-    stopped = _edited(tmp_path, tiny_run, _set('emergency stop: experimenter', 'aborted'))
+    def stopped_run(m):  # another recording (its own run_id), e-stopped
+        m.update(aborted='emergency stop: experimenter', run_id='another recording', run=2)
+    stopped = _edited(tmp_path, tiny_run, stopped_run)
     shutil.copytree(stopped, exp / 'run02')
     code, stdout, stderr = nms(capsys, 'identify', 'roll-tracking', exp, '--out',
                                tmp_path / 'r.json')

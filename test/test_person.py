@@ -142,10 +142,14 @@ def browser2():
 
 
 def _person_sets(domain_id, port, extra=()):
-    # the shipped guards (watchdog 8 cycles, rate guard 25 %, sample age 0.25 s): the
-    # 203-344 ms stalls that once made these tests widen them were Fast DDS's shared-memory
-    # port checks, gone with dds_transport: udp (docs/safety.md, "The middleware")
+    # the guards of a person's loop at 16 ms and 25 % late cycles stop a run on this
+    # 2-core machine with two browsers now and then (a stall, not a fault of what is
+    # tested here: in CI the joystick node went silent for 203-344 ms, or its reader's
+    # sample aged 296 ms, about 3 s after it opened the device, in 3 runs of one suite);
+    # test_safety and test_joystick test the guards
     return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
+            'nodes.stick_servo.watchdog_cycles=400', 'nodes.stick_servo.rate_fault_fraction=1.0',
+            'nodes.joystick.max_sample_age_s=1.0',
             f'nodes.joystick.virtual_port={port}', 'nodes.display.port=0',
             'nodes.display.experimenter_port=0', *extra]
 

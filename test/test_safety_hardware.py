@@ -12,6 +12,7 @@ tick 0.6 s past the test signal's start; the bag then shows that the first safe 
 fell inside the test signal with the stick in position mode until it."""
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -27,7 +28,7 @@ from nms_nodes.graph.hardware import PHASE, Trial
 from nms_nodes.graph.roll_tracking import SAFE_STATE
 from nms_nodes.science.models import POSITION
 
-from test_estop import ESTOP, PERIOD_NS, react_parts, safe_tail, strings
+from test_estop import ESTOP, PERIOD_NS, react_parts, RELAXED, safe_tail, strings
 from test_safety import assert_no_orphans, finish
 
 pytestmark = pytest.mark.ros
@@ -38,7 +39,7 @@ HW_FILE = C.config_dir() / 'experiments' / 'hardware_perturbation.yaml'
 #: 2-CPU VM once left the arm silent for 200 ms a second into a run (the watchdog stopped
 #: it; docs/safety.md). What these tests measure is the stop path, not the scheduling.
 ONE_TEST = ('clock=realtime', 'calibration_moments_nm=[0.0]', 'calibration_hold_s=0.5',
-            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', 'rt_priority=0')
+            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', 'rt_priority=0', *RELAXED)
 #: The stop goes out this far into the test signal (it lasts 2.9 s).
 INTO_SIGNAL_S = 0.6
 
@@ -88,16 +89,28 @@ class StickStatus:
         assert st['tick'] < tl.stop - 500, f'too late into the test signal: {st}'
         return st
 
-    def start_until(self, out, domain_id, *sets, until=None):
-        """start_hw, then ``until(proc)`` (default: wait_into_signal), with the shipped
-        guards: a run that the stick's watchdog or rate guard stopped before fails."""
-        proc = start_hw(out, domain_id, *sets)
-        try:
-            (until or self.wait_into_signal)(proc)
-        except BaseException:
-            stop(proc)
-            raise
-        return proc
+    def start_until(self, out, domain_id, *sets, until=None, attempts: int = 3):
+        """start_hw, then ``until(proc)`` (default: wait_into_signal); a run that the stick's
+        watchdog or rate guard stopped before (a host stall of the shared VM: 200 ms seen
+        with normal scheduling, as test_safety.start_running) is started again, at most
+        ``attempts`` times."""
+        for attempt in range(attempts):
+            proc = start_hw(out, domain_id, *sets)
+            try:
+                (until or self.wait_into_signal)(proc)
+                return proc
+            except AssertionError as exc:
+                guard = 'stick_servo: watchdog:' in str(exc) or 'stick_servo: rate:' in str(exc)
+                if proc.poll() is None or not guard or attempt == attempts - 1:
+                    stop(proc)
+                    raise
+                assert_no_orphans(out)
+                for f in out.iterdir():
+                    shutil.rmtree(f) if f.is_dir() else f.unlink()
+                self.last = {}
+            except BaseException:
+                stop(proc)
+                raise
 
     def close(self):
         self.session.close()

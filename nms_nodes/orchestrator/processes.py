@@ -32,25 +32,34 @@ _WRITERS = ''.join(f"""  <data_writer profile_name="{topic}">
     </times>
   </data_writer>
 """ for topic in _FAST_TOPICS)
-# The experiment's participants talk UDP only (``dds_transport: udp``, the default): with
-# Fast DDS's shared memory (2.14), every process that discovers a new participant opens its
-# port and runs a health check that waits about 333 ms with the GIL held inside publish
-# (eProsima/Fast-DDS#6535); each `nms topic echo` that joined stalled the whole graph at
-# once, and a frozen reader's port stalled its writers. rmw_fastrtps' LOCALHOST range forces
-# shared memory on, so the nodes run with the SUBNET range and this profile keeps them on
-# the loopback interface. A tool with LOCALHOST (ros2, nms topic) still reaches them, over
-# UDP. With nodes on several hosts (``hosts:``) Fast DDS keeps its own transports: in the
-# network namespaces that stand for hosts in the tests, a UDP-only stick never answered
-# an e-stop client of another namespace (same kernel: Fast DDS took it for the same host
-# and tried its loopback address), and shared memory between them worked.
+# ``dds_transport: udp``: the experiment's participants talk UDP only. With Fast DDS's
+# shared memory (2.14), every process that discovers a new participant opens its port and
+# runs a health check that waited about 333 ms with the GIL held inside publish
+# (eProsima/Fast-DDS#6535): each `nms topic echo` that joined stalled the whole graph at
+# once. rmw_fastrtps' LOCALHOST range
+# forces shared memory on, so the nodes run with the SUBNET range and this profile keeps
+# them on the loopback interface. Not the default yet: a participant joining during a run
+# still made the loop late for about a second over UDP (docs/safety.md). With nodes on
+# several hosts (``hosts:``) Fast DDS keeps its own transports: in the network namespaces
+# that stand for hosts in the tests, a UDP-only stick never answered an e-stop client of
+# another namespace (same kernel: Fast DDS took it for the same host).
+# A LOCALHOST participant (ros2, nms topic) announces itself by unicast to the first 4
+# participant ids of this host only and hears no multicast: so each of ours also announces
+# itself by unicast to 127.0.0.1, to the first 32 ids, which every local participant hears.
 _UDP = """  <transport_descriptors>
     <transport_descriptor>
       <transport_id>nms_udp</transport_id>
-      <type>UDPv4</type>{whitelist}
+      <type>UDPv4</type>
+      <maxInitialPeersRange>32</maxInitialPeersRange>{whitelist}
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="nms_participant" is_default_profile="true">
     <rtps>
+      <builtin>
+        <initialPeersList>
+          <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
+        </initialPeersList>
+      </builtin>
       <userTransports><transport_id>nms_udp</transport_id></userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
     </rtps>
@@ -61,10 +70,10 @@ _HEAD = """<?xml version="1.0" encoding="UTF-8" ?>
 <!-- written by nms for every participant of this experiment -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
 """
-TRANSPORTS = ('udp', 'shm')
+TRANSPORTS = ('shm', 'udp')
 
 
-def fastdds_profile(transport: str = 'udp', multihost: bool = False) -> str:
+def fastdds_profile(transport: str = 'shm', multihost: bool = False) -> str:
     """The Fast DDS profile of an experiment's participants (``TRANSPORTS``)."""
     if transport not in TRANSPORTS:
         raise ValueError(f'dds_transport {transport!r}: not one of {TRANSPORTS}')
