@@ -142,11 +142,11 @@ def browser2():
 
 
 def _person_sets(domain_id, port, extra=()):
-    # the guards of a person's loop at 16 ms and 25 % late cycles stop a run on this
-    # 2-core machine with two browsers now and then (a stall, not a fault of what is
-    # tested here: in CI the joystick node went silent for 203-344 ms, or its reader's
-    # sample aged 296 ms, about 3 s after it opened the device, in 3 runs of one suite);
-    # test_safety and test_joystick test the guards
+    # widened guards (issue 21, open): the shipped ones (16 ms, 25 % late cycles, 0.25 s)
+    # stop a run on this 2-core machine with two browsers now and then; the 203-344 ms
+    # stalls seen in CI are Fast DDS's shared-memory port check when a participant joins
+    # (docs/safety.md, "The middleware"), and over UDP a join still costs the loop about a
+    # second; test_safety, test_estop and test_joystick test the guards themselves
     return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
             'nodes.stick_servo.watchdog_cycles=400', 'nodes.stick_servo.rate_fault_fraction=1.0',
             'nodes.joystick.max_sample_age_s=1.0',
