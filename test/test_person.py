@@ -478,8 +478,8 @@ def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id,
 @pytest.mark.browser
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    'measured 2026-12-22 on this 2-core machine, 4 runs of 4, on this commit and on the one '
-    'before the UDP transport alike (Debian Chromium 156.0.8078.159): the session is '
+    'measured 2026-12-22 on this 2-core machine, 5 runs of 5, on the commit before that '
+    "session's changes too (Debian Chromium 156.0.8078.159): the session is "
     'stopped by supervision, "display stopped responding (no status for 2.1-2.2 s)", '
     'about 3.4 s into run 2; the display node, at normal priority beside the SCHED_FIFO '
     'loop nodes, the EMG node and two browsers, is starved; cause open (issue 21)'))
