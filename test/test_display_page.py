@@ -69,6 +69,13 @@ class Display:
         with self.lock:
             return np.array([off for r, b, off, _ in self.frames if r == run for _ in b])
 
+    def rtts(self, run):
+        """The round trip (s) of the ping that gave each row's clock offset: the offset, so
+        the latency, is known to within half of it."""
+        with self.lock:
+            return np.array([rtt if rtt is not None else 0.0
+                             for r, b, _, rtt in self.frames if r == run for _ in b])
+
 
 class Pusher(threading.Thread):
     """Samples at ``rate_hz`` from another thread, ``stamp = time.time()`` at send."""
@@ -158,8 +165,11 @@ def until(cond, timeout=5.0):
         time.sleep(0.02)
 
 
-def check_frames(rows, first_tick, last_tick, period=None):
-    """The frame reports of a run: consecutive, plausible times, every sample counted."""
+def check_frames(rows, first_tick, last_tick, period=None, rtt=None):
+    """The frame reports of a run: consecutive, plausible times, every sample counted.
+    ``rtt`` (per row, s): the latency is known to within half the round trip of the ping
+    that gave its clock offset (under load a few ms: with the frame period fixed for the
+    run, no longer hidden in a period that grew with the load)."""
     assert len(rows) > 30
     assert np.array_equal(rows[:, F['index']], np.arange(len(rows)))
     T = rows[:, F['period_s']]
@@ -177,9 +187,13 @@ def check_frames(rows, first_tick, last_tick, period=None):
     drawn = rows[rows[:, F['tick']] >= first_tick]
     assert rows[:, F['n_new']].sum() == last_tick - first_tick + 1
     assert np.all(np.diff(drawn[:, F['tick']]) >= 0) and drawn[-1, F['tick']] == last_tick
-    fresh = drawn[drawn[:, F['n_new']] >= 1]
+    ok = rows[:, F['n_new']] >= 1
+    fresh = rows[(rows[:, F['tick']] >= first_tick) & ok]
+    slack = (np.zeros(len(rows)) if rtt is None else rtt / 2 + 1e-3)[
+        (rows[:, F['tick']] >= first_tick) & ok]
     lat = fresh[:, F['latency_s']]
-    assert np.all((lat > 0) & (lat < 0.200)), (lat[(lat <= 0) | (lat >= 0.2)], len(lat))
+    assert np.all((lat > -slack) & (lat < 0.200)), (lat[(lat <= -slack) | (lat >= 0.2)],
+                                                    len(lat))
     assert np.all(fresh[:, F['latency_oldest_s']] >= lat - 1e-9)
     assert np.all(rows[:, F['n_late']] <= rows[:, F['n_new']])
     assert np.all(rows[:, F['dropped']] >= 0)
@@ -223,7 +237,7 @@ def test_pilot_view_follows_500_hz_samples_and_reports_its_frames(page):
         return {'phi': phi, 'e': -phi}
 
     rows, last = stream_run(page, 1, 500, data, 3.0, first_tick=1000)
-    s = check_frames(rows, 1000, last)
+    s = check_frames(rows, 1000, last, rtt=page.rtts(1))
     # outside a run the page keeps drawing the newest sample: the drawn roll follows
     pusher = Pusher(page, 500, data, first_tick=10_000)
     pusher.start()
@@ -341,7 +355,7 @@ def test_limb_view_circles_reference_line_sounds_and_75_hz_frames(page):
         return dict(base, theta=min(60 * deg, t * 40 * deg), green=False)
 
     rows, last = stream_run(page, 2, 75, data, 2.0, first_tick=100)
-    s = check_frames(rows, 100, last, period=1 / 60)
+    s = check_frames(rows, 100, last, period=1 / 60, rtt=page.rtts(2))
     print('\nlimb, 75 Hz:', s)
     assert s['samples'] == last - 100 + 1
 
