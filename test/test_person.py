@@ -141,6 +141,15 @@ def browser2():
         driver.quit()
 
 
+#: The display node fell silent in these sessions (issue 21, open): one measured reason.
+DISPLAY_SILENT = pytest.mark.xfail(strict=True, reason=(
+    'measured 2026-12-22 in a clean-clone run of the suite on this 2-core machine (Debian '
+    'Chromium 156.0.8078.159): the display node fell silent for 2 s in the session (the '
+    'abort: "display stopped responding (no status for 2.0 s)"; the e-stop: no frame '
+    'summary), the same starvation as the stick-perturbation session below; cause open '
+    '(issue 21)'))
+
+
 def _person_sets(domain_id, port, extra=()):
     # widened guards (issue 21, open): the shipped ones (16 ms, 25 % late cycles, 0.25 s)
     # stop a run on this 2-core machine with two browsers now and then; the 203-344 ms
@@ -308,12 +317,7 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
 @pytest.mark.ros
 @pytest.mark.browser
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    'measured 2026-12-22 in a clean-clone run of the suite on this 2-core machine (Debian '
-    'Chromium 156.0.8078.159): the display node fell silent for 2 s in the session (the '
-    'abort: "display stopped responding (no status for 2.0 s)"; the e-stop: no frame '
-    'summary), the same starvation as the stick-perturbation session below; cause open '
-    '(issue 21)'))
+@DISPLAY_SILENT
 def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
         tmp_path, domain_id, screens):
     disp, xview = screens
@@ -451,12 +455,7 @@ def test_pause_from_the_experimenters_view_holds_the_session_until_resume(
 @pytest.mark.ros
 @pytest.mark.browser
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    'measured 2026-12-22 in a clean-clone run of the suite on this 2-core machine (Debian '
-    'Chromium 156.0.8078.159): the display node fell silent for 2 s in the session (the '
-    'abort: "display stopped responding (no status for 2.0 s)"; the e-stop: no frame '
-    'summary), the same starvation as the stick-perturbation session below; cause open '
-    '(issue 21)'))
+@DISPLAY_SILENT
 def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id, screens):
     disp, xview = screens
     out = tmp_path / 'estop'
