@@ -178,7 +178,7 @@ def load_runs(bags: list[Path], skipped: list | None = None
     Manifests are checked first (a bad run fails before any bag is read); the bags are then
     read in parallel processes: reading is Python-bound and dominates the analysis time.
     """
-    mans = []
+    mans, kept = [], []
     for bag in bags:
         m = manifest(bag)
         if m is None:
@@ -196,7 +196,8 @@ def load_runs(bags: list[Path], skipped: list | None = None
             continue
         _plan(bag, m)  # every check that needs no signals
         mans.append(m)
-    bags = [b for b in bags if str(b) not in {s['bag'] for s in skipped or ()}]
+        kept.append(bag)
+    bags = kept
     if len(bags) > 1:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing
