@@ -105,6 +105,28 @@ def test_no_stall_while_inactive_or_disarmed_and_an_open_one_is_closed(watch):
     assert watch.as_dict() == {'watched': False}
 
 
+def test_a_gap_the_watch_did_not_see_is_told_by_the_beat_that_ends_it():
+    """The whole process stopped (SIGSTOP): on resume the executor may beat before the watch
+    thread looks. Stood for here by a watch that looks every 2 s."""
+    class Slow(StallWatch):
+        POLL_S = 2.0
+
+    logged = []
+    w = Slow(lambda: True, logged.append, LIMIT_S)
+    try:
+        w.arm()
+        time.sleep(0.2)  # the gap: no beat, and the watch does not look in it
+        w.beat()
+        beat_for(w, 0.1)
+        wait_for(lambda: w.count == 1, 5.0)
+        rec = w.as_dict()['first'][0]
+        assert rec['seen'] == 'at its end' and rec['ended'] and rec['stack'] == [], rec
+        assert 200 <= rec['gap_ms'] < 400 and rec['seen_after_ms'] == rec['gap_ms'], rec
+        assert len(logged) == 1 and 'seen at its end' in logged[0], logged
+    finally:
+        w.close()
+
+
 def test_beats_on_time_make_no_stall(watch):
     watch.arm()
     beat_for(watch, 0.3, period=0.005)
@@ -118,7 +140,8 @@ def test_a_stopped_node_reports_its_stall_in_the_manifest_log_and_run_line(tmp_p
     """Real time: the pilot/display process stopped for 0.3 s mid-run (SIGSTOP, its watch
     thread with it); the run ends normally (the stick's watchdog and rate guard relaxed),
     and the node's stall is in its manifest stats, its log and the run's line, seen late
-    (the watch was stopped too)."""
+    (the watch was stopped too): by the watch, with the stack, when it ran first after the
+    stop, else by the beat that ended it."""
     import os
     import signal
     from nms_nodes import bag as B
@@ -147,6 +170,7 @@ def test_a_stopped_node_reports_its_stall_in_the_manifest_log_and_run_line(tmp_p
     st = B.manifest(tmp_path / 'run01')['nodes']['pilot_display']['stats']['stalls']
     assert st['watched'] and st['count'] >= 1 and st['max_ms'] >= 280, st
     rec = max(st['first'], key=lambda r: r['gap_ms'])
-    assert rec['ended'] and rec['seen_after_ms'] >= 250 and rec['stack'], rec
+    assert rec['ended'] and rec['seen_after_ms'] >= 250, rec
+    assert bool(rec['stack']) == (rec.get('seen') != 'at its end'), rec
     log = (tmp_path / 'logs' / 'pilot_display.log').read_text()
     assert 'stall: no input for' in log, log

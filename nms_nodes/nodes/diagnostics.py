@@ -116,6 +116,7 @@ class StallWatch:
         self.active, self.log, self.limit_s = active, log, limit_s
         self.ident = self.tid = None  # the thread that arms it: the executor's
         self.last = None  # monotonic time of the last beat (None: not watching)
+        self._gap = None  # (last, now) of the latest beat that came over the limit
         self.t_arm = 0.0
         self.reset()
         self._stop = threading.Event()
@@ -124,7 +125,7 @@ class StallWatch:
 
     def reset(self):
         self.count, self.max_ms, self.stalls, self.watched = 0, 0.0, [], False
-        self._open = None
+        self._open = self._gap = None
 
     def arm(self, limit_s: float | None = None):
         """Watch from now (a run's go, in the executor's thread: the one watched), with
@@ -137,8 +138,12 @@ class StallWatch:
         self.t_arm = self.last = time.monotonic()
 
     def beat(self):
-        if self.last is not None:
-            self.last = time.monotonic()
+        last = self.last
+        if last is not None:
+            now = time.monotonic()
+            if now - last > self.limit_s:
+                self._gap = (last, now)
+            self.last = now
 
     def disarm(self):
         self.last = None
@@ -148,8 +153,17 @@ class StallWatch:
             last, now = self.last, time.monotonic()
             op = self._open
             if op is not None and (last != op['_last'] or last is None or not self.active()):
+                op_last = op['_last']
                 self._close(op, last if last is not None and last != op['_last'] else now,
                             ended=last is not None and last != op['_last'])
+                gap = self._gap
+                if gap is not None and gap[0] == op_last:
+                    self._gap = None  # the one just closed
+            gap = self._gap
+            if gap is not None and self._open is None:
+                self._gap = None
+                if self.active():
+                    self._unseen(*gap)
             if last is None or self._open is not None or not self.active():
                 continue
             if now - last > self.limit_s:
@@ -165,6 +179,12 @@ class StallWatch:
                 'seen_after_ms': 1e3 * (now - last), '_sched': thread_sched(self.tid),
                 'stack': stack}
 
+    def _unseen(self, last: float, end: float):
+        gap_ms = round(1e3 * (end - last), 2)
+        self._add({'at_s': round(last - self.t_arm, 4), 'gap_ms': gap_ms, 'ended': True,
+                   'seen_after_ms': gap_ms, 'seen': 'at its end', 'state': None,
+                   'syscall': None, 'window_ms': 0.0, 'stack': []})
+
     def _close(self, op: dict, end: float, ended: bool):
         s0, s1 = op.pop('_sched'), thread_sched(self.tid)
         rec = {'at_s': round(op['at_s'], 4), 'gap_ms': round(1e3 * (end - op.pop('_last')), 2),
@@ -176,11 +196,18 @@ class StallWatch:
                 rec[k] = round(s1[k] - s0[k], 3)
         rec['stack'] = op['stack']
         self._open = None
+        self._add(rec)
+
+    def _add(self, rec: dict):
         self.count += 1
         self.max_ms = max(self.max_ms, rec['gap_ms'])
         if len(self.stalls) < self.KEEP:
             self.stalls.append(rec)
-        if self.log is not None:
+        if self.log is not None and rec.get('seen') == 'at its end':
+            self.log(f'stall: no input for {rec["gap_ms"]:.0f} ms at {rec["at_s"]:.3f} s into '
+                     'the run (seen at its end: the watch thread did not run in it, the '
+                     'process stopped or given no CPU)')
+        elif self.log is not None:
             self.log(f'stall: no input for {rec["gap_ms"]:.0f} ms at {rec["at_s"]:.3f} s into '
                      f'the run (seen after {rec["seen_after_ms"]:.0f} ms; executor thread '
                      f'{rec["state"]} in {rec["syscall"]}; over the last '
