@@ -728,11 +728,13 @@ def _best_effort(depth: int = 1000):
 
 
 def _topic_hz(args) -> int:
-    """ros2 topic hz's report, from the time each message reached this process's DDS
-    reader (its ``received_timestamp``), not the time the executor got round to it: a
-    callback served late, then a backlog at once, read as 706 Hz for a 500 Hz topic. With
-    ``--window N`` the first report waits until N intervals are in; by default it comes
-    after a second, as ros2's does."""
+    """ros2 topic hz's report of the publishing rate, from the time each message was
+    published (its ``source_timestamp``, the writer's stamp), not the time the executor got
+    round to it: a callback served late, then a backlog at once, read as 706 Hz for a 500 Hz
+    topic; the reader's reception stamps still read 508-516 Hz when the first samples came
+    in a burst after the reader joined. A message lost on the way leaves its gap (as in
+    ros2's). With ``--window N`` the first report waits until N intervals are in; by default
+    it comes after a second, as ros2's does."""
     from collections import deque
     window = args.window or 10000
     with _session(args.domain_id) as g:
@@ -743,9 +745,10 @@ def _topic_hz(args) -> int:
         stream = _Stream(args)
 
         def callback(_raw, info):
-            now = info.get('received_timestamp') or time.time_ns()
+            now = (info.get('source_timestamp') or info.get('received_timestamp')
+                   or time.time_ns())
             if last:
-                if now > last[0]:  # a reordered stamp (another reader thread) is skipped
+                if now > last[0]:  # a reordered stamp (two publishers) is skipped
                     deltas.append((now - last[0]) * 1e-9)
                     last[0] = now
             else:
@@ -783,7 +786,7 @@ def _bw_line(times: list[int], sizes: list[int]) -> str | None:
 
 def _topic_bw(args) -> int:
     """ros2 topic bw's report, from the time each message reached this process's DDS
-    reader (``received_timestamp``), as ``topic hz``."""
+    reader (``received_timestamp``): the bandwidth the reader took in."""
     from collections import deque
     with _session(args.domain_id) as g:
         name = _absolute(args.topic)

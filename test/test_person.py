@@ -82,6 +82,10 @@ class Session:
     def wait(self, timeout: float) -> int:
         return self.proc.wait(timeout)
 
+    def tail(self, n: int = 6) -> str:
+        """The last ``n`` lines of its errors (the reason a session failed is the last)."""
+        return '\n'.join(self.err[-n:])
+
     def close(self):
         if self.proc.poll() is None:
             self.proc.terminate()
@@ -281,7 +285,7 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
         wait_for(xview, "document.getElementById('progress-label').textContent"
                  ".includes('run 1')", 10)
         screenshot(xview, 'experimenter_view_running')
-        assert s.wait(60) == 0, s.err
+        assert s.wait(60) == 0, s.tail()
     finally:
         person.close()
         s.close()
@@ -385,7 +389,7 @@ def test_a_joystick_in_position_mode_drags_the_simulated_stick_to_it(tmp_path, d
                           'nodes.display.wait_for_start=false',
                           'nodes.joystick.input_mode=position', f'nodes.joystick.gain={gain}']))
     try:
-        assert s.wait(90) == 0, s.err
+        assert s.wait(90) == 0, s.tail()
     finally:
         person.close()
         s.close()
@@ -444,7 +448,7 @@ def test_pause_from_the_experimenters_view_holds_the_session_until_resume(
         time.sleep(2.0)  # held: run 2 does not start
         assert s.proc.poll() is None and not (out / 'run02').exists()
         _click(xview, 'resume')
-        assert s.wait(60) == 0, s.err
+        assert s.wait(60) == 0, s.tail()
     finally:
         person.close()
         s.close()
@@ -521,7 +525,7 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
         assert {'bar', 'zero_line', 'gauge', 'target_marker', 'needle', 'phase'} <= drawn
         screenshot(disp, 'error_bar_display')
         screenshot(xview, 'experimenter_view_hardware')
-        assert s.wait(120) == 0, s.err
+        assert s.wait(120) == 0, s.tail()
     finally:
         person.close()
         s.close()
@@ -590,12 +594,14 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
         # a pause holds the next trial at the start until the experimenter resumes
         _click(xview, 'pause')
         wait_for(xview, "document.getElementById('state').textContent.includes('paused')", 10)
-        wait_for(disp, "window.nmsDisplay.elements.includes('message')", 20)
+        # the pause itself on screen (not the message of a voided trial: 'trial repeated')
+        wait_for(disp, "window.nmsDisplay.drawn.phase === 'pause' && "
+                 "window.nmsDisplay.elements.includes('message')", 20)
         t_paused = time.monotonic()
         while time.monotonic() - t_paused < 1.5:
             time.sleep(0.1)  # the pause's length, on the wall clock (not a wait for an effect)
         _click(xview, 'resume')
-        assert s.wait(120) == 0, s.err
+        assert s.wait(120) == 0, s.tail()
     finally:
         s.close()
         amp.close()
@@ -648,7 +654,7 @@ def test_a_model_subjects_run_can_be_watched_live_in_foxglove(tmp_path, domain_i
         m = s.wait_line(r'foxglove: (ws://\S+)', 60)
         assert m.group(1) == f'ws://127.0.0.1:{fox}'
         asyncio.run(watch())
-        assert s.wait(120) == 0, s.err
+        assert s.wait(120) == 0, s.tail()
     finally:
         s.close()
     recs = np.concatenate([records(raw, 'nms/stick_state/1', STICK_STATE.size) for raw in got])

@@ -77,7 +77,7 @@ def test_a_persons_roll_tracking_session_is_identified_like_a_model_subjects(tmp
         domain_id, port, ['runs=1', 'run_in_s=3', 'nodes.display.wait_for_start=false',
                           'nodes.joystick.dead_band=0.0', 'participant=P07']))
     try:
-        assert s.wait(180) == 0, s.err
+        assert s.wait(180) == 0, s.tail()
     finally:
         pilot.close()
         s.close()

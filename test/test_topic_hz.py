@@ -1,5 +1,5 @@
 """``nms topic hz`` against a publisher at a known rate, with the measuring process under
-CPU load: the rate comes from the reader's reception stamps, and the first report waits
+CPU load: the rate comes from the publisher's stamps, and the first report waits
 until the window asked for is full (issue 22: 706.9 Hz was printed for a 500 Hz topic)."""
 
 import os

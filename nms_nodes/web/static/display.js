@@ -544,7 +544,7 @@
       elements.push('message');
     }
     nms.drawn = {theta: theta, green: !!data.green, target: data.target, start: data.start,
-      tolerance: tol};
+      tolerance: tol, phase: data.phase};
   }
 
   function drawDebug() {
