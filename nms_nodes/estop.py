@@ -15,8 +15,11 @@ Two paths, tried in this order:
    experiment confined to another host's localhost.
 
 A long-lived client (``nms estop --watch``, the experimenter's view) holds both open, so a
-stop costs no start-up and no discovery. Importing this module loads no numpy and no rclpy:
-a new process's start-up is part of the time to the safe state.
+stop costs no start-up and no discovery. A node of the experiment (the display, for the
+experimenter's view) lends the client its own participant (``node=``): it builds no second
+one, and so none joins the domain once the graph is ready (a participant joining held the
+loop's publishers, docs/safety.md "The middleware"). Importing this module loads no numpy
+and no rclpy: a new process's start-up is part of the time to the safe state.
 """
 
 from __future__ import annotations
@@ -153,6 +156,39 @@ class _RosPath:
         self.rclpy.try_shutdown(context=self.ctx)
 
 
+class _NodePath:
+    """The ROS path on a node of the experiment's own: the owner spins it and hands the
+    stick's statuses in (:meth:`EstopClient.on_status`); a stop waits for them here."""
+
+    def __init__(self, node):
+        from collections import deque
+        from std_msgs.msg import String
+        from nms_nodes.nodes.qos import qos_profile
+        self.node, self.String = node, String
+        self.pub = node.create_publisher(String, ESTOP_TOPIC.name, qos_profile(ESTOP_TOPIC.qos))
+        self.statuses: deque = deque(maxlen=200)
+
+    def on_status(self, st: dict):
+        if st.get('node') == 'stick_servo':
+            self.statuses.append(st)
+
+    connected = _RosPath.connected
+
+    def stop(self, payload: str, stamp_ns: int, timeout: float) -> list:
+        self.pub.publish(self.String(data=payload))
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            acks = [a for a in map(lambda st: _ack_of(st, stamp_ns), list(self.statuses))
+                    if a]
+            if acks:
+                return acks[:1]
+            time.sleep(0.005)  # the owner's executor takes the statuses in
+        return []
+
+    def close(self):
+        pass  # the node is its owner's
+
+
 def _ack_of(st: dict, stamp_ns: int) -> dict | None:
     """The stick's status that answers the request stamped ``stamp_ns``, as an ack."""
     safe = st.get('safe') or {}
@@ -198,10 +234,15 @@ class EstopClient:
     """A long-lived e-stop client: both paths open, so a stop costs neither start-up nor
     discovery (``nms estop --watch``; the experimenter's view)."""
 
-    def __init__(self, domain_id: int, source: str = 'nms estop --watch'):
+    def __init__(self, domain_id: int, source: str = 'nms estop --watch', node=None):
         self.domain_id, self.source = domain_id, source
         self.port = _LocalPort(domain_id)
-        self.ros = _RosPath(domain_id)
+        self.ros = _RosPath(domain_id) if node is None else _NodePath(node)
+
+    def on_status(self, st: dict):
+        """A status from ``/nms/status``, for a client on a node of its owner (``node=``)."""
+        if isinstance(self.ros, _NodePath):
+            self.ros.on_status(st)
 
     def wait_connected(self, timeout: float) -> bool:
         return self.ros.wait_connected(timeout)

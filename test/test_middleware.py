@@ -16,6 +16,8 @@ import pytest
 from nms_msgs_py import ALL_DATA_TOPICS, DATA_TOPICS, VIEWER_QOS
 from nms_nodes.orchestrator.processes import fastdds_profile, PROFILE_VARS, ros_env
 
+from reruns import LOADED_HOST
+
 NMS = [sys.executable, '-m', 'nms_nodes.cli']
 
 
@@ -94,6 +96,7 @@ def _udp_sockets(pid: int) -> list[str]:
 
 
 @pytest.mark.ros
+@LOADED_HOST
 @pytest.mark.parametrize('transport', ['shm', 'udp'])
 def test_a_frozen_viewer_costs_the_loop_nothing_with_the_shipped_guards(
         tmp_path, domain_id, transport):

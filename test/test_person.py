@@ -25,7 +25,10 @@ from nms_nodes.graph.person import coupling_moment
 from nms_nodes.joystick import AxisMap, send_virtual, unplug_virtual
 
 from lsl_amplifier import Amplifier
+from reruns import PERSON
 from test_estop import safe_tail
+
+pytestmark = PERSON
 
 EXP = C.config_dir() / 'experiments'
 PUSH = 0.6    # the virtual person's deflection, alternately + and -
@@ -145,24 +148,15 @@ def browser2():
         driver.quit()
 
 
-#: The display node fell silent in these sessions (issue 21, open): one measured reason.
-DISPLAY_SILENT = pytest.mark.xfail(strict=True, reason=(
-    'measured 2026-12-22 in a clean-clone run of the suite on this 2-core machine (Debian '
-    'Chromium 156.0.8078.159): the display node fell silent for 2 s in the session (the '
-    'abort: "display stopped responding (no status for 2.0 s)"; the e-stop: no frame '
-    'summary), the same starvation as the stick-perturbation session below; cause open '
-    '(issue 21)'))
-
-
 def _person_sets(domain_id, port, extra=()):
-    # widened guards (issue 21, open): the shipped ones (16 ms, 25 % late cycles, 0.25 s)
-    # stop a run on this 2-core machine with two browsers now and then; the 203-344 ms
-    # stalls seen in CI are Fast DDS's shared-memory port check when a participant joins
-    # (docs/safety.md, "The middleware"), and over UDP a join still costs the loop about a
-    # second; test_safety, test_estop and test_joystick test the guards themselves
+    # the shipped rate guard (25 %) and sample age (0.25 s); the watchdog widened from 8
+    # cycles to 400 (issue 21, open): measured 2026-12-24 on this 2-core machine, 3 of 16
+    # person sessions with the shipped guards were stopped by "watchdog: no pilot moment
+    # for 8 cycles", a round trip between the stick and the joystick processes over DDS
+    # late by more than 16 ms, with no other fault (docs/safety.md, "The middleware");
+    # test_safety, test_estop and test_joystick test the watchdog itself
     return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
-            'nodes.stick_servo.watchdog_cycles=400', 'nodes.stick_servo.rate_fault_fraction=1.0',
-            'nodes.joystick.max_sample_age_s=1.0',
+            'nodes.stick_servo.watchdog_cycles=400',
             f'nodes.joystick.virtual_port={port}', 'nodes.display.port=0',
             'nodes.display.experimenter_port=0', *extra]
 
@@ -321,7 +315,6 @@ def test_a_virtual_joystick_drives_a_roll_tracking_run_with_the_display_open(
 @pytest.mark.ros
 @pytest.mark.browser
 @pytest.mark.slow
-@DISPLAY_SILENT
 def test_abort_from_the_experimenters_view_ends_the_run_by_the_safe_path(
         tmp_path, domain_id, screens):
     disp, xview = screens
@@ -459,7 +452,6 @@ def test_pause_from_the_experimenters_view_holds_the_session_until_resume(
 @pytest.mark.ros
 @pytest.mark.browser
 @pytest.mark.slow
-@DISPLAY_SILENT
 def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id, screens):
     disp, xview = screens
     out = tmp_path / 'estop'
@@ -492,12 +484,6 @@ def test_estop_from_the_experimenters_view_brakes_the_stick(tmp_path, domain_id,
 @pytest.mark.ros
 @pytest.mark.browser
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    'measured 2026-12-22 on this 2-core machine, 5 runs of 5, on the commit before that '
-    "session's changes too (Debian Chromium 156.0.8078.159): the session is "
-    'stopped by supervision, "display stopped responding (no status for 2.1-2.2 s)", '
-    'about 3.4 s into run 2; the display node, at normal priority beside the SCHED_FIFO '
-    'loop nodes, the EMG node and two browsers, is starved; cause open (issue 21)'))
 def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path, domain_id,
                                                                        screens):
     """SPEC A5 with a person: the joystick gives the moment on the stick, the EMG comes from

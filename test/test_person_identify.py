@@ -18,9 +18,10 @@ from nms_nodes import bag as B
 from nms_nodes import config as C
 from nms_nodes.joystick import send_virtual
 
+from reruns import PERSON
 from test_person import _free_port, _person_sets, Session
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, PERSON]
 
 EXP = C.config_dir() / 'experiments'
 GAIN_NM = 5.0      # the joystick's moment at full deflection

@@ -15,6 +15,8 @@ import pytest
 
 from nms_nodes import bag as B
 
+from reruns import LOADED_HOST
+
 pytestmark = pytest.mark.ros
 
 LONG = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0')  # far longer than any test waits
@@ -183,6 +185,7 @@ def test_killed_recorder_leaves_a_repairable_bag(tmp_path, domain_id):
     assert_no_orphans(tmp_path)
 
 
+@LOADED_HOST
 def test_two_experiments_at_once_do_not_interfere(tmp_path, domain_id):
     """Two graphs on their own domains, side by side: both complete, same data."""
     short = ('runs=1', 'run_in_s=0.5', 'measure_s=2.0')
@@ -295,6 +298,7 @@ def test_exit_deadline_ends_a_process_stuck_with_the_gil():
     assert 'Timeout' in res.stderr and '<string>' in res.stderr, res.stderr
 
 
+@LOADED_HOST
 def test_lockstep_never_loses_records_with_a_slow_recorder(tmp_path, domain_id):
     """Lock-step with one message per record (block_ticks=1) and the recorder starved
     (stopped 30 ms of every 40): the graph is paced by the recorder, so nothing is lost and

@@ -139,8 +139,10 @@ class DisplayNode(StatusReporter, Node):
                                  qos_profile(STATUS_TOPIC.qos))
         self.control_sub = self.create_subscription(String, CONTROL_TOPIC.name, self._control,
                                                     qos_profile(CONTROL_TOPIC.qos))
-        self.estop = None  # opened on first use or in the background (DDS discovery)
-        threading.Thread(target=self._open_estop, daemon=True).start()
+        # the e-stop on this node's own participant: no second one joins mid-session
+        from nms_nodes.estop import EstopClient
+        self.estop = EstopClient(int(os.environ.get('ROS_DOMAIN_ID', '0')),
+                                 source="the experimenter's view", node=self)
         self.create_timer(HEARTBEAT_S, self._heartbeat)
         self.create_timer(PUMP_S, self._pump)
         self.status()
@@ -150,16 +152,6 @@ class DisplayNode(StatusReporter, Node):
         layout = self.graph.topic(topic).layout
         i = layout.index.get(field) if layout is not None else None
         return layout.fields[i].unit if i is not None else ''
-
-    def _open_estop(self):
-        from nms_nodes.estop import EstopClient
-        try:
-            client = EstopClient(int(os.environ.get('ROS_DOMAIN_ID', '0')),
-                                 source="the experimenter's view")
-        except Exception as exc:  # the local port still works through send_estop
-            self.get_logger().warning(f'e-stop client: {exc}')
-            return
-        self.estop = client
 
     # ------------------------------------------------------------------ pages
     def _hello(self) -> dict:
@@ -271,6 +263,7 @@ class DisplayNode(StatusReporter, Node):
             return
         if isinstance(st, dict):  # (its own too: the display's row in the view)
             self.model.on_status(st, time.time())
+            self.estop.on_status(st)  # a stick's acknowledgement of an e-stop
 
     def _control(self, msg: String):
         try:
@@ -349,12 +342,7 @@ class DisplayNode(StatusReporter, Node):
         op = cmd.get('cmd')
         reason = cmd.get('reason') or "from the experimenter's view"
         if op == 'estop':
-            from nms_nodes.estop import send_estop
-            if self.estop is not None:
-                res = self.estop.stop(reason)
-            else:
-                res = send_estop(int(os.environ.get('ROS_DOMAIN_ID', '0')), reason,
-                                 timeout=3.0)
+            res = self.estop.stop(reason)
             self.get_logger().warning(f'e-stop: {res.text()}')
             self.model.on_session({'message': res.text()}, time.time())
         self.cmd_pub.publish(String(data=json.dumps({
@@ -374,8 +362,7 @@ class DisplayNode(StatusReporter, Node):
         for w in (self.web, self.xweb, self.fox):
             if w is not None:
                 w.stop()
-        if self.estop is not None:
-            self.estop.close()
+        self.estop.close()
         super().destroy_node()
 
 

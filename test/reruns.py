@@ -1,0 +1,20 @@
+"""The suite's reruns, each for an open defect named by its symptom (docs/safety.md, "What
+the suite runs again"). A test fails at once on any other failure; a rerun is shown in the
+summary (``R``, and ``rerun`` in the last line) so that CI reports how often it happened."""
+
+import pytest
+
+#: issue 21 (open): on this 2-core machine a viewer process of a person's session (the
+#: display node, the pilot display) now and then gets no CPU, or no turn, for 2 s, and
+#: supervision stops the session as a hang (measured 2026-12-24: 3 of 48 person sessions)
+SILENT_NODE = r'stopped responding \(no status for'
+PERSON = pytest.mark.flaky(reruns=2, only_rerun=[SILENT_NODE])
+
+#: issue 21 (open): a frozen best-effort viewer resumed, or the recorder starved on purpose,
+#: beside a real-time or lock-step run on a loaded 2-core host: now and then the loop is
+#: late for a quarter of a second (the rate guard), the recorder misses its 0.8 s status
+#: or over UDP loses records (measured in the clean-clone CI of 2026-12-22: once each in
+#: 975 tests; 1 of 8 runs of the frozen-viewer test alone, 2026-12-24)
+LOADED_HOST = pytest.mark.flaky(reruns=2, only_rerun=[
+    r'rate: \d+ of the last \d+ cycles late', r'recorder stopped responding',
+    r'recorder fell behind'])
