@@ -12,7 +12,6 @@ Usage: python bench/display_timing.py [--seconds 300] [--out DIR] [--rt-priority
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 import re
@@ -21,14 +20,11 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from nms_nodes.joystick import send_virtual  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from person import chromium, EXP, experiment_cmd, virtual_pilot  # noqa: E402
 
-NMS = [sys.executable, '-m', 'nms_nodes.cli']
-FILE = ROOT / 'config' / 'experiments' / 'roll_tracking_person.yaml'
+FILE = EXP / 'roll_tracking_person.yaml'
 ARGS = ('--headless=new', '--no-sandbox', '--disable-dev-shm-usage',
         '--autoplay-policy=no-user-gesture-required', '--window-size=1280,800')
 
@@ -59,27 +55,12 @@ def main():
             f'cpu_layout={a.cpu_layout}',
             # as bench/graph.py: a noisy hour is measured, not stopped by the guards
             'nodes.stick_servo.watchdog_cycles=100', 'nodes.stick_servo.rate_fault_fraction=1.0']
-    cmd = NMS + ['experiment', str(FILE), '--out', str(out), '--progress', 'none']
-    for s in sets:
-        cmd += ['--set', s]
+    cmd = experiment_cmd(FILE, out, sets)
     stop = threading.Event()
-
-    def person():  # a slow sine: a pilot's stick motion
-        t0 = time.monotonic()
-        while not stop.is_set():
-            send_virtual(port, [0.4 * math.sin(2 * math.pi * 0.4 * (time.monotonic() - t0))])
-            stop.wait(0.01)
-    threading.Thread(target=person, daemon=True).start()
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = '/usr/bin/chromium'
-    for arg in ARGS:
-        opts.add_argument(arg)
-    if a.browser_cpus:  # chromedriver and the browser inherit it
-        os.sched_setaffinity(0, {int(c) for c in a.browser_cpus.split(',')})
-    driver = webdriver.Chrome(service=Service('/usr/bin/chromedriver'), options=opts)
-    os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+    virtual_pilot(port, stop)
+    # chromedriver and the browser inherit the CPUs given
+    driver = chromium(ARGS, {int(c) for c in a.browser_cpus.split(',')} if a.browser_cpus
+                      else None)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, 'PYTHONUNBUFFERED': '1'})
     try:

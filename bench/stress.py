@@ -19,7 +19,6 @@ Usage: python bench/stress.py [--file roll_tracking_person.yaml] [--seconds 600]
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 import re
@@ -34,11 +33,9 @@ import time
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / 'bench'))
-from nms_nodes.joystick import send_virtual  # noqa: E402
+from person import chromium, EXP, experiment_cmd, NMS, virtual_pilot  # noqa: E402
 from probe import loop_figures, Probe  # noqa: E402
 
-NMS = [sys.executable, '-m', 'nms_nodes.cli']
-EXP = ROOT / 'config' / 'experiments'
 ARGS = ('--headless=new', '--no-sandbox', '--disable-dev-shm-usage', '--disable-gpu',
         '--disable-background-networking', '--disable-component-update', '--disable-sync',
         '--no-first-run', '--autoplay-policy=no-user-gesture-required',
@@ -184,30 +181,12 @@ def main():
     else:
         sets += ['clock=realtime']
     sets += a.set
-    cmd = NMS + ['experiment', str(EXP / a.file), '--out', str(out), '--progress', 'none']
-    for s in sets:
-        cmd += ['--set', s]
+    cmd = experiment_cmd(EXP / a.file, out, sets)
     stop = threading.Event()
-
-    def moves():  # a slow sine: a pilot's stick motion
-        t0 = time.monotonic()
-        while not stop.is_set():
-            try:
-                send_virtual(port, [0.4 * math.sin(2 * math.pi * 0.4 *
-                                                   (time.monotonic() - t0))])
-            except OSError:
-                pass
-            stop.wait(0.01)
-    threading.Thread(target=moves, daemon=True).start()
+    virtual_pilot(port, stop)
     driver = None
     if person and not a.no_browser:
-        from selenium import webdriver
-        from selenium.webdriver.chrome.service import Service
-        opts = webdriver.ChromeOptions()
-        opts.binary_location = '/usr/bin/chromium'
-        for arg in ARGS + (f'--user-data-dir={tempfile.mkdtemp(prefix="nms-chrome-")}',):
-            opts.add_argument(arg)
-        driver = webdriver.Chrome(service=Service('/usr/bin/chromedriver'), options=opts)
+        driver = chromium(ARGS + (f'--user-data-dir={tempfile.mkdtemp(prefix="nms-chrome-")}',))
     rt = 40 + 2  # the stick's SCHED_FIFO priority (rt_priority 40 + its rank)
     probe = Probe(500.0, priority=rt, until_stopped=True).start()
     faults = Faults(domain, a.join_every, a.freeze_every, a.freeze_s)
