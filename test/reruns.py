@@ -6,7 +6,8 @@ import pytest
 
 #: issue 21 (open): on this 2-core machine a viewer process of a person's session (the
 #: display node, the pilot display) now and then gets no CPU, or no turn, for 2 s, and
-#: supervision stops the session as a hang (measured 2026-12-24: 3 of 48 person sessions)
+#: supervision stops the session as a hang (2026-12-24: at least 4 of about 75 person
+#: sessions in 6 runs of the person files)
 SILENT_NODE = r'stopped responding \(no status for'
 PERSON = pytest.mark.flaky(reruns=2, only_rerun=[SILENT_NODE])
 
