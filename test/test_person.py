@@ -561,7 +561,7 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
         'nodes.display.wait_for_start=false', f'nodes.emg_acquisition.lsl_name={amp.name}',
         'trials=2', 'calib_settle_s=0.3', 'calib_rest_s=0.5', 'calib_gap_s=0.3',
         'calib_mvc_s=0.5', 'calib_mvc_rest_s=0.3', 'leave_timeout_s=2.0',
-        'stop_timeout_s=2.0', 'nodes.virtual_limb_task.max_voided=4'])
+        'stop_timeout_s=2.0', 'nodes.virtual_limb_task.max_voided=20'])
     try:
         display, view = s.urls()
         disp.get(display)
@@ -602,7 +602,8 @@ def test_a_virtual_limb_session_with_a_person_by_its_one_command(tmp_path, domai
     paused = task[(task[:, L['phase']] == LIMB_PHASES.index('pause')) & (task[:, L['trial']] >= 0)]
     assert len(paused) > 75  # more than 1 s at 75 Hz, at the start of a trial
     assert (paused[:, L['hold']] == 1).all() and (paused[:, L['theta']] == 0).all()
-    # both trials ran (a voided one is repeated: the amplifier's bursts are not aimed)
+    # both trials ran (a voided one is repeated: the amplifier's bursts are not aimed, and
+    # in CI a session voided 5 in 7 trials; max_voided 4 then ended it before trial 1 ran)
     done = task[(task[:, L['result']] == 1) & (task[:, L['voided']] == 0)]
     assert sorted(done[:, L['trial']]) == [0, 1]
 
