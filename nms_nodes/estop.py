@@ -144,10 +144,9 @@ class _RosPath:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.ex.spin_once(timeout_sec=0.02)
-            acks = [_ack_of(st, stamp_ns) for st in self.statuses]
-            acks = [a for a in acks if a]
-            if acks:
-                return acks[:1]
+            ack = _first_ack(self.statuses, stamp_ns)
+            if ack:
+                return [ack]
         return []
 
     def close(self):
@@ -178,15 +177,19 @@ class _NodePath:
         self.pub.publish(self.String(data=payload))
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            acks = [a for a in map(lambda st: _ack_of(st, stamp_ns), list(self.statuses))
-                    if a]
-            if acks:
-                return acks[:1]
+            ack = _first_ack(list(self.statuses), stamp_ns)  # (a copy: the owner appends)
+            if ack:
+                return [ack]
             time.sleep(0.005)  # the owner's executor takes the statuses in
         return []
 
     def close(self):
         pass  # the node is its owner's
+
+
+def _first_ack(statuses, stamp_ns: int) -> dict | None:
+    """The first of the stick's ``statuses`` that answers the request ``stamp_ns``."""
+    return next((a for a in map(lambda st: _ack_of(st, stamp_ns), statuses) if a), None)
 
 
 def _ack_of(st: dict, stamp_ns: int) -> dict | None:
