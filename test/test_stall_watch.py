@@ -80,9 +80,13 @@ def test_a_busy_executor_stall_shows_its_cpu_time(watch):
     watch.beat()
     wait_for(lambda: watch.count == 1)
     rec = watch.as_dict()['first'][0]
-    assert rec['gap_ms'] >= 295 and rec['state'] == 'R' and rec['syscall'] == 'running'
-    # the watch shares the interpreter with the busy thread: it saw the stall late or not,
-    # but the busy thread was on a CPU (or waiting for one, on a loaded machine) all along
+    assert rec['gap_ms'] >= 295 and rec['state'] in ('R', 'S'), rec
+    # the watch shares the interpreter with the busy thread: while the watch reads /proc it
+    # holds the GIL, so the busy thread is then on a CPU or waiting for the GIL (a futex; a CI
+    # run caught it just woken from one, R in futex). It was never asleep anywhere else
+    assert rec['syscall'] in ('running', 'futex'), rec
+    # and it saw the stall late or not, but the busy thread was on a CPU (or waiting for one,
+    # on a loaded machine) all along
     assert rec['cpu_ms'] + rec['runqueue_ms'] > 0.5 * rec['window_ms'], rec
 
 
