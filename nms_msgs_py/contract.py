@@ -419,6 +419,16 @@ class GraphSpec:
         return self.topics[0].name
 
     @property
+    def realtime_nodes(self) -> tuple[str, ...]:
+        """The core nodes whose records another core node's step waits on (the pace-maker
+        among them): in real time they run SCHED_FIFO. The others (the stick-perturbation
+        test's EMG, which only the recorder and the display read) may fall behind a tick
+        without the loop noticing, and run at normal priority."""
+        waited = {tp.publisher for tp in self.topics
+                  if any(c in self.core_nodes for c in tp.consumers)}
+        return tuple(n for n in self.core_nodes if n in waited)
+
+    @property
     def node_names(self) -> tuple[str, ...]:
         return self.core_nodes + (('display',) if self.display else ()) + ('recorder',)
 

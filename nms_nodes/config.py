@@ -224,9 +224,9 @@ EXPERIMENT_KEYS = {
     'stall_timeout_s': (float, 20.0, (0.5, 600.0), 'abort a run with no progress (s)'),
     'hang_timeout_s': (float, 0.8, (0.3, 600.0), 'abort when a node is silent this long (s); '
                        'nodes report at 10 Hz'),
-    'rt_priority': (int, 40, (0, 97), 'realtime clock: SCHED_FIFO priority of the four loop '
-                    'nodes where the system allows it (0: normal scheduling); the stick runs '
-                    '2 and the arm 1 above it'),
+    'rt_priority': (int, 40, (0, 97), 'realtime clock: SCHED_FIFO priority of the loop nodes '
+                    '(those another node waits on tick by tick) where the system allows it '
+                    '(0: normal scheduling); the stick runs 2 and the arm 1 above it'),
     'cpu_layout': (str, 'auto', ('auto', 'loop_core', 'free'), 'loop_core: the stick and '
                    'the arm share one CPU, every other process the others (faster '
                    'lock-step: their hand-off stays on one CPU); free: the OS places '

@@ -138,3 +138,23 @@ def test_core_nodes_are_the_node_modules_that_run_cores():
     for n in set(modules) - set(ALL_NODE_NAMES):
         assert not issubclass(modules[n], CoreNode), n
     assert 'identification' in set(modules) - set(NODE_NAMES)
+
+
+def test_realtime_nodes_are_those_another_core_waits_on():
+    """In real time, SCHED_FIFO goes to the core nodes another core node's step waits on:
+    every core of a model subject's roll-tracking run; not the stick-perturbation test's
+    EMG node (only the recorder and the display read it) nor, with a person, the roll
+    display's pilot node; the virtual limb's EMG node, whose ADC frames drive the task."""
+    rt_nodes = {(e, p): graph_for(e, p, True).realtime_nodes
+                for e in GRAPHS for p in (False, True)}
+    assert rt_nodes[('roll_tracking', False)] == CORE_NODES
+    assert rt_nodes[('roll_tracking', True)] == ('stick_servo', 'joystick')
+    assert rt_nodes[('hardware_perturbation', False)] == ('stick_servo', 'arm_plant',
+                                                          'nms_controller')
+    assert rt_nodes[('hardware_perturbation', True)] == ('stick_servo', 'joystick')
+    assert 'emg_acquisition' in rt_nodes[('virtual_limb', True)]
+    for (e, p), nodes in rt_nodes.items():
+        g = graph_for(e, p, True)
+        for tp in g.topics:
+            if set(tp.consumers) & set(g.core_nodes):
+                assert tp.publisher in nodes, (e, p, tp.name)

@@ -529,6 +529,13 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
         assert len(recs['/nms/emg/raw']) == n * 2  # 1000 Hz raw at 500 Hz ticks
         assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'
         assert m['display']['frames'] > 0 and m['records_lost'] == 0
+        # nothing waits on the EMG node tick by tick: it runs at normal priority, the loop
+        # (the stick and the joystick) SCHED_FIFO where the host allows it
+        sched = {n: m['nodes'][n]['stats']['scheduling']
+                 for n in ('stick_servo', 'joystick', 'emg_acquisition')}
+        assert sched['emg_acquisition'] == 'SCHED_OTHER nice 0', sched
+        assert all(sched[n].startswith(('SCHED_FIFO', 'not permitted'))
+                   for n in ('stick_servo', 'joystick')), sched
     m = json.loads((runs[1] / 'manifest.json').read_text())
     assert m['trial']['kind'] == 'test'
     assert m['person']['not_started'] == ['arm_plant', 'nms_controller']

@@ -35,11 +35,12 @@ pytestmark = pytest.mark.ros
 
 HW_FILE = C.config_dir() / 'experiments' / 'hardware_perturbation.yaml'
 #: One calibration hold (0.5 s), then one test: 5 s of run-in, the 2.9 s test signal.
-#: Normal scheduling: with SCHED_FIFO for the loop nodes, this graph's five processes on the
-#: 2-CPU VM once left the arm silent for 200 ms a second into a run (the watchdog stopped
-#: it; docs/safety.md). What these tests measure is the stop path, not the scheduling.
+#: The shipped scheduling: SCHED_FIFO for the loop nodes (stick, arm, subject model), the EMG
+#: node at normal priority (nothing waits on it tick by tick). With the EMG node FIFO too,
+#: this graph's five processes on the 2-CPU VM once left the arm silent for 200 ms a second
+#: into a run, so these tests ran with normal scheduling until 2026-12-24 (docs/safety.md).
 ONE_TEST = ('clock=realtime', 'calibration_moments_nm=[0.0]', 'calibration_hold_s=0.5',
-            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', 'rt_priority=0', *RELAXED)
+            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', *RELAXED)
 #: The stop goes out this far into the test signal (it lasts 2.9 s).
 INTO_SIGNAL_S = 0.6
 
@@ -142,7 +143,7 @@ def check_safe_in_the_test_signal(bag) -> tuple[dict, dict]:
     mode on it until then. Returns (manifest, the stick's safe-state report)."""
     m = B.manifest(bag)
     assert m['trial']['kind'] == 'test' and m['clock'] == 'realtime'
-    _, tail, report = safe_tail(bag, 'realtime', paced=False)  # normal scheduling (ONE_TEST)
+    _, tail, report = safe_tail(bag, 'realtime')  # braked on the wall clock, SCHED_FIFO
     S = STICK_STATE.index
     limit = m['config']['node_parameters']['stick_servo']['acceleration_limit_rad_s2']
     assert limit == 1000.0            # safe_tail's bound is the run's limit

@@ -139,7 +139,8 @@ class CoreNode(StatusReporter, Node):
                                     int(cmd['seed']), cmd.get('trial'), **self.core_kw())
             self.stats = Stats()
             if self.owns_process:
-                self.sched = run_priority(self.NODE, cmd, self.sched)
+                self.sched = run_priority(self.NODE, cmd, self.sched,
+                                          loop=self.NODE in self.graph.realtime_nodes)
             self.counts = {tp.name: 0 for tp in self.published}
             self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks']))
                             for tp in self.graph.topics}

@@ -42,11 +42,14 @@ def realtime_priority(priority: int) -> str:
     return f'SCHED_FIFO {priority}' if priority > 0 else 'SCHED_OTHER'
 
 
-def run_priority(node: str, cmd: dict, current: str) -> str:
+def run_priority(node: str, cmd: dict, current: str, loop: bool = True) -> str:
     """The scheduling of ``node`` for the run that ``cmd`` (prepare) describes: SCHED_FIFO
-    at ``rt_priority`` + rank in real time (where allowed), LOCKSTEP_NICE in lock-step."""
+    at ``rt_priority`` + rank in real time (where allowed) for a ``loop`` node (one the loop
+    waits on, ``GraphSpec.realtime_nodes``), normal priority for the others; LOCKSTEP_NICE in
+    lock-step. (A side node under SCHED_FIFO took the most real-time CPU of a person's
+    session, 0.4-0.6 of a CPU, from the display and the browser: bench/results.md.)"""
     if cmd.get('clock') == 'realtime':
-        prio = int(cmd.get('rt_priority', 0))
+        prio = int(cmd.get('rt_priority', 0)) if loop else 0
         prio = prio and prio + RT_RANK.get(node, 0)
         if prio or current.startswith('SCHED_FIFO'):
             return realtime_priority(prio)
