@@ -149,14 +149,9 @@ def browser2():
 
 
 def _person_sets(domain_id, port, extra=()):
-    # the shipped rate guard (25 %) and sample age (0.25 s); the watchdog widened from 8
-    # cycles to 400 (issue 21, open): measured 2026-12-24 on this 2-core machine, 3 of 16
-    # person sessions with the shipped guards were stopped by "watchdog: no pilot moment
-    # for 8 cycles", a round trip between the stick and the joystick processes over DDS
-    # late by more than 16 ms, with no other fault (docs/safety.md, "The middleware");
-    # test_safety, test_estop and test_joystick test the watchdog itself
+    # the shipped guards: watchdog 8 cycles, rate guard 25 %, sample age 0.25 s (the person's
+    # device is read in the stick's own process: no DDS round trip between them)
     return [f'domain_id={domain_id}', 'nodes.joystick.device=virtual',
-            'nodes.stick_servo.watchdog_cycles=400',
             f'nodes.joystick.virtual_port={port}', 'nodes.display.port=0',
             'nodes.display.experimenter_port=0', *extra]
 
@@ -530,12 +525,13 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
         assert m['nodes']['emg_acquisition']['stats']['source']['kind'] == 'lsl'
         assert m['display']['frames'] > 0 and m['records_lost'] == 0
         # nothing waits on the EMG node tick by tick: it runs at normal priority, the loop
-        # (the stick and the joystick) SCHED_FIFO where the host allows it
+        # SCHED_FIFO where the host allows it; the joystick is read in the stick's process
         sched = {n: m['nodes'][n]['stats']['scheduling']
                  for n in ('stick_servo', 'joystick', 'emg_acquisition')}
         assert sched['emg_acquisition'] == 'SCHED_OTHER nice 0', sched
-        assert all(sched[n].startswith(('SCHED_FIFO', 'not permitted'))
-                   for n in ('stick_servo', 'joystick')), sched
+        assert sched['stick_servo'].startswith(('SCHED_FIFO', 'not permitted')), sched
+        assert sched['joystick'] == 'in the stick_servo process', sched
+        assert m['nodes']['joystick']['pid'] == m['nodes']['stick_servo']['pid']
     m = json.loads((runs[1] / 'manifest.json').read_text())
     assert m['trial']['kind'] == 'test'
     assert m['person']['not_started'] == ['arm_plant', 'nms_controller']

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
 from nms_msgs_py import CONTROL_TOPIC
@@ -23,7 +24,7 @@ from nms_msgs_py.cdr import MultiArrayEncoder, records
 from nms_nodes import graph as G
 from nms_nodes.graph.roll_tracking import Blocker
 from nms_nodes.nodes.diagnostics import GcPauses, page_faults, STALL_S, StallWatch, Stats
-from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, TEARDOWN_S
+from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, process_nodes, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
 from nms_nodes.node_params import absent_nodes, graph_of
 from nms_nodes.nodes.ros_params import declare_validated
@@ -56,6 +57,12 @@ class CoreNode(StatusReporter, Node):
                          parameter_overrides=parameter_overrides or [])
         self.values = declare_validated(self, self.NODE)
         self.graph = graph_of(self.values)
+        # the other nodes of this process: records between them are handed over in-process
+        # (``host``), not subscribed to (a node in a test's process: none)
+        self.local_nodes = set(process_nodes()) - {self.NODE}
+        self.guest = None     # a node this one runs in its own loop (``host``)
+        self.failed = None    # why the core failed (``model_fault``)
+        self.host_node = None  # the node whose loop runs this one
         self.published = [tp for tp in self.graph.topics if tp.publisher == self.NODE]
         self.inputs = self.input_topics()
         self.pubs = {tp.name: self.create_publisher(Float64MultiArray, tp.name,
@@ -92,8 +99,37 @@ class CoreNode(StatusReporter, Node):
         self.status()  # 'connecting' is reported (and logged) even if the first beat connects
 
     def input_topics(self) -> list:
-        """The topics this node's core is fed (the contract's, for its experiment)."""
-        return [tp for tp in self.graph.topics if self.NODE in tp.consumers]
+        """The topics this node's core is fed (the contract's, for its experiment) over DDS:
+        not those of another node of this process."""
+        return [tp for tp in self.graph.topics if self.NODE in tp.consumers
+                and tp.publisher not in self.local_nodes]
+
+    def host(self, guest: 'CoreNode'):
+        """Run ``guest`` (a node of this process) in this node's loop: this node hands it
+        its records (:meth:`take`) and feeds its core the guest's answers."""
+        self.guest, guest.host_node = guest, self
+
+    def _viewers(self, topic: str) -> int:
+        """Best-effort readers of ``topic`` in the graph: viewers, never a consumer."""
+        return sum(1 for info in self.get_subscriptions_info_by_topic(topic)
+                   if info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT)
+
+    def take(self, topic: str, rec: np.ndarray) -> list:
+        """A guest's data path: the host's record ``rec`` on ``topic``, handed over in the
+        host's loop; the guest's core answers, its records are published (for the recorder
+        and the viewers) and returned to the host."""
+        if self.core is None or rec[0] >= self.planned.get(topic, 0):
+            return []
+        t0 = time.perf_counter()
+        try:
+            out = self.core.offer(topic, rec.copy())
+        except Exception as exc:  # the device lost, a sample too old: the run ends
+            self.model_fault(f'{self.NODE}: {exc}')
+            return []
+        self.stats.add(time.perf_counter() - t0)
+        self.emit(out)
+        self._check_done()
+        return out
 
     def core_kw(self) -> dict:
         """Hook: what the core needs beyond the parameters (the EMG node: its source)."""
@@ -109,9 +145,14 @@ class CoreNode(StatusReporter, Node):
 
     # ------------------------------------------------------------------ status
     def _matched(self) -> bool:
-        absent = absent_nodes(self.values)
+        absent = absent_nodes(self.values) | self.local_nodes  # (local: not over DDS)
+        # every consumer and the recorder matched on this side too: a reader that has seen
+        # this writer while this writer has not seen it yet misses the first records (a
+        # pilot display got tick 12 first). Viewers (best effort: the display node, a
+        # tool) count apart, or they could stand in for a consumer not matched yet
         ok = all(self.pubs[tp.name].get_subscription_count()
-                 >= len(set(tp.consumers) - absent) + 1 for tp in self.published)
+                 >= len(set(tp.consumers) - absent) + 1 + self._viewers(tp.name)
+                 for tp in self.published)
         # an absent node's topic has no publisher yet (a replay's player starts with the run)
         ok = ok and all(s.get_publisher_count() >= 1 for s, tp in zip(self.subs, self.inputs)
                         if tp.publisher not in absent)
@@ -135,12 +176,15 @@ class CoreNode(StatusReporter, Node):
         op = cmd.get('cmd')
         if op == 'prepare':
             self.run = cmd
+            self.failed = None
             self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                     int(cmd['seed']), cmd.get('trial'), **self.core_kw())
             self.stats = Stats()
             if self.owns_process:
                 self.sched = run_priority(self.NODE, cmd, self.sched,
                                           loop=self.NODE in self.graph.realtime_nodes)
+            elif self.host_node is not None:
+                self.sched = f'in the {self.host_node.NODE} process'
             self.counts = {tp.name: 0 for tp in self.published}
             self.planned = {tp.name: tp.records_per_run(int(cmd['n_ticks']))
                             for tp in self.graph.topics}
@@ -224,6 +268,7 @@ class CoreNode(StatusReporter, Node):
 
     def model_fault(self, reason: str):
         """The core failed (a lost record, a model fault): the run ends with an error."""
+        self.failed = reason
         self.stall.disarm()
         self.status('error', reason=reason)
         self.core = None

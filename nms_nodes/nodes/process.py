@@ -13,12 +13,32 @@ import threading
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
-__all__ = ['die_with_parent', 'exit_deadline', 'EXPERIMENT_ENV', 'PARENT_ENV', 'run',
-           'TEARDOWN_S']
+__all__ = ['die_with_parent', 'exit_deadline', 'EXPERIMENT_ENV', 'node_class', 'PARENT_ENV',
+           'process_nodes', 'PROCESS_NODES_ENV', 'run', 'TEARDOWN_S']
 
 TEARDOWN_S = 3.0   # longest a node may take to destroy its ROS objects after its last run
 PARENT_ENV = 'NMS_PARENT_PID'  # set by the orchestrator for the processes it starts
 EXPERIMENT_ENV = 'NMS_EXPERIMENT'  # the experiment's id: a node takes only its commands
+#: The nodes of this process when it runs more than its own, set by the orchestrator (a
+#: person's joystick in the stick servo's process, docs/safety.md "The person's device in
+#: the stick's process"): comma-separated, the process's own node first.
+PROCESS_NODES_ENV = 'NMS_PROCESS_NODES'
+
+
+def process_nodes() -> tuple[str, ...]:
+    """The node names this process runs (``PROCESS_NODES_ENV``; empty: one node)."""
+    return tuple(n for n in os.environ.get(PROCESS_NODES_ENV, '').split(',') if n)
+
+
+def node_class(name: str):
+    """The rclpy node class of the node module ``nms_nodes.nodes.<name>``."""
+    import importlib
+    mod = importlib.import_module(f'nms_nodes.nodes.{name}')
+    for obj in vars(mod).values():
+        if isinstance(obj, type) and getattr(obj, 'NODE', None) == name \
+                and obj.__module__ == mod.__name__:
+            return obj
+    raise KeyError(f'nms_nodes.nodes.{name} defines no node class')
 
 
 def die_with_parent() -> None:
@@ -63,8 +83,15 @@ def run(node_cls, args=None) -> int:
     then the process ends with the node's exit code (``os._exit``, see below)."""
     die_with_parent()
     rclpy.init(args=args)
+    guests = []
     try:
         node = node_cls()
+        # the other nodes of this process (PROCESS_NODES_ENV), handed to the first: it
+        # calls them in its own loop (``host``), not over DDS
+        for name in process_nodes()[1:]:
+            node_cls = node_class(name)
+            guests.append(node_cls())
+            node.host(guests[-1])
     except Exception as exc:  # rclpy raises its own types for bad parameter overrides
         print(f'{node_cls.NODE}: {exc}'.splitlines()[0], file=sys.stderr)
         rclpy.try_shutdown()
@@ -73,6 +100,8 @@ def run(node_cls, args=None) -> int:
     from rclpy.experimental import EventsExecutor
     executor = EventsExecutor()
     executor.add_node(node)
+    for guest in guests:
+        executor.add_node(guest)
     try:
         # EventsExecutor.spin() without a timeout blocks, runs no callbacks and ignores
         # SIGINT (rclpy 7.1.6): a spin_once loop.
@@ -89,6 +118,8 @@ def run(node_cls, args=None) -> int:
         if hasattr(node, 'on_exit'):
             node.on_exit()
         exit_deadline(node, TEARDOWN_S)
+        for guest in guests:
+            guest.destroy_node()
         node.destroy_node()
         rclpy.try_shutdown()
     # Leave without Python destroying rclpy's remaining objects: one such destructor (an

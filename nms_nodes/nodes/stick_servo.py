@@ -103,6 +103,8 @@ class StickServoNode(CoreNode):
         self.pacer = None  # the monotonic time of the next tick (real time, or a safe tail)
         self.realtime = False
         self.pending = deque()
+        self.to_guest = deque()  # states for the node this one hosts (``_serve_guest``)
+        self.serving = False
         self.gated = deque()   # lock-step: records held until the recorder catches up
         self.gate = False
         self.recorded = 0
@@ -184,6 +186,8 @@ class StickServoNode(CoreNode):
         self.pacer = None
         self.period_s = 1.0 / self.values['rate_hz']
         self.spin_s = 1e-6 * self.values['tick_spin_us']
+        self.to_guest = deque()
+        self.serving = False
 
     def go(self, cmd):
         self.last_input = time.monotonic()
@@ -255,7 +259,8 @@ class StickServoNode(CoreNode):
             self.gated.extend(out)
             return self._release_gated()
         # encoded on arrival, so that the tick itself only hands the bytes over
-        self.pending.extend((topic, int(rec[0]), self._encode[topic](rec)) for topic, rec in out)
+        self.pending.extend((topic, int(rec[0]), self._encode[topic](rec), rec)
+                            for topic, rec in out)
         if self.core is None or not self.pending:
             return
         if self.pacer is None:
@@ -281,7 +286,7 @@ class StickServoNode(CoreNode):
             self._check_done()
 
     def _send(self, clocked: bool = True):
-        topic, k, raw = self.pending.popleft()
+        topic, k, raw, rec = self.pending.popleft()
         t = time.monotonic()
         self.pubs[topic].publish(raw)
         self.counts[topic] += 1
@@ -290,7 +295,40 @@ class StickServoNode(CoreNode):
         if clocked:
             self.publish_s.append(time.monotonic() - t)
             self.pub_times.append(t)  # the state's release: the period is measured here
+        if self.guest is not None:
+            self.to_guest.append(rec)
+            self._serve_guest()
         self._check_done()
+
+    def _serve_guest(self):
+        """The person's device in this process (the joystick node, ``host``): each state as
+        it goes out is handed to it, and its moment closes the loop at once, in this tick,
+        with no DDS round trip between the device and the stick. Not re-entered: a state
+        that the answer releases at once (the loop's start) waits in ``to_guest``."""
+        if self.serving:
+            return
+        self.serving = True
+        try:
+            while self.to_guest and self.core is not None:
+                answers = self.guest.take(STICK_T, self.to_guest.popleft())
+                if self.guest.failed and self.guest.core is None:
+                    # the device lost, its sample too old: the safe state now, for its
+                    # reason, not the watchdog's a few cycles later
+                    self.fault(self.guest.failed, request={'source': self.guest.NODE})
+                    return
+                out = []
+                try:
+                    for topic, rec in answers:
+                        if self.NODE in self.graph.topic(topic).consumers \
+                                and rec[0] < self.planned.get(topic, 0) \
+                                and self.received(topic, rec):
+                            out += self.core.offer(topic, rec)
+                except Exception as exc:  # a model fault: the safe state
+                    self.model_fault(f'{self.NODE}: {exc}')
+                    return
+                self.emit(out)
+        finally:
+            self.serving = False
 
     def _pace(self):
         if self.core is None:

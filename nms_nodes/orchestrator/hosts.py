@@ -26,7 +26,7 @@ __all__ = ['clock_sample', 'Host', 'host_clocks', 'launcher', 'LOCAL', 'multihos
 
 #: what a node over ssh needs of the orchestrator's environment (the rest is the remote's)
 REMOTE_ENV = ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'RMW_IMPLEMENTATION',
-              'PYTHONUNBUFFERED', 'NMS_EXPERIMENT')
+              'PYTHONUNBUFFERED', 'NMS_EXPERIMENT', 'NMS_PROCESS_NODES')
 # ssh without a terminal forwards no signal and never hangs the remote command up: with a
 # forced one (-tt), the remote node gets SIGHUP when the session ends however it ends
 # (the orchestrator's kill of ssh, ssh's own death, a lost link: ServerAlive* below)

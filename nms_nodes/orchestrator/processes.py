@@ -12,11 +12,11 @@ import time
 
 from nms_msgs_py import CONTROL_TOPIC, ESTOP_TOPIC, STATUS_TOPIC
 from nms_nodes import config as C
-from nms_nodes.nodes.process import EXPERIMENT_ENV, PARENT_ENV
+from nms_nodes.nodes.process import EXPERIMENT_ENV, PARENT_ENV, PROCESS_NODES_ENV
 from nms_nodes.orchestrator.hosts import Host, launcher, LOCAL, parse_host
 
-__all__ = ['fastdds_profile', 'kill_all', 'Proc', 'PROFILE_VARS', 'ros_env', 'spawn',
-           'TRANSPORTS']
+__all__ = ['fastdds_profile', 'GUESTS', 'kill_all', 'process_groups', 'Proc', 'PROFILE_VARS',
+           'ros_env', 'spawn', 'TRANSPORTS']
 
 # Fast DDS repairs a lost reliable sample when the writer's periodic heartbeat makes the
 # reader ask for it: every 3 s by default. A status sample dropped under full load then
@@ -123,24 +123,48 @@ class Proc:
         return ' | '.join(lines[-n:])
 
 
+#: Nodes that run inside another node's process when both are on one host (guest: host):
+#: the person's device is read in the stick servo's own loop, so no DDS round trip stands
+#: between the hand and the stick (docs/safety.md, "The person's device in the stick's
+#: process"). The guest keeps its name, parameters, status and manifest entry.
+GUESTS = {'joystick': 'stick_servo'}
+
+
+def process_groups(names, hosts: dict | None = None) -> dict[str, list[str]]:
+    """{process's own node: the nodes it runs, its own first}: a guest (``GUESTS``) in its
+    host's process when both are in the graph, on the same host."""
+    where = {n: (hosts or {}).get(n, LOCAL) for n in names}
+    groups = {n: [n] for n in names}
+    for guest, host in GUESTS.items():
+        if guest in groups and host in groups and where[guest] == where[host]:
+            groups[host].append(groups.pop(guest)[0])
+    return groups
+
+
 def spawn(out: Path, names, params: dict, env: dict, experiment: str,
           hosts: dict | None = None) -> dict[str, Proc]:
-    """Start one process per node with its generated ``--params-file`` and log, on its host
-    (``hosts``: node -> spec, default local); the node takes only commands of
-    ``experiment`` and follows this process' death (over ssh: the end of its session)."""
+    """Start one process per node (a guest in its host's, ``process_groups``) with its
+    generated ``--params-file`` and log, on its host (``hosts``: node -> spec, default
+    local); the node takes only commands of ``experiment`` and follows this process' death
+    (over ssh: the end of its session). A guest's Proc shares its host's process and log."""
     base = {**env, EXPERIMENT_ENV: experiment}
     profiles = {v for k, v in env.items() if k in PROFILE_VARS and Path(v).is_file()}
     procs = {}
-    for name in names:
+    for name, group in process_groups(names, hosts).items():
         host = parse_host((hosts or {}).get(name, LOCAL))
-        pfile = out / 'params' / f'{name}.yaml'
-        C.write_params_file(pfile, name, params.get(name, {}))
+        pfiles = []
+        for n in group:
+            pfiles.append(out / 'params' / f'{n}.yaml')
+            C.write_params_file(pfiles[-1], n, params.get(n, {}))
         log = out / 'logs' / f'{name}.log'
-        cmd = [sys.executable, '-m', f'nms_nodes.nodes.{name}', '--ros-args',
-               '--params-file', str(pfile)]
+        cmd = [sys.executable, '-m', f'nms_nodes.nodes.{name}', '--ros-args']
+        for pfile in pfiles:  # each node takes its own section
+            cmd += ['--params-file', str(pfile)]
         # a node over ssh has another parent: it ends with its session instead
         node_env = {**base, PARENT_ENV: str(os.getpid())} if host.same_kernel else base
-        files = {str(f): Path(f).read_text() for f in (pfile, *profiles)} \
+        if len(group) > 1:
+            node_env = {**node_env, PROCESS_NODES_ENV: ','.join(group)}
+        files = {str(f): Path(f).read_text() for f in (*pfiles, *profiles)} \
             if host.kind == 'ssh' else None
         argv, node_env = launcher(host, cmd, node_env, files, f'/tmp/nms-{experiment}')
         with open(log, 'w') as f:
@@ -148,8 +172,9 @@ def spawn(out: Path, names, params: dict, env: dict, experiment: str,
             # then stops the nodes in order (the stick braked to rest first)
             popen = subprocess.Popen(argv, env=node_env, stdout=f, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, start_new_session=True)
-        procs[name] = Proc(name, popen, log, host=host)
-    return procs
+        for n in group:
+            procs[n] = Proc(n, popen, log, host=host)
+    return dict(sorted(procs.items(), key=lambda kv: list(names).index(kv[0])))
 
 
 def exit_problems(procs: dict) -> tuple[dict, list]:
