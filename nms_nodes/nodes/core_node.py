@@ -26,6 +26,7 @@ from nms_nodes.graph.roll_tracking import Blocker
 from nms_nodes.nodes.diagnostics import GcPauses, page_faults, STALL_S, StallWatch, Stats
 from nms_nodes.nodes.process import EXPERIMENT_ENV, exit_deadline, process_nodes, TEARDOWN_S
 from nms_nodes.nodes.qos import qos_profile
+from nms_nodes.nodes.rt_publish import PublishThread
 from nms_nodes.node_params import absent_nodes, graph_of
 from nms_nodes.nodes.ros_params import declare_validated
 from nms_nodes.nodes.sched import run_priority
@@ -51,6 +52,9 @@ class CoreNode(StatusReporter, Node):
     with a private context)."""
 
     NODE = ''
+    #: in real time, publish the data from a thread of its own (``rt_publish``): the loop
+    #: never waits on a send (the stick servo, the person's hard loop)
+    PUBLISH_OFF_LOOP = False
 
     def __init__(self, *, context=None, parameter_overrides=None):
         super().__init__(self.NODE, context=context,
@@ -61,6 +65,9 @@ class CoreNode(StatusReporter, Node):
         # (``host``), not subscribed to (a node in a test's process: none)
         self.local_nodes = set(process_nodes()) - {self.NODE}
         self.guest = None     # a node this one runs in its own loop (``host``)
+        # real time: the data go out from a thread of their own, not the loop's (set by a
+        # node with PUBLISH_OFF_LOOP at its first real-time run; a guest uses its host's)
+        self.writer: PublishThread | None = None
         self.failed = None    # why the core failed (``model_fault``)
         self.host_node = None  # the node whose loop runs this one
         self.published = [tp for tp in self.graph.topics if tp.publisher == self.NODE]
@@ -139,6 +146,8 @@ class CoreNode(StatusReporter, Node):
         return getattr(self.core, 'tick', getattr(self.core, 'k', None))
 
     def destroy_node(self):
+        if self.writer is not None:  # sends what is queued, before the publishers go
+            self.writer.close()
         self.gc_pauses.close()
         self.stall.close()
         super().destroy_node()
@@ -180,6 +189,9 @@ class CoreNode(StatusReporter, Node):
             self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                     int(cmd['seed']), cmd.get('trial'), **self.core_kw())
             self.stats = Stats()
+            if self.PUBLISH_OFF_LOOP and self.writer is None \
+                    and cmd.get('clock') == 'realtime':
+                self.writer = PublishThread(f'{self.NODE}-publish')
             if self.owns_process:
                 self.sched = run_priority(self.NODE, cmd, self.sched,
                                           loop=self.NODE in self.graph.realtime_nodes)
@@ -221,10 +233,10 @@ class CoreNode(StatusReporter, Node):
         ``STALL_S`` past its inputs' longest block (lock-step waits for the slowest node)."""
         self.stall.disarm()
         self.stall.reset()
-        if self.run.get('clock') != 'realtime' or not self.inputs:
+        if self.run.get('clock') != 'realtime' or not (self.inputs or self.guest):
             return
         blocks = self.run.get('blocks', {})
-        block = max(int(blocks.get(tp.name, 1)) for tp in self.inputs)
+        block = max((int(blocks.get(tp.name, 1)) for tp in self.inputs), default=1)
         self.stall.arm(STALL_S + block / float(self.values.get('rate_hz', 500.0)))
 
     def go(self, cmd: dict):
@@ -285,12 +297,26 @@ class CoreNode(StatusReporter, Node):
             if len(ready) == 1:
                 self.publish(topic, ready[0])
             elif ready:
-                self.pubs[topic].publish(self._encode[topic](np.stack(ready)))
+                self.write(topic, self._encode[topic](np.stack(ready)))
                 self.counts[topic] += len(ready)
 
     def publish(self, topic: str, rec: np.ndarray):
-        self.pubs[topic].publish(self._encode[topic](rec))
+        self.write(topic, self._encode[topic](rec))
         self.counts[topic] += 1
+
+    def write(self, topic: str, raw: bytes, mark: dict | None = None):
+        """Send a serialized record: from the publish thread if there is one (this node's
+        or its host's; ``mark``: see ``PublishThread.put``), else in this call."""
+        writer = self.writer or (self.host_node.writer if self.host_node else None)
+        if writer is not None:
+            writer.put(self.pubs[topic], raw, mark)
+            return
+        if mark is not None:
+            mark['call_ns'] = time.time_ns()
+        self.pubs[topic].publish(raw)
+        if mark is not None:
+            mark['done_ns'] = time.time_ns()
+            mark['event'].set()
 
     def done_stats(self) -> dict:
         wall = max(self.t_done - self.t_go, 1e-9)
@@ -301,7 +327,8 @@ class CoreNode(StatusReporter, Node):
                 # page faults in the run: a major one is a disk read inside a tick
                 'page_faults': dict(zip(('major', 'minor'), np.subtract(
                     page_faults(), self.faults_go).tolist())),
-                'gc': self.gc_pauses.as_dict(), 'stalls': self.stall.as_dict()}
+                'gc': self.gc_pauses.as_dict(), 'stalls': self.stall.as_dict(),
+                **({'publish_thread': self.writer.stats()} if self.writer else {})}
 
     def _check_done(self):
         if self.core is not None and self.core.done and self.state == 'running' \

@@ -31,6 +31,7 @@ import math
 import os
 import socket
 import sys
+import threading
 import time
 
 import numpy as np
@@ -86,8 +87,17 @@ class SafeTail:
     info: dict = field(default_factory=dict)
     rest_count: int = 0
     samples: int = 0
+    first: dict = field(default_factory=dict)  # the first safe sample's send (its mark)
+
+    def settle(self):
+        """The first safe sample's times, once it is sent."""
+        if self.first.get('done_ns') and 'first_safe_ns' not in self.info:
+            t_ns = self.first['done_ns']
+            self.info.update(first_safe_ns=t_ns, first_safe_call_ns=self.first['call_ns'],
+                             react_ms=1e-6 * (t_ns - self.request['stamp_ns']))
 
     def report(self) -> dict:
+        self.settle()
         return {**self.info, 'reason': self.reason, 'source': self.request.get('source'),
                 'request_reason': self.request.get('reason'),
                 'request_stamp_ns': self.request.get('stamp_ns'),
@@ -97,6 +107,7 @@ class SafeTail:
 
 class StickServoNode(CoreNode):
     NODE = 'stick_servo'
+    PUBLISH_OFF_LOOP = True
 
     def __init__(self, **kw):
         super().__init__(**kw)
@@ -288,7 +299,7 @@ class StickServoNode(CoreNode):
     def _send(self, clocked: bool = True):
         topic, k, raw, rec = self.pending.popleft()
         t = time.monotonic()
-        self.pubs[topic].publish(raw)
+        self.write(topic, raw)
         self.counts[topic] += 1
         if k < len(self.sent_at):
             self.sent_at[k] = t
@@ -310,6 +321,7 @@ class StickServoNode(CoreNode):
         self.serving = True
         try:
             while self.to_guest and self.core is not None:
+                self.stall.beat()  # the loop's own input: its guest's answer, each tick
                 answers = self.guest.take(STICK_T, self.to_guest.popleft())
                 if self.guest.failed and self.guest.core is None:
                     # the device lost, its sample too old: the safe state now, for its
@@ -441,8 +453,10 @@ class StickServoNode(CoreNode):
                         event='estop-idle', estop=self.latched)
             return False
         self._start_tail(core, reason, request)
-        self.get_logger().error(f'{reason}: first safe sample '
-                                f'{self.tail.info["react_ms"]:.2f} ms after the request')
+        react = self.tail.info.get('react_ms')
+        self.get_logger().error(f'{reason}: first safe sample ' + (
+            f'{react:.2f} ms after the request' if react is not None else
+            f'in force, not on the wire after a period (its send held by Fast DDS)'))
         self.status('error', reason=f'stick_servo: {reason}', safe=self.tail.report())
         return True
 
@@ -460,32 +474,43 @@ class StickServoNode(CoreNode):
         self.tail = SafeTail(core, reason, request, time.monotonic() + MAX_TAIL_S,
                              {'x_s_at_fault': float(x0[0]), 'xd_s_at_fault': float(x0[1])})
         # the sample is on the wire between the call and its return: the safety time is
-        # taken at the return (the bound), a reader may have it before then
-        t_call = time.time_ns()
-        t_ns = self._publish_safe(rec)
-        self.tail.info.update(first_safe_ns=t_ns, first_safe_call_ns=t_call,
-                              first_safe_tick=int(rec[0]),
-                              react_ms=1e-6 * (t_ns - request['stamp_ns']))
+        # taken at the return (the bound), a reader may have it before then. In real time
+        # the publish thread sends it (after what was queued before it): waited for here
+        # up to a period, which it takes unless Fast DDS holds the send; then the times are
+        # filled in when it is sent (``SafeTail.report``) and the log says so
+        self.tail.first = self._publish_safe(rec, wait_s=self.period_s)
+        self.tail.info.update(first_safe_tick=int(rec[0]))
+        self.tail.settle()
         self.pacer = time.monotonic() + self.period_s
 
-    def _publish_safe(self, rec) -> int:
-        self.pubs[STICK_T].publish(self._encode[STICK_T](rec))
+    def _publish_safe(self, rec, wait_s: float = 0.0) -> dict:
+        """Send a safe sample; its mark (``call_ns``, ``done_ns`` once sent)."""
+        mark = {'event': threading.Event()}
+        self.write(STICK_T, self._encode[STICK_T](rec), mark)
         self.counts[STICK_T] += 1
         self.tail.samples += 1
-        return time.time_ns()
+        if wait_s:
+            mark['event'].wait(wait_s)
+        return mark
 
     def _tail_tick(self):
         tail = self.tail
         rec = tail.core.safe_step()
-        self._publish_safe(rec)
+        last = self._publish_safe(rec)
         tail.rest_count = tail.rest_count + 1 if tail.core.at_rest() else 0
         if tail.rest_count < REST_SAMPLES and time.monotonic() < tail.until:
             return
         self.pacer = None
+        # the tail's end is reported with its samples on the wire (braked and holding: a
+        # wait here holds no one); the publish thread's queue, at most a second
+        if self.writer is not None and not self.writer.flush(1.0):
+            self.get_logger().error('safe tail: samples still not sent after 1 s')
         x = tail.core.x
-        tail.info.update(at_rest=tail.rest_count >= REST_SAMPLES, rest_ns=time.time_ns(),
+        tail.info.update(at_rest=tail.rest_count >= REST_SAMPLES,
+                         rest_ns=last.get('done_ns') or time.time_ns(),
                          x_s_rest=float(x[0]), xd_s_rest=float(x[1]),
                          last_safe_tick=int(rec[0]))
+        tail.settle()
         if tail.reason is None:  # the normal end of a real-time run
             self.t_done = time.monotonic()
             self.status('done', stats=self.done_stats())
