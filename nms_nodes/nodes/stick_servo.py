@@ -456,7 +456,7 @@ class StickServoNode(CoreNode):
         react = self.tail.info.get('react_ms')
         self.get_logger().error(f'{reason}: first safe sample ' + (
             f'{react:.2f} ms after the request' if react is not None else
-            f'in force, not on the wire after a period (its send held by Fast DDS)'))
+            'in force, not on the wire after a period (its send held by Fast DDS)'))
         self.status('error', reason=f'stick_servo: {reason}', safe=self.tail.report())
         return True
 
