@@ -222,6 +222,8 @@ def test_realtime_holds_rate(tmp_path, domain_id):
     # auto layout in real time: the OS places the processes (loop_core trips the rate guard
     # at 1 kHz: the arm cannot run while the stick polls for its tick)
     assert m['cpus']['layout'] == 'free'
+    # the loop waits for the arm's answer to each state: the stick sends in its loop
+    assert 'publish_thread' not in m['nodes']['stick_servo']['stats']
 
 
 def test_bad_experiment_is_one_line_exit_2(tmp_path):

@@ -532,6 +532,9 @@ def test_a_stick_perturbation_session_with_a_person_by_its_one_command(tmp_path,
         assert sched['stick_servo'].startswith(('SCHED_FIFO', 'not permitted')), sched
         assert sched['joystick'] == 'in the stick_servo process', sched
         assert m['nodes']['joystick']['pid'] == m['nodes']['stick_servo']['pid']
+        # the loop closes in the stick's process: its data go out from its publish thread
+        pt = m['nodes']['stick_servo']['stats']['publish_thread']
+        assert pt['sent'] >= 2 * n and pt['errors'] == 0, pt
     m = json.loads((runs[1] / 'manifest.json').read_text())
     assert m['trial']['kind'] == 'test'
     assert m['person']['not_started'] == ['arm_plant', 'nms_controller']

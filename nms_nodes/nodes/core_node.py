@@ -52,8 +52,12 @@ class CoreNode(StatusReporter, Node):
     with a private context)."""
 
     NODE = ''
-    #: in real time, publish the data from a thread of its own (``rt_publish``): the loop
-    #: never waits on a send (the stick servo, the person's hard loop)
+    #: in real time, publish the data from a thread of its own (``rt_publish``) when the
+    #: node's loop closes in its process (no input over DDS: the stick servo with a
+    #: person's joystick as its guest), so that it never waits on a send. Where the loop
+    #: waits for a partner's answer to the very record it sends (a model subject's arm),
+    #: the send is on its path anyway, and the hand-over to a thread only added latency:
+    #: late ticks in 2 of 5 real-time roll-tracking runs (40, 181) against 1 of 5 (13)
     PUBLISH_OFF_LOOP = False
 
     def __init__(self, *, context=None, parameter_overrides=None):
@@ -189,7 +193,7 @@ class CoreNode(StatusReporter, Node):
             self.core = G.make_core(self.NODE, self.values, int(cmd['n_ticks']),
                                     int(cmd['seed']), cmd.get('trial'), **self.core_kw())
             self.stats = Stats()
-            if self.PUBLISH_OFF_LOOP and self.writer is None \
+            if self.PUBLISH_OFF_LOOP and self.writer is None and not self.inputs \
                     and cmd.get('clock') == 'realtime':
                 self.writer = PublishThread(f'{self.NODE}-publish')
             if self.owns_process:
