@@ -129,18 +129,9 @@ class CoreNode(StatusReporter, Node):
         """A guest's data path: the host's record ``rec`` on ``topic``, handed over in the
         host's loop; the guest's core answers, its records are published (for the recorder
         and the viewers) and returned to the host."""
-        if self.core is None or rec[0] >= self.planned.get(topic, 0):
+        if self.core is None:
             return []
-        t0 = time.perf_counter()
-        try:
-            out = self.core.offer(topic, rec.copy())
-        except Exception as exc:  # the device lost, a sample too old: the run ends
-            self.model_fault(f'{self.NODE}: {exc}')
-            return []
-        self.stats.add(time.perf_counter() - t0)
-        self.emit(out)
-        self._check_done()
-        return out
+        return self.feed(topic, [rec]) or []
 
     def core_kw(self) -> dict:
         """Hook: what the core needs beyond the parameters (the EMG node: its source)."""
@@ -261,26 +252,34 @@ class CoreNode(StatusReporter, Node):
             self.stall.beat()
             if self.core is None:
                 return
-            t0 = time.perf_counter()
-            try:
-                out = []
-                planned = self.planned.get(topic, 0)
-                for rec in records(raw, layout.label, layout.size):
-                    # past the run's last tick: the stick's safe samples, not for the cores
-                    if rec[0] >= planned or not self.received(topic, rec := rec.copy()):
-                        continue
-                    out += self.core.offer(topic, rec)
-            except Exception as exc:  # a lost/reordered sample or a model fault ends the run
-                self.model_fault(f'{self.NODE}: {exc}')
+            if self.feed(topic, records(raw, layout.label, layout.size)) is None:
                 return
-            self.stats.add(time.perf_counter() - t0)
-            self.emit(out)
-            self._check_done()
             # under lock-step load the executor serves timers late (seconds): a busy node
             # also reports from its data path, so supervision sees it alive
             if time.monotonic() - self._last_status > HEARTBEAT_S:
                 self._heartbeat()
         return cb
+
+    def feed(self, topic: str, recs) -> list | None:
+        """The core's data path: records on ``topic`` to the core (each past ``received``;
+        none past the run's last tick), its answers published and returned; None if the
+        core failed (the run ends, ``model_fault``)."""
+        t0 = time.perf_counter()
+        try:
+            out = []
+            planned = self.planned.get(topic, 0)
+            for rec in recs:
+                # past the run's last tick: the stick's safe samples, not for the cores
+                if rec[0] >= planned or not self.received(topic, rec := rec.copy()):
+                    continue
+                out += self.core.offer(topic, rec)
+        except Exception as exc:  # a lost/reordered sample, a model fault, a device lost
+            self.model_fault(f'{self.NODE}: {exc}')
+            return None
+        self.stats.add(time.perf_counter() - t0)
+        self.emit(out)
+        self._check_done()
+        return out
 
     def model_fault(self, reason: str):
         """The core failed (a lost record, a model fault): the run ends with an error."""

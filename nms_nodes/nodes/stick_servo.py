@@ -328,17 +328,10 @@ class StickServoNode(CoreNode):
                     # reason, not the watchdog's a few cycles later
                     self.fault(self.guest.failed, request={'source': self.guest.NODE})
                     return
-                out = []
-                try:
-                    for topic, rec in answers:
-                        if self.NODE in self.graph.topic(topic).consumers \
-                                and rec[0] < self.planned.get(topic, 0) \
-                                and self.received(topic, rec):
-                            out += self.core.offer(topic, rec)
-                except Exception as exc:  # a model fault: the safe state
-                    self.model_fault(f'{self.NODE}: {exc}')
-                    return
-                self.emit(out)
+                for topic, rec in answers:  # (a model fault: the safe state, in feed)
+                    if self.NODE in self.graph.topic(topic).consumers \
+                            and self.feed(topic, [rec]) is None:
+                        return
         finally:
             self.serving = False
 
