@@ -429,6 +429,15 @@ class GraphSpec:
         return tuple(n for n in self.core_nodes if n in waited)
 
     @property
+    def loop_partners(self) -> tuple[str, ...]:
+        """The nodes the stick's loop closes through (the real-time nodes but the stick): in
+        real time they may run in the stick's process, called in its tick
+        (``process_layout``). None where the stick is not the pace-maker."""
+        if self.core_nodes[0] != 'stick_servo':
+            return ()
+        return tuple(n for n in self.realtime_nodes if n != 'stick_servo')
+
+    @property
     def node_names(self) -> tuple[str, ...]:
         return self.core_nodes + (('display',) if self.display else ()) + ('recorder',)
 

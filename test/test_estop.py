@@ -25,9 +25,6 @@ from test_safety import assert_no_orphans, finish, LONG, start_running
 pytestmark = pytest.mark.ros
 
 PERIOD_NS = 2_000_000  # 500 Hz
-# the guards these tests do not test, relaxed: a host stall in a noisy hour can trip the
-# watchdog (8 cycles = 16 ms) or the rate guard before the stop under test is sent
-RELAXED = ('nodes.stick_servo.rate_fault_fraction=1.0', 'nodes.stick_servo.watchdog_cycles=100')
 ESTOP = [sys.executable, '-m', 'nms_nodes.cli', 'estop']
 
 
@@ -114,7 +111,7 @@ def test_estop_from_another_shell_within_a_second(tmp_path, domain_id, clock):
     """nms estop: from before the command starts (its own start-up included) to the first
     safe sample on the wire < 1 s; the stick acknowledges; the reason, with odd characters,
     reaches the manifest unchanged; the braking is in the bag."""
-    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}', *RELAXED)
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}')
     reason = 'hand slipped: "émergence" 100 % / test'
     t_cmd = time.time_ns()
     res = subprocess.run(ESTOP + ['--domain-id', str(domain_id), '--reason', reason],
@@ -139,7 +136,7 @@ def test_estop_from_another_shell_within_a_second(tmp_path, domain_id, clock):
 @pytest.mark.parametrize('clock', ['lockstep', 'realtime'])
 def test_estop_watch_within_50_ms(tmp_path, domain_id, clock):
     """A long-lived client (nms estop --watch): Enter -> first safe sample < 50 ms."""
-    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}', *RELAXED)
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}')
     # discovery took over the default 3 s once in CI (the local port stops the stick without
     # it; the figure measured here is the connected client's)
     watch = subprocess.Popen(ESTOP + ['--domain-id', str(domain_id), '--watch', '--timeout',
@@ -174,7 +171,7 @@ def test_estop_inside_the_stick_within_one_tick(tmp_path, domain_id, clock):
     lose the CPU for a time slice between the two: 2.0-2.4 ms seen in 3 of 8 runs), less
     than 10 ms inside, 20 ms from the stamp."""
     from nms_nodes.estop import send_estop
-    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}', *RELAXED)
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}')
     res = send_estop(domain_id, 'one tick')
     assert res.path == 'the local e-stop port' and res.acks
     finish(proc)
@@ -194,7 +191,7 @@ def test_ctrl_c_and_sigterm_take_the_safety_path(tmp_path, domain_id, sig, clock
     """Ctrl-C (SIGINT) does what SIGTERM does: the stick is safe within a few ticks of the
     signal (from the stop command's stamp, in the bag, to the first safe sample), the bag
     is closed with the braking in it, the manifest says why, no node logs a traceback."""
-    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}', *RELAXED)
+    proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}')
     proc.send_signal(sig)
     rc, err = finish(proc)
     name = 'interrupted by SIGINT (Ctrl-C)' if sig == signal.SIGINT else 'terminated by SIGTERM'
@@ -233,9 +230,10 @@ def test_realtime_watchdog_safe_on_the_wire(tmp_path, domain_id):
     detectable from then) the stick sends one more state, then counts watchdog_cycles (8)
     ticks without a moment: the first safe sample goes out 9 periods (18 ms) plus the
     reaction later (< 19 ms); braked to rest."""
+    # apart: the arm a process of its own (as on two hosts), that can stop on its own
     proc = start_running(tmp_path, domain_id, *LONG, 'clock=realtime',
                          'nodes.stick_servo.watchdog_cycles=8',
-                         'nodes.stick_servo.rate_fault_fraction=1.0')
+                         'nodes.stick_servo.rate_fault_fraction=1.0', 'process_layout=apart')
     from test_safety import node_pids
     os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
     rc, err = finish(proc)

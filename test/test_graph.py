@@ -200,11 +200,11 @@ def test_bag_info(short_runs):
 
 
 def test_realtime_holds_rate(tmp_path, domain_id):
-    # pacing, not the guards, is under test here (test_safety has the watchdog and the rate
-    # guard): in a noisy hour of a shared VM, host stalls alone can trip either
+    """Real time with the shipped guards and layout: the model subject's nodes run in the
+    stick's process and close the loop in its tick, its data go out from a thread of
+    their own; paced by the wall clock."""
     experiment(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=0.5',
-               'measure_s=3.0', 'nodes.stick_servo.watchdog_cycles=100',
-               'nodes.stick_servo.rate_fault_fraction=1.0')
+               'measure_s=3.0')
     m = B.manifest(tmp_path / 'run01')
     assert m['lost_messages'] == 0
     lt = m['loop_timing']
@@ -222,8 +222,19 @@ def test_realtime_holds_rate(tmp_path, domain_id):
     # auto layout in real time: the OS places the processes (loop_core trips the rate guard
     # at 1 kHz: the arm cannot run while the stick polls for its tick)
     assert m['cpus']['layout'] == 'free'
-    # the loop waits for the arm's answer to each state: the stick sends in its loop
-    assert 'publish_thread' not in m['nodes']['stick_servo']['stats']
+    # the loop closes in the stick's process: no moment was ever late, and every record
+    # and status of the process went out from the publish thread
+    assert lt['late_ticks'] == 0, lt
+    nodes = m['nodes']
+    assert nodes['stick_servo']['stats']['scheduling'].startswith(('SCHED_FIFO', 'SCHED_OTHER'))
+    for n in ('arm_plant', 'nms_controller', 'pilot_display'):
+        assert nodes[n]['pid'] == nodes['stick_servo']['pid'], n
+        assert nodes[n]['stats']['scheduling'] == 'in the stick_servo process', n
+    assert nodes['recorder']['pid'] != nodes['stick_servo']['pid']
+    pt = nodes['stick_servo']['stats']['publish_thread']
+    # (one message per stick state, the others' blocks and the statuses besides)
+    assert pt['errors'] == 0
+    assert pt['sent'] > nodes['stick_servo']['stats']['published']['/nms/stick/state']
 
 
 def test_bad_experiment_is_one_line_exit_2(tmp_path):

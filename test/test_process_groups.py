@@ -1,28 +1,55 @@
-"""Which nodes share a process (nms_nodes.orchestrator.processes.process_groups, spawn): a
-person's joystick runs in the stick servo's process, on one host, so that the device is
-read in the stick's own loop; everything else, one process per node."""
+"""Which nodes share a process (nms_nodes.orchestrator.processes.loop_guests,
+process_groups, spawn): in real time the nodes the stick's loop closes through (a person's
+joystick; a model subject's arm, controller and pilot) run in the stick servo's process, on
+one host, so that the loop closes in the stick's own tick; everything else, and everything
+in lock-step, one process per node."""
 
 import subprocess
 
 from nms_nodes.nodes.process import node_class, PROCESS_NODES_ENV
 from nms_nodes.nodes.joystick import JoystickNode
-from nms_nodes.orchestrator.processes import process_groups, spawn
+from nms_msgs_py.contract import graph_for
+from nms_nodes.orchestrator.processes import loop_guests, process_groups, spawn
+
+JOY = {'joystick': 'stick_servo'}
 
 
-def test_the_joystick_is_a_guest_of_the_stick_on_one_host_only():
+def test_the_loop_partners_are_the_nodes_another_core_waits_on_but_the_stick():
+    rt = 'realtime'
+    assert loop_guests(graph_for('roll_tracking', True, True), rt) == JOY
+    assert loop_guests(graph_for('hardware_perturbation', True, True), rt) == JOY
+    model = {n: 'stick_servo' for n in ('arm_plant', 'nms_controller', 'pilot_display')}
+    assert loop_guests(graph_for('roll_tracking'), rt) == model
+    # the stick-perturbation EMG node feeds no core (the recorder and the display only)
+    assert loop_guests(graph_for('hardware_perturbation'), rt) == {
+        'arm_plant': 'stick_servo', 'nms_controller': 'stick_servo'}
+    # the virtual limb's pace-maker is the task, not a stick; lock-step, apart: none
+    assert loop_guests(graph_for('virtual_limb'), rt) == {}
+    assert loop_guests(graph_for('roll_tracking'), 'lockstep') == {}
+    assert loop_guests(graph_for('roll_tracking', True), rt, 'apart') == {}
+
+
+def test_the_guests_share_the_stick_s_process_on_one_host_only():
     names = ['stick_servo', 'joystick', 'pilot_display', 'display', 'recorder']
-    assert process_groups(names) == {'stick_servo': ['stick_servo', 'joystick'],
+    assert process_groups(names, None, JOY) == {'stick_servo': ['stick_servo', 'joystick'],
                                      'pilot_display': ['pilot_display'],
                                      'display': ['display'], 'recorder': ['recorder']}
     # on two hosts: two processes (each reads what it can reach)
     apart = process_groups(['stick_servo', 'joystick', 'recorder'],
-                           {'joystick': 'ssh:lab@pilot-pc'})
+                           {'joystick': 'ssh:lab@pilot-pc'}, JOY)
     assert apart == {n: [n] for n in ('stick_servo', 'joystick', 'recorder')}
     together = process_groups(['stick_servo', 'joystick'],
-                              {'joystick': 'ssh:lab@rig', 'stick_servo': 'ssh:lab@rig'})
+                              {'joystick': 'ssh:lab@rig', 'stick_servo': 'ssh:lab@rig'}, JOY)
     assert together == {'stick_servo': ['stick_servo', 'joystick']}
     model = ['stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder']
     assert process_groups(model) == {n: [n] for n in model}
+    guests = loop_guests(graph_for('roll_tracking'), 'realtime')
+    assert process_groups(model, None, guests) == {'stick_servo': model[:4],
+                                                   'recorder': ['recorder']}
+    # the arm on another host: it and the nodes there run apart, the rest with the stick
+    split = process_groups(model, {'arm_plant': 'netns:rig'}, guests)
+    assert split == {'stick_servo': ['stick_servo', 'nms_controller', 'pilot_display'],
+                     'arm_plant': ['arm_plant'], 'recorder': ['recorder']}
 
 
 def test_spawn_starts_one_process_for_the_stick_and_its_guest(tmp_path, monkeypatch):
@@ -37,7 +64,7 @@ def test_spawn_starts_one_process_for_the_stick_and_its_guest(tmp_path, monkeypa
     monkeypatch.setattr(subprocess, 'Popen', Popen)
     (tmp_path / 'params').mkdir()
     (tmp_path / 'logs').mkdir()
-    procs = spawn(tmp_path, ['stick_servo', 'joystick', 'recorder'], {}, {}, 'e1')
+    procs = spawn(tmp_path, ['stick_servo', 'joystick', 'recorder'], {}, {}, 'e1', None, JOY)
     assert list(procs) == ['stick_servo', 'joystick', 'recorder']
     (stick, stick_env), (rec, rec_env) = started
     assert stick[stick.index('-m') + 1] == 'nms_nodes.nodes.stick_servo'

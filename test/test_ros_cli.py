@@ -141,12 +141,10 @@ def _node_pids(out: Path) -> list[int]:
 
 
 class Experiment:
-    """A real-time experiment of 600 s in the background, started again if the loaded
-    machine makes it abort (its safety guards are widened, but a host stall can still trip
-    them)."""
+    """A real-time experiment of 600 s in the background (the stick's shipped guards; its
+    loop in the stick's process), started again if it ends."""
 
-    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime', 'hang_timeout_s=30',
-            'nodes.stick_servo.rate_fault_fraction=1.0', 'nodes.stick_servo.watchdog_cycles=100')
+    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime', 'hang_timeout_s=30')
 
     def __init__(self, root: Path, domain_id: int):
         self.root, self.domain_id, self.starts, self.proc = root, domain_id, 0, None
@@ -305,8 +303,9 @@ def test_topic_list_and_info_show_types_and_endpoints(graph, capsys):
                    *SPIN) == 0
         out = capsys.readouterr().out
         assert out.startswith('Type: std_msgs/msg/Float64MultiArray\n\nPublisher count: 1\n\n')
-        # arm_plant, pilot_display and the recorder read the stick state
-        assert 'Subscription count: 3\n' in out
+        # in real time the arm and the pilot take the stick state in the stick's process:
+        # the recorder alone reads it over DDS (lock-step: the arm, the pilot and it)
+        assert 'Subscription count: 1\n' in out
         assert 'Node name: stick_servo' in out and 'Reliability: RELIABLE' in out
     exp.check(check)
 

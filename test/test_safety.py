@@ -14,6 +14,7 @@ import time
 import pytest
 
 from nms_nodes import bag as B
+from nms_nodes.nodes.process import PROCESS_NODES_ENV
 
 from reruns import LOADED_HOST
 
@@ -40,7 +41,9 @@ def wait_for(cond, timeout, what):
 
 
 def node_pids(out: Path) -> dict:
-    """Node processes of this experiment (their --params-file lies under out)."""
+    """Node processes of this experiment (their --params-file lies under out), by node: a
+    guest (``NMS_PROCESS_NODES``: in real time the loop's nodes in the stick's process) is
+    given its host's pid."""
     pids = {}
     for d in Path('/proc').iterdir():
         if not d.name.isdigit():
@@ -54,6 +57,14 @@ def node_pids(out: Path) -> dict:
             mod = text[text.index('-m') + 1]
             if mod.startswith('nms_nodes.nodes.'):
                 pids[mod.rsplit('.', 1)[1]] = int(d.name)
+                try:
+                    env = (d / 'environ').read_bytes().split(b'\0')
+                except OSError:
+                    continue
+                for var in env:
+                    if var.startswith(PROCESS_NODES_ENV.encode() + b'='):
+                        for name in var.split(b'=', 1)[1].decode().split(','):
+                            pids[name] = int(d.name)
     return pids
 
 
@@ -145,8 +156,10 @@ def test_hung_node_is_detected_within_a_second(tmp_path, domain_id, clock):
     the stick's watchdog, far faster, stops the run once the arm has used the controller's
     lead. Either way the abort is decided less than 1 s after the hang."""
     # the rate guard off: host stalls in a noisy hour would stop the run before the hang
+    # apart: the controller a process of its own (as on two hosts); with the shipped
+    # layout it runs in the stick's process, and a stop of it is the stick's
     proc = start_running(tmp_path, domain_id, *LONG, f'clock={clock}',
-                         'nodes.stick_servo.rate_fault_fraction=1.0')
+                         'nodes.stick_servo.rate_fault_fraction=1.0', 'process_layout=apart')
     pid = node_pids(tmp_path)['nms_controller']
     env = Path(f'/proc/{pid}/environ').read_bytes().split(b'\0')  # nms' Fast DDS profile
     assert f'FASTRTPS_DEFAULT_PROFILES_FILE={tmp_path}/params/fastdds.xml'.encode() in env
@@ -243,7 +256,8 @@ def test_realtime_loop_missing_its_rate_aborts(tmp_path, domain_id):
     # the watchdog relaxed: on a loaded host a stop of the arm can outlast 8 cycles, and it
     # is the rate guard this test is about
     proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
-                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=100')
+                         'measure_s=600.0', 'nodes.stick_servo.watchdog_cycles=100',
+                         'process_layout=apart')  # the arm a process of its own
     arm = node_pids(tmp_path)['arm_plant']
     t_end = time.monotonic() + 20.0
     try:

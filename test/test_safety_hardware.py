@@ -28,7 +28,7 @@ from nms_nodes.graph.hardware import PHASE, Trial
 from nms_nodes.graph.roll_tracking import SAFE_STATE
 from nms_nodes.science.models import POSITION
 
-from test_estop import ESTOP, PERIOD_NS, react_parts, RELAXED, safe_tail, strings
+from test_estop import ESTOP, PERIOD_NS, react_parts, safe_tail, strings
 from test_safety import assert_no_orphans, finish
 
 pytestmark = pytest.mark.ros
@@ -39,8 +39,10 @@ HW_FILE = C.config_dir() / 'experiments' / 'hardware_perturbation.yaml'
 #: node at normal priority (nothing waits on it tick by tick). With the EMG node FIFO too,
 #: this graph's five processes on the 2-CPU VM once left the arm silent for 200 ms a second
 #: into a run, so these tests ran with normal scheduling until 2026-12-24 (docs/safety.md).
+#: The shipped guards: the arm and the subject model run in the stick's process
+#: (``process_layout: loop``), so no other process's stall can starve the stick's loop.
 ONE_TEST = ('clock=realtime', 'calibration_moments_nm=[0.0]', 'calibration_hold_s=0.5',
-            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]', *RELAXED)
+            'repetitions=1', 'signals=[1]', 'offsets_n=[4.5]')
 #: The stop goes out this far into the test signal (it lasts 2.9 s).
 INTO_SIGNAL_S = 0.6
 

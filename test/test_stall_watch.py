@@ -152,7 +152,8 @@ def test_a_stopped_node_reports_its_stall_in_the_manifest_log_and_run_line(tmp_p
     from test_safety import node_pids, start_running
     proc = start_running(tmp_path, domain_id, 'runs=1', 'clock=realtime', 'run_in_s=1.0',
                          'measure_s=8.0', 'nodes.stick_servo.watchdog_cycles=500',
-                         'nodes.stick_servo.rate_fault_fraction=1.0', recorded=30_000)
+                         'nodes.stick_servo.rate_fault_fraction=1.0', 'process_layout=apart',
+                         recorded=30_000)
     pid = node_pids(tmp_path)['pilot_display']
     os.kill(pid, signal.SIGSTOP)
     try:

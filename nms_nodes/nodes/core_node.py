@@ -10,6 +10,7 @@ silent for ``hang_timeout_s`` as hung.
 
 from __future__ import annotations
 
+from collections import deque
 import json
 import os
 import time
@@ -68,13 +69,17 @@ class CoreNode(StatusReporter, Node):
         # the other nodes of this process: records between them are handed over in-process
         # (``host``), not subscribed to (a node in a test's process: none)
         self.local_nodes = set(process_nodes()) - {self.NODE}
-        self.guest = None     # a node this one runs in its own loop (``host``)
+        self.guests = []      # the nodes this one runs in its own loop (``host``)
+        self.served = {}      # topic -> the guests that consume it
+        self.to_guest = deque()  # (topic, record, from) still to hand over (``serve``)
+        self.serving = False
         # real time: the data go out from a thread of their own, not the loop's (set by a
         # node with PUBLISH_OFF_LOOP at its first real-time run; a guest uses its host's)
         self.writer: PublishThread | None = None
         self.failed = None    # why the core failed (``model_fault``)
         self.host_node = None  # the node whose loop runs this one
         self.published = [tp for tp in self.graph.topics if tp.publisher == self.NODE]
+        self.consumed = {tp.name for tp in self.graph.topics if self.NODE in tp.consumers}
         self.inputs = self.input_topics()
         self.pubs = {tp.name: self.create_publisher(Float64MultiArray, tp.name,
                                                     qos_profile(tp.qos))
@@ -117,8 +122,48 @@ class CoreNode(StatusReporter, Node):
 
     def host(self, guest: 'CoreNode'):
         """Run ``guest`` (a node of this process) in this node's loop: this node hands it
-        its records (:meth:`take`) and feeds its core the guest's answers."""
-        self.guest, guest.host_node = guest, self
+        the records it consumes (:meth:`take`), its own and the other guests', and feeds
+        its own core the guests' answers."""
+        self.guests.append(guest)
+        guest.host_node = self
+        self.served = {tp.name: [g for g in self.guests if g.NODE in tp.consumers]
+                       for tp in self.graph.topics}
+
+    def serve(self, out, origin: 'CoreNode | None' = None):
+        """The loop's other nodes in this process (``host``: a person's joystick, a model
+        subject's arm, controller and pilot): each record as it goes out (``out``, from this
+        node or the guest ``origin``) is handed to the guests that consume it, and their
+        answers in turn to the guests and to this node's core, so that the loop closes in
+        this node's tick with no DDS hop and no other process inside it. Not re-entered: a
+        record an answer releases at once waits in ``to_guest`` for the loop below."""
+        mine = self.consumed
+        self.to_guest.extend((t, r, origin) for t, r in out if self.served.get(t) or (
+            origin is not None and t in mine))
+        if self.serving:
+            return
+        self.serving = True
+        try:
+            while self.to_guest and self.core is not None:
+                self.stall.beat()  # the loop's own input: its guests' answers, each tick
+                topic, rec, origin = self.to_guest.popleft()
+                if origin is not None and topic in mine and self.feed(topic, [rec]) is None:
+                    return  # (this node's fault: its safe state, in feed)
+                for guest in self.served.get(topic, ()):
+                    if guest is origin:
+                        continue
+                    answers = guest.take(topic, rec)
+                    if guest.failed and guest.core is None:
+                        self.guest_failed(guest)
+                        return
+                    self.to_guest.extend(
+                        (t, r, guest) for t, r in answers
+                        if self.served.get(t) or t in mine)
+        finally:
+            self.serving = False
+
+    def guest_failed(self, guest: 'CoreNode'):
+        """Hook: the guest ``guest``'s core failed in this node's loop: so does this run."""
+        self.model_fault(guest.failed)
 
     def _viewers(self, topic: str) -> int:
         """Best-effort readers of ``topic`` in the graph: viewers, never a consumer."""
@@ -143,6 +188,7 @@ class CoreNode(StatusReporter, Node):
     def destroy_node(self):
         if self.writer is not None:  # sends what is queued, before the publishers go
             self.writer.close()
+            self.writer = None
         self.gc_pauses.close()
         self.stall.close()
         super().destroy_node()
@@ -228,7 +274,7 @@ class CoreNode(StatusReporter, Node):
         ``STALL_S`` past its inputs' longest block (lock-step waits for the slowest node)."""
         self.stall.disarm()
         self.stall.reset()
-        if self.run.get('clock') != 'realtime' or not (self.inputs or self.guest):
+        if self.run.get('clock') != 'realtime' or not (self.inputs or self.guests):
             return
         blocks = self.run.get('blocks', {})
         block = max((int(blocks.get(tp.name, 1)) for tp in self.inputs), default=1)
@@ -236,7 +282,10 @@ class CoreNode(StatusReporter, Node):
 
     def go(self, cmd: dict):
         if hasattr(self.core, 'start'):
-            self.emit(self.core.start())
+            out = self.core.start()
+            self.emit(out)
+            if self.host_node is not None:  # to the other nodes of the host's loop
+                self.host_node.serve(out, origin=self)
 
     def stop_run(self, cmd: dict):
         """The run is stopped (aborted by the orchestrator, or after it ended)."""
@@ -252,8 +301,11 @@ class CoreNode(StatusReporter, Node):
             self.stall.beat()
             if self.core is None:
                 return
-            if self.feed(topic, records(raw, layout.label, layout.size)) is None:
+            out = self.feed(topic, records(raw, layout.label, layout.size))
+            if out is None:
                 return
+            if self.host_node is not None:  # a guest fed over DDS (its partner elsewhere)
+                self.host_node.serve(out, origin=self)
             # under lock-step load the executor serves timers late (seconds): a busy node
             # also reports from its data path, so supervision sees it alive
             if time.monotonic() - self._last_status > HEARTBEAT_S:
@@ -307,10 +359,14 @@ class CoreNode(StatusReporter, Node):
         self.write(topic, self._encode[topic](rec))
         self.counts[topic] += 1
 
+    def status_writer(self) -> PublishThread | None:
+        """The publish thread of this node or its host, if any."""
+        return self.writer or (self.host_node.writer if self.host_node else None)
+
     def write(self, topic: str, raw: bytes, mark: dict | None = None):
         """Send a serialized record: from the publish thread if there is one (this node's
         or its host's; ``mark``: see ``PublishThread.put``), else in this call."""
-        writer = self.writer or (self.host_node.writer if self.host_node else None)
+        writer = self.status_writer()
         if writer is not None:
             writer.put(self.pubs[topic], raw, mark)
             return

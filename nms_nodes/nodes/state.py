@@ -6,6 +6,7 @@ import json
 import os
 import time
 
+from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
 from nms_msgs_py import STATUS_TOPIC
@@ -37,6 +38,12 @@ class StatusReporter:
         """The node's progress (tick) for the status body."""
         return None
 
+    def status_writer(self):
+        """Hook: the thread that sends this node's records off its loop's thread
+        (``rt_publish.PublishThread``), if any: the status goes out from it too, after the
+        records before it."""
+        return None
+
     def status(self, state: str | None = None, **extra):
         if state:
             self.state = state
@@ -54,7 +61,15 @@ class StatusReporter:
             self.get_logger().info(f'state {self._logged_state} -> {body["state"]} '
                                    f'(run {body["run"]}){why}')
             self._logged_state = body['state']
-        self.status_pub.publish(String(data=json.dumps(body)))
+        msg = String(data=json.dumps(body))
+        writer = self.status_writer()
+        if writer is None:
+            self.status_pub.publish(msg)
+        else:
+            # an rclpy publish keeps the GIL while Fast DDS sends, and a send can wait on
+            # a lock that a held send of the publish thread has (a frozen reader's full
+            # shared-memory port): the whole process stopped for 295-298 ms
+            writer.put(self.status_pub, serialize_message(msg))
         self._last_status = time.monotonic()
 
     def answer_ping(self, cmd: dict):

@@ -114,8 +114,6 @@ class StickServoNode(CoreNode):
         self.pacer = None  # the monotonic time of the next tick (real time, or a safe tail)
         self.realtime = False
         self.pending = deque()
-        self.to_guest = deque()  # states for the node this one hosts (``_serve_guest``)
-        self.serving = False
         self.gated = deque()   # lock-step: records held until the recorder catches up
         self.gate = False
         self.recorded = 0
@@ -197,8 +195,7 @@ class StickServoNode(CoreNode):
         self.pacer = None
         self.period_s = 1.0 / self.values['rate_hz']
         self.spin_s = 1e-6 * self.values['tick_spin_us']
-        self.to_guest = deque()
-        self.serving = False
+        self.to_guest.clear()
 
     def go(self, cmd):
         self.last_input = time.monotonic()
@@ -263,6 +260,7 @@ class StickServoNode(CoreNode):
         side = [(topic, rec) for topic, rec in out if topic != STICK_T]
         if side:
             super().emit(side)
+            self.serve(side)
             out = [(topic, rec) for topic, rec in out if topic == STICK_T]
         if not self.realtime:
             if not self.gate:
@@ -306,34 +304,13 @@ class StickServoNode(CoreNode):
         if clocked:
             self.publish_s.append(time.monotonic() - t)
             self.pub_times.append(t)  # the state's release: the period is measured here
-        if self.guest is not None:
-            self.to_guest.append(rec)
-            self._serve_guest()
+        self.serve([(topic, rec)])
         self._check_done()
 
-    def _serve_guest(self):
-        """The person's device in this process (the joystick node, ``host``): each state as
-        it goes out is handed to it, and its moment closes the loop at once, in this tick,
-        with no DDS round trip between the device and the stick. Not re-entered: a state
-        that the answer releases at once (the loop's start) waits in ``to_guest``."""
-        if self.serving:
-            return
-        self.serving = True
-        try:
-            while self.to_guest and self.core is not None:
-                self.stall.beat()  # the loop's own input: its guest's answer, each tick
-                answers = self.guest.take(STICK_T, self.to_guest.popleft())
-                if self.guest.failed and self.guest.core is None:
-                    # the device lost, its sample too old: the safe state now, for its
-                    # reason, not the watchdog's a few cycles later
-                    self.fault(self.guest.failed, request={'source': self.guest.NODE})
-                    return
-                for topic, rec in answers:  # (a model fault: the safe state, in feed)
-                    if self.NODE in self.graph.topic(topic).consumers \
-                            and self.feed(topic, [rec]) is None:
-                        return
-        finally:
-            self.serving = False
+    def guest_failed(self, guest):
+        # a device lost, a sample too old, a model fault: the safe state now, for its
+        # reason, not the watchdog's a few cycles later
+        self.fault(guest.failed, request={'source': guest.NODE})
 
     def _pace(self):
         if self.core is None:

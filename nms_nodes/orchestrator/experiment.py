@@ -30,8 +30,8 @@ from nms_nodes.errors import ConfigError, ExperimentError
 from nms_nodes.orchestrator.hosts import host_clocks, multihost
 from nms_nodes.orchestrator.manifest import finalise_manifests, write_manifest
 from nms_nodes.orchestrator.placement import place, restore
-from nms_nodes.orchestrator.processes import (exit_problems, fastdds_profile, kill_all, Proc,
-                                              PROFILE_VARS, ros_env, spawn)
+from nms_nodes.orchestrator.processes import (exit_problems, fastdds_profile, kill_all,
+                                              loop_guests, Proc, PROFILE_VARS, ros_env, spawn)
 from nms_nodes.orchestrator.progress import RunProgress
 
 __all__ = ['Orchestrator', 'run_experiment']
@@ -193,8 +193,10 @@ class Orchestrator:
         watch = SignalWatch(self._signal_now)
         try:
             self._start_ros()
+            v = self.exp.values
             self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id,
-                               self.hosts)
+                               self.hosts, loop_guests(self.exp.graph, v['clock'],
+                                                       v['process_layout']))
             self._wait_ready()
             urls = self.procs['display'].status.get('urls') if 'display' in self.procs else None
             if urls:
@@ -202,7 +204,11 @@ class Orchestrator:
                           f"{urls['experimenter']}" + (f"  foxglove: {urls['foxglove']}"
                                                        if urls.get('foxglove') else ''))
             # a node over ssh runs on another machine's CPUs (its local pid is ssh's)
-            pids = {n: p.popen.pid for n, p in self.procs.items() if p.host.same_kernel}
+            owner = {}  # (a guest's process is its host's: placed as its host)
+            for n, p in self.procs.items():
+                if p.host.same_kernel:
+                    owner.setdefault(p.popen.pid, n)
+            pids = {n: pid for pid, n in owner.items()}
             self.cpus, self._own_cpus = place(self.exp.values['cpu_layout'],
                                               self.exp.values['clock'], pids)
             for r in range(1, len(self.ticks) + 1):

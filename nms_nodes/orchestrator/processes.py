@@ -15,8 +15,8 @@ from nms_nodes import config as C
 from nms_nodes.nodes.process import EXPERIMENT_ENV, PARENT_ENV, PROCESS_NODES_ENV
 from nms_nodes.orchestrator.hosts import Host, launcher, LOCAL, parse_host
 
-__all__ = ['fastdds_profile', 'GUESTS', 'kill_all', 'process_groups', 'Proc', 'PROFILE_VARS',
-           'ros_env', 'spawn', 'TRANSPORTS']
+__all__ = ['fastdds_profile', 'kill_all', 'loop_guests', 'process_groups', 'Proc',
+           'PROFILE_VARS', 'ros_env', 'spawn', 'TRANSPORTS']
 
 # Fast DDS repairs a lost reliable sample when the writer's periodic heartbeat makes the
 # reader ask for it: every 3 s by default. A status sample dropped under full load then
@@ -123,26 +123,32 @@ class Proc:
         return ' | '.join(lines[-n:])
 
 
-#: Nodes that run inside another node's process when both are on one host (guest: host):
-#: the person's device is read in the stick servo's own loop, so no DDS round trip stands
-#: between the hand and the stick (docs/safety.md, "The person's device in the stick's
-#: process"). The guest keeps its name, parameters, status and manifest entry.
-GUESTS = {'joystick': 'stick_servo'}
+def loop_guests(graph, clock: str, layout: str = 'loop') -> dict[str, str]:
+    """{guest: host}: in real time with ``process_layout: loop``, the nodes the stick's loop
+    closes through (``GraphSpec.loop_partners``: a person's joystick, a model subject's arm,
+    controller and pilot) run inside the stick servo's process and are called in its tick,
+    so that no DDS hop, and no other process's preemption, stands inside the loop
+    (docs/safety.md, "The loop in one process"). Each keeps its name, parameters, status,
+    topics and manifest entry. Lock-step runs one process per node."""
+    if clock != 'realtime' or layout != 'loop':
+        return {}
+    return {n: 'stick_servo' for n in graph.loop_partners}
 
 
-def process_groups(names, hosts: dict | None = None) -> dict[str, list[str]]:
-    """{process's own node: the nodes it runs, its own first}: a guest (``GUESTS``) in its
-    host's process when both are in the graph, on the same host."""
+def process_groups(names, hosts: dict | None = None,
+                   guests: dict | None = None) -> dict[str, list[str]]:
+    """{process's own node: the nodes it runs, its own first}: a guest (``guests``, see
+    ``loop_guests``) in its host's process when both are in the graph, on the same host."""
     where = {n: (hosts or {}).get(n, LOCAL) for n in names}
     groups = {n: [n] for n in names}
-    for guest, host in GUESTS.items():
+    for guest, host in (guests or {}).items():
         if guest in groups and host in groups and where[guest] == where[host]:
             groups[host].append(groups.pop(guest)[0])
     return groups
 
 
 def spawn(out: Path, names, params: dict, env: dict, experiment: str,
-          hosts: dict | None = None) -> dict[str, Proc]:
+          hosts: dict | None = None, guests: dict | None = None) -> dict[str, Proc]:
     """Start one process per node (a guest in its host's, ``process_groups``) with its
     generated ``--params-file`` and log, on its host (``hosts``: node -> spec, default
     local); the node takes only commands of ``experiment`` and follows this process' death
@@ -150,7 +156,7 @@ def spawn(out: Path, names, params: dict, env: dict, experiment: str,
     base = {**env, EXPERIMENT_ENV: experiment}
     profiles = {v for k, v in env.items() if k in PROFILE_VARS and Path(v).is_file()}
     procs = {}
-    for name, group in process_groups(names, hosts).items():
+    for name, group in process_groups(names, hosts, guests).items():
         host = parse_host((hosts or {}).get(name, LOCAL))
         pfiles = []
         for n in group:
