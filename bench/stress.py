@@ -14,7 +14,13 @@ the session ended without an abort; the stick's longest loop gap and missed cycl
 the sleeper's; each process's share of a CPU; the display's figures from the manifest.
 
 Usage: python bench/stress.py [--file roll_tracking_person.yaml] [--seconds 600]
-       [--join-every 10] [--freeze-every 30] [--freeze-s 5] [--no-browser] [--model]
+       [--join-every 10] [--freeze-every 30] [--freeze-s 5] [--no-browser]
+       [--set KEY=VALUE ...]
+
+A stick-perturbation person file (``hardware_perturbation_person.yaml``) gets an LSL
+outlet standing in for the amplifier (test/lsl_amplifier.py); its session's length is its
+protocol's (``--set repetitions=2``: 52 tests, about 10 minutes). The sleeper runs at the
+stick's ``rate_hz`` (``--set rate_hz=2000``).
 """
 
 import argparse
@@ -180,7 +186,16 @@ def main():
                  'nodes.display.wait_for_start=false']
     else:
         sets += ['clock=realtime']
+    amp = None
+    if person and 'hardware' in a.file:  # the EMG from an LSL outlet (the person tests')
+        sys.path.insert(0, str(ROOT / 'test'))
+        from lsl_amplifier import Amplifier
+        amp = Amplifier(8, 1000.0)
+        sets += [f'nodes.emg_acquisition.lsl_name={amp.name}',
+                 'nodes.emg_acquisition.lsl_cardiac_channel=7']
     sets += a.set
+    rate = float(next((x.split('=', 1)[1] for x in reversed(a.set)
+                       if x.startswith('rate_hz=')), 500.0))
     cmd = experiment_cmd(EXP / a.file, out, sets)
     stop = threading.Event()
     virtual_pilot(port, stop)
@@ -188,7 +203,7 @@ def main():
     if person and not a.no_browser:
         driver = chromium(ARGS + (f'--user-data-dir={tempfile.mkdtemp(prefix="nms-chrome-")}',))
     rt = 40 + 2  # the stick's SCHED_FIFO priority (rt_priority 40 + its rank)
-    probe = Probe(500.0, priority=rt, until_stopped=True).start()
+    probe = Probe(rate, priority=rt, until_stopped=True).start()
     faults = Faults(domain, a.join_every, a.freeze_every, a.freeze_s)
     meter = CpuMeter(out)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -211,17 +226,23 @@ def main():
         meter.halt.set()
         if driver is not None:
             driver.quit()
+        if amp is not None:
+            amp.close()
     res = probe.result()
     print(f'\nsession: exit {rc}' + (' (no abort)' if rc == 0 else ' ABORTED: ' +
                                        ''.join(lines[-3:]).strip()))
     print(f'faults: {sum(e == "join" for e, _ in faults.events)} joins, '
           f'{sum(e == "freeze" for e, _ in faults.events)} freezes of '
           f'{a.freeze_s:g} s')
+    gaps, missed, cycles, frames = [], 0, 0, [0, 0.0, 0.0, True]
     for run in sorted(out.glob('run*')):
         m = json.loads((run / 'manifest.json').read_text())
         lt = m.get('loop_timing') or {}
-        h = lt.get('nominal_ms') or 2.0
+        h = lt.get('nominal_ms') or 1e3 / rate
         gap = h + (lt.get('jitter_max_ms') or 0.0)
+        gaps.append(gap)
+        missed += lt.get('missed_cycles') or 0
+        cycles += m.get('n_ticks') or 0
         print(f'{run.name}: aborted {m.get("aborted")!r}; stick: longest gap {gap:.2f} ms, '
               f'{lt.get("missed_cycles")} missed cycles, longest late run '
               f'{lt.get("longest_late_run")}, most late in a second '
@@ -233,6 +254,16 @@ def main():
                   f'{100 * d["dropped_fraction"]:.2f} % dropped, '
                   f'{100 * (d["on_time_fraction"] or 0):.2f} % on time; target met: '
                   f'{d["meets_target"]}')
+            n = d['frames']
+            frames = [frames[0] + n, frames[1] + n * d['dropped_fraction'],
+                      frames[2] + n * (d['on_time_fraction'] or 0),
+                      frames[3] and bool(d['meets_target'])]
+    if len(gaps) > 1:
+        print(f'all {len(gaps)} runs: stick longest gap {max(gaps):.2f} ms, {missed} missed '
+              f'of {cycles} cycles' + (
+                  f'; display {frames[0]} frames, {100 * frames[1] / frames[0]:.2f} % '
+                  f'dropped, {100 * frames[2] / frames[0]:.2f} % on time, target met in '
+                  f'every run: {frames[3]}' if frames[0] else ''))
     for c, r in res.items():
         f = loop_figures(r)
         print(f'FIFO sleeper on cpu{c} (priority {rt}): longest gap '

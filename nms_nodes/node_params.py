@@ -153,7 +153,9 @@ SPECS: dict[str, dict[str, Spec]] = {
         'tick_spin_us': Spec('double', 'realtime: the pace-maker sleeps until this long '
                              'before each tick and polls the clock for the rest (us; 0: '
                              'sleeps to the tick), so that its wake-up latency does not '
-                             'become period jitter', 0.0, 500.0, default=200.0),
+                             'become period jitter; at most a tenth of the period (50 us '
+                             'at 2 kHz: the polling would take 40 % of a CPU)', 0.0, 500.0,
+                             default=200.0),
         **_multisine('i1', 'amp_N', 'N at the grip'),
         'force_sensor_noise_Nm': Spec('double', "stick-perturbation experiment: sd of the "
                                       "force sensor's white noise v on the measured moment "

@@ -411,6 +411,48 @@ def test_a_joystick_in_position_mode_drags_the_simulated_stick_to_it(tmp_path, d
 
 
 @pytest.mark.ros
+@pytest.mark.slow
+def test_a_person_s_stick_at_2_khz_records_every_tick_in_blocks_of_four(tmp_path, domain_id):
+    """Control loading at 2 kHz (DUECA's and Frasca's rates), the shipped guards: the
+    joystick is read in the stick's own tick every 0.5 ms, every tick of every topic is in
+    the bag, in order, and each topic goes out in blocks of 4 records (500 messages a
+    second, ``Experiment.PERSON_MESSAGES_HZ``) while the loop releases each state on its
+    own tick; the safe tail's samples one by one."""
+    from mcap.reader import make_reader
+    port = _free_port()
+    out = tmp_path / 'khz'
+    person = VirtualPerson(port)
+    s = Session(EXP / 'roll_tracking_person.yaml', out, _person_sets(
+        domain_id, port, ['runs=1', 'run_in_s=1', 'measure_s=3', 'rate_hz=2000',
+                          'nodes.display.wait_for_start=false']))
+    try:
+        assert s.wait(90) == 0, s.tail()
+    finally:
+        person.close()
+        s.close()
+    bag = out / 'run01'
+    m = B.manifest(bag)
+    n = m['n_ticks']
+    assert n == 8000 and m['rate_hz'] == 2000.0 and m['records_lost'] == 0
+    recs = B.read_records(bag)
+    for topic in ('/nms/arm/state', '/nms/person/input'):
+        assert np.array_equal(recs[topic][:, 0], np.arange(n)), topic
+    stick = recs['/nms/stick/state']
+    assert np.array_equal(stick[:, 0], np.arange(len(stick))) and len(stick) > n
+    messages = {}
+    for f in bag.glob('*.mcap'):
+        with open(f, 'rb') as fh:
+            for _, channel, _ in make_reader(fh).iter_messages():
+                messages[channel.topic] = messages.get(channel.topic, 0) + 1
+    assert messages['/nms/arm/state'] == messages['/nms/person/input'] == n // 4, messages
+    assert messages['/nms/stick/state'] == n // 4 + len(stick) - n, messages  # + the tail
+    lt = m['loop_timing']
+    assert lt['nominal_ms'] == pytest.approx(0.5) and lt['late_ticks'] == 0, lt
+    assert lt['p50_ms'] == pytest.approx(0.5, abs=0.02), lt
+    assert m['nodes']['joystick']['stats']['scheduling'] == 'in the stick_servo process'
+
+
+@pytest.mark.ros
 @pytest.mark.browser
 @pytest.mark.slow
 def test_pause_from_the_experimenters_view_holds_the_session_until_resume(

@@ -120,6 +120,11 @@ class Blocker:
         self._held[topic] = []
         return held
 
+    def drain(self, topic: str) -> list[np.ndarray]:
+        """The records of ``topic`` held for an unfinished block, released now (a run
+        that stops)."""
+        return self._held.pop(topic, [])
+
 
 def _expect(topic: str, rec: np.ndarray, expected: int) -> int:
     k = int(rec[0])

@@ -194,7 +194,9 @@ class StickServoNode(CoreNode):
         self.latency = []
         self.pacer = None
         self.period_s = 1.0 / self.values['rate_hz']
-        self.spin_s = 1e-6 * self.values['tick_spin_us']
+        # the clock polling at most a tenth of the period: at 2 kHz 200 us of it took the
+        # stick's process from 62-65 % of a CPU to 89 %, with no fewer missed cycles
+        self.spin_s = min(1e-6 * self.values['tick_spin_us'], 0.1 * self.period_s)
         self.to_guest.clear()
 
     def go(self, cmd):
@@ -297,8 +299,11 @@ class StickServoNode(CoreNode):
     def _send(self, clocked: bool = True):
         topic, k, raw, rec = self.pending.popleft()
         t = time.monotonic()
-        self.write(topic, raw)
-        self.counts[topic] += 1
+        if self.blocker.sizes.get(topic, 1) == 1:
+            self.write(topic, raw)
+            self.counts[topic] += 1
+        else:  # (a person's loop at 2 kHz) released now, on the wire in blocks
+            self._write_block(topic, self.blocker.add(topic, rec))
         if k < len(self.sent_at):
             self.sent_at[k] = t
         if clocked:
@@ -306,6 +311,11 @@ class StickServoNode(CoreNode):
             self.pub_times.append(t)  # the state's release: the period is measured here
         self.serve([(topic, rec)])
         self._check_done()
+
+    def _write_block(self, topic: str, recs: list):
+        if recs:
+            self.write(topic, self._encode[topic](np.stack(recs) if len(recs) > 1 else recs[0]))
+            self.counts[topic] += len(recs)
 
     def guest_failed(self, guest):
         # a device lost, a sample too old, a model fault: the safe state now, for its
@@ -441,6 +451,8 @@ class StickServoNode(CoreNode):
         core.safe()
         # state k not yet out: it goes out flagged (the hold is in force from it on)
         rec = core.safe_record() if unpublished else core.safe_step()
+        # the states released but held for a block go out first, in order
+        self._write_block(STICK_T, self.blocker.drain(STICK_T))
         self.tail = SafeTail(core, reason, request, time.monotonic() + MAX_TAIL_S,
                              {'x_s_at_fault': float(x0[0]), 'xd_s_at_fault': float(x0[1])})
         # the sample is on the wire between the call and its return: the safety time is
@@ -552,7 +564,7 @@ class StickServoNode(CoreNode):
             'publish_call_ms': {'p50': float(np.percentile(pub, 50)),
                                 'p99': float(np.percentile(pub, 99)),
                                 'max': float(pub.max())},
-            'tick_spin_us': self.values['tick_spin_us'],
+            'tick_spin_us': 1e6 * self.spin_s,
         }
 
 

@@ -13,6 +13,7 @@ cores stop, the recorder records the braking and closes the bag, the manifest sa
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 import signal
@@ -611,7 +612,7 @@ class Orchestrator:
         if v.get('replay'):  # the stick alone: one state per message
             return {'/nms/stick/state': 1}, {}
         if v['person'] and self.trials is None:  # what a person sees goes out at once
-            return {}, {}
+            return self._person_blocks(), {}
         if self.trials is None:
             return G.message_blocks(self.params, v['block_ticks']), {}
         from nms_nodes.graph import hardware as hw
@@ -619,6 +620,22 @@ class Orchestrator:
         ratio = int(round(e['raw_rate_hz'] / e['rate_hz']))
         return (hw.block_sizes(1 if v['person'] else v['block_ticks'], ratio),
                 hw.planned_records(n, ratio))
+
+    #: Most messages a second on one topic of a person's roll-tracking run whose loop
+    #: closes in the stick's process: above it (rate_hz 2000) a message carries several
+    #: records, so the recorder, the display and the pilot display are not handed 2000
+    #: messages a second per topic; each record still is in the bag, with its own stamp.
+    PERSON_MESSAGES_HZ = 500.0
+
+    def _person_blocks(self) -> dict:
+        """Records per message of a person's roll tracking: one, or at rates above
+        ``PERSON_MESSAGES_HZ`` as many as keep each topic at that many messages a second,
+        where no consumer over DDS waits on them (the joystick in the stick's process)."""
+        k = math.ceil(self.exp.values['rate_hz'] / self.PERSON_MESSAGES_HZ - 1e-9)
+        stick, joy = self.procs.get('stick_servo'), self.procs.get('joystick')
+        if k <= 1 or stick is None or joy is None or joy.popen is not stick.popen:
+            return {}
+        return {tp.name: k for tp in self.exp.graph.topics}
 
     def _check_sources(self):
         """A real EMG source (an LSL stream, a bag), a person's joystick and the display's
