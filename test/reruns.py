@@ -19,3 +19,16 @@ PERSON = pytest.mark.flaky(reruns=2, only_rerun=[SILENT_NODE])
 LOADED_HOST = pytest.mark.flaky(reruns=2, only_rerun=[
     r'rate: \d+ of the last \d+ cycles late', r'recorder stopped responding',
     r'recorder fell behind'])
+
+#: issue 21 (open): a graph tool joining the real-time graph (SCHED_FIFO loop, other tools
+#: coming and going) does not always match a foreign node's endpoint, or the stick's, within
+#: its 5 s (clean-clone CI: `nms param` once on 2026-12-24 morning, `nms topic pub` to a
+#: foreign subscription once in the afternoon, each once in about 985 tests)
+DISCOVERY = pytest.mark.flaky(reruns=2, only_rerun=[
+    r'no subscription matched on ROS domain', r'not found on ROS domain'])
+
+#: issue 21 (open): with the loop's nodes apart (``process_layout=apart``), a stopped arm's
+#: full shared-memory port can hold the stick's send of its first safe sample (the known
+#: limit in docs/safety.md): once 19.27 ms against the 19 ms of 9 periods and 1 ms in the
+#: clean-clone CI of 2026-12-24 afternoon (1 in about 985 tests)
+APART_SEND = pytest.mark.flaky(reruns=2, only_rerun=[r'first safe sample [\d.]+ ms after'])

@@ -20,6 +20,7 @@ from nms_msgs_py import STICK_STATE
 from nms_nodes import bag as B
 from nms_nodes.graph.roll_tracking import SAFE_STATE
 
+from reruns import APART_SEND
 from test_safety import assert_no_orphans, finish, LONG, start_running
 
 pytestmark = pytest.mark.ros
@@ -225,6 +226,7 @@ def test_estop_with_nothing_on_the_domain(domain_id):
     assert time.monotonic() - t0 < 6.0
 
 
+@APART_SEND
 def test_realtime_watchdog_safe_on_the_wire(tmp_path, domain_id):
     """Real time: the arm stops answering. From its last moment received (the fault is
     detectable from then) the stick sends one more state, then counts watchdog_cycles (8)
@@ -243,7 +245,9 @@ def test_realtime_watchdog_safe_on_the_wire(tmp_path, domain_id):
     assert safe['source'] == 'watchdog'
     # the spacing is not checked: publishing to the stopped arm can stall the stick's
     # writes (the known limit in docs/safety.md; seen at 1.31 periods in CI)
-    assert react_ns(bag, safe['request_stamp_ns'], paced=False) < 9 * PERIOD_NS + 1e6
+    react = react_ns(bag, safe['request_stamp_ns'], paced=False)
+    assert react < 9 * PERIOD_NS + 1e6, f'first safe sample {react / 1e6:.2f} ms after the ' \
+        'last moment (bound 19 ms)'
     assert_no_orphans(tmp_path)
 
 

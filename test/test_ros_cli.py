@@ -21,6 +21,7 @@ from nms_msgs_py import DISPLAY_STATE, STICK_STATE
 from nms_msgs_py.cdr import MultiArrayEncoder
 from nms_nodes import ros_cli as R
 from nms_nodes.errors import ConfigError, NmsError, ParamError
+from reruns import DISCOVERY
 from test_safety import wait_for
 
 
@@ -406,6 +407,7 @@ def test_echo_csv_writes_a_header_and_rows(graph, capsys):
 
 
 @pytest.mark.ros
+@DISCOVERY
 def test_param_get_set_list_dump(graph, capsys):
     domain, exp, _ = graph
 
@@ -429,6 +431,7 @@ def test_param_get_set_list_dump(graph, capsys):
 
 
 @pytest.mark.ros
+@DISCOVERY
 def test_foreign_node_is_echoed_called_and_published_to(graph, capsys):
     domain, _, foreign = graph
     assert nms('topic', 'echo', '/chatter', '--once', '--domain-id', domain) == 0
