@@ -136,6 +136,8 @@ class CoreNode(StatusReporter, Node):
         answers in turn to the guests and to this node's core, so that the loop closes in
         this node's tick with no DDS hop and no other process inside it. Not re-entered: a
         record an answer releases at once waits in ``to_guest`` for the loop below."""
+        if not self.guests:
+            return
         mine = self.consumed
         self.to_guest.extend((t, r, origin) for t, r in out if self.served.get(t) or (
             origin is not None and t in mine))
@@ -348,25 +350,28 @@ class CoreNode(StatusReporter, Node):
         """Publish records; a topic with a block size > 1 goes out in blocks of that many
         (and with its last record), see ``roll_tracking.block_sizes``."""
         for topic, rec in out:
-            ready = self.blocker.add(topic, rec)
-            if len(ready) == 1:
-                self.publish(topic, ready[0])
-            elif ready:
-                self.write(topic, self._encode[topic](np.stack(ready)))
-                self.counts[topic] += len(ready)
+            self.write_records(topic, self.blocker.add(topic, rec))
+
+    def write_records(self, topic: str, recs: list):
+        """Send ``recs`` (none, one, or a block) as one message."""
+        if len(recs) == 1:
+            self.publish(topic, recs[0])
+        elif recs:
+            self.write(topic, self._encode[topic](np.stack(recs)))
+            self.counts[topic] += len(recs)
 
     def publish(self, topic: str, rec: np.ndarray):
         self.write(topic, self._encode[topic](rec))
         self.counts[topic] += 1
 
-    def status_writer(self) -> PublishThread | None:
+    def publish_thread(self) -> PublishThread | None:
         """The publish thread of this node or its host, if any."""
         return self.writer or (self.host_node.writer if self.host_node else None)
 
     def write(self, topic: str, raw: bytes, mark: dict | None = None):
         """Send a serialized record: from the publish thread if there is one (this node's
         or its host's; ``mark``: see ``PublishThread.put``), else in this call."""
-        writer = self.status_writer()
+        writer = self.publish_thread()
         if writer is not None:
             writer.put(self.pubs[topic], raw, mark)
             return

@@ -38,7 +38,7 @@ class StatusReporter:
         """The node's progress (tick) for the status body."""
         return None
 
-    def status_writer(self):
+    def publish_thread(self):
         """Hook: the thread that sends this node's records off its loop's thread
         (``rt_publish.PublishThread``), if any: the status goes out from it too, after the
         records before it."""
@@ -62,7 +62,7 @@ class StatusReporter:
                                    f'(run {body["run"]}){why}')
             self._logged_state = body['state']
         msg = String(data=json.dumps(body))
-        writer = self.status_writer()
+        writer = self.publish_thread()
         if writer is None:
             self.status_pub.publish(msg)
         else:

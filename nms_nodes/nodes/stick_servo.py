@@ -303,7 +303,7 @@ class StickServoNode(CoreNode):
             self.write(topic, raw)
             self.counts[topic] += 1
         else:  # (a person's loop at 2 kHz) released now, on the wire in blocks
-            self._write_block(topic, self.blocker.add(topic, rec))
+            self.write_records(topic, self.blocker.add(topic, rec))
         if k < len(self.sent_at):
             self.sent_at[k] = t
         if clocked:
@@ -311,11 +311,6 @@ class StickServoNode(CoreNode):
             self.pub_times.append(t)  # the state's release: the period is measured here
         self.serve([(topic, rec)])
         self._check_done()
-
-    def _write_block(self, topic: str, recs: list):
-        if recs:
-            self.write(topic, self._encode[topic](np.stack(recs) if len(recs) > 1 else recs[0]))
-            self.counts[topic] += len(recs)
 
     def guest_failed(self, guest):
         # a device lost, a sample too old, a model fault: the safe state now, for its
@@ -452,7 +447,7 @@ class StickServoNode(CoreNode):
         # state k not yet out: it goes out flagged (the hold is in force from it on)
         rec = core.safe_record() if unpublished else core.safe_step()
         # the states released but held for a block go out first, in order
-        self._write_block(STICK_T, self.blocker.drain(STICK_T))
+        self.write_records(STICK_T, self.blocker.drain(STICK_T))
         self.tail = SafeTail(core, reason, request, time.monotonic() + MAX_TAIL_S,
                              {'x_s_at_fault': float(x0[0]), 'xd_s_at_fault': float(x0[1])})
         # the sample is on the wire between the call and its return: the safety time is
