@@ -311,60 +311,114 @@ def test_topic_list_and_info_show_types_and_endpoints(graph, capsys):
     exp.check(check)
 
 
+class Reader:
+    """A second reader of ``topic`` in this process (its own rclpy context and thread, the
+    tools' best-effort QoS): each message's writer stamp and reception stamp (ns), the
+    reference that ``hz`` and ``bw`` are checked against. The real-time graph's own rate is
+    not theirs to check: on a host whose hypervisor takes 12 % of each core (steal, measured
+    on 2026-12-24) it published the stick state at 424-448 Hz (test_graph checks the loop)."""
+
+    def __init__(self, domain_id: int, topic: str):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float64MultiArray
+        self.rclpy, self.stamps, self.lock = rclpy, [], threading.Lock()
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node('reference_reader', context=self.ctx)
+        self.node.create_subscription(Float64MultiArray, topic, self._take, R._best_effort(),
+                                      raw=True)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.running = True
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+        wait_for(lambda: len(self.stamps) > 100, 30, f'the reference reader to get {topic}')
+
+    def _take(self, _raw, info):
+        with self.lock:
+            self.stamps.append((info['source_timestamp'], info['received_timestamp']))
+
+    def _spin(self):
+        while self.running:
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def last(self, n: int) -> np.ndarray:
+        """The last ``n`` messages' (writer, reception) stamps (ns), as an (n, 2) array."""
+        with self.lock:
+            return np.array(self.stamps[-n:], dtype=np.int64)
+
+    def close(self):
+        self.running = False
+        self.thread.join(5)
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.ctx)
+
+
+@pytest.fixture
+def reader(graph):
+    r = Reader(graph[0], '/nms/stick/state')
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _rate(stamps) -> float:
+    """Messages per second over ``stamps`` (ns): intervals over their span."""
+    return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
+
+
 @pytest.mark.ros
-def test_hz_of_the_stick_state_is_500_hz(graph, capsys):
-    """3 s of arrivals. A real-time graph on a loaded shared host runs slow now and then
-    (its pace-maker waits for the loop's records): measured again, at most 3 times."""
+def test_hz_of_the_stick_state_is_the_rate_it_was_published_at(graph, reader, capsys):
+    """3 s of arrivals: the rate ``hz`` prints is that of the messages' writer stamps over
+    its window, within 1 % of the reference reader's over the same number of messages up to
+    the same moment (a message ``hz`` lost would stretch its window and show)."""
     domain, exp, _ = graph
-    outs = []
 
     def measure():
         assert nms('topic', 'hz', '/nms/stick/state', '--duration', 3, '--domain-id',
                    domain) == 0
-        return capsys.readouterr().out
-    for attempt in range(3):
-        out = exp.check(measure)
-        outs.append(out)
-        assert out.startswith('Subscribed to [/nms/stick/state]\n')
-        last = out.strip().splitlines()[-1]
-        assert re.fullmatch(r'\tmin: \d\.\d{3}s max: \d\.\d{3}s std dev: \d\.\d{5}s '
-                            r'window: \d+', last), out
-        rate = float(re.findall(r'^average rate: ([0-9.]+)$', out, re.M)[-1])
-        window = int(last.rsplit(' ', 1)[1])
-        if exp.proc.poll() is None and abs(rate - 500.0) <= 5.0 and window > 1000:
-            return  # 500 Hz within 1 % over about 3 s of messages of a running graph
-    raise AssertionError('no 500 Hz within 1 %:\n' + '\n'.join(outs))
+        return capsys.readouterr().out, reader.last(200_000)
+    out, ref = exp.check(measure)
+    assert out.startswith('Subscribed to [/nms/stick/state]\n')
+    last = out.strip().splitlines()[-1]
+    assert re.fullmatch(r'\tmin: \d\.\d{3}s max: \d\.\d{3}s std dev: \d\.\d{5}s '
+                        r'window: \d+', last), out
+    rate = float(re.findall(r'^average rate: ([0-9.]+)$', out, re.M)[-1])
+    window = int(last.rsplit(' ', 1)[1])
+    assert window / rate > 2.5, out  # about 3 s of intervals, each one in
+    assert window < len(ref), (window, len(ref))
+    expected = _rate(ref[-window - 1:, 0])
+    assert rate == pytest.approx(expected, rel=0.01), (out, expected)
+    assert 300.0 < rate <= 505.0, out  # a 500 Hz stick, whatever the host takes from it
 
 
 @pytest.mark.ros
-def test_bw_of_the_stick_state(graph, capsys):
-    """Message sizes exactly, the bandwidth within 10 % (measured again, at most 3 times, if
-    the loaded host slows the real-time graph: see the hz test)."""
+def test_bw_of_the_stick_state(graph, reader, capsys):
+    """Message sizes exactly; the bandwidth of the last 100 messages within 10 % of their
+    size times the rate at which the reference reader received its last 100."""
     domain, exp, _ = graph
     size = len(MultiArrayEncoder(STICK_STATE.label, STICK_STATE.size)(
         np.zeros(STICK_STATE.size)))  # every stick state message has this size
     kb = f'{size / 1000:.2f} KB'
-    outs = []
 
     def measure():
         assert nms('topic', 'bw', '/nms/stick/state', '--duration', 2.5, '--domain-id',
                    domain) == 0
-        return capsys.readouterr().out
-    for attempt in range(3):
-        out = exp.check(measure)
-        outs.append(out)
-        assert out.startswith('Subscribed to [/nms/stick/state]\n')
-        reports = re.findall(r'^([0-9.]+) (K?B)/s from (\d+) messages\n\tMessage size mean: '
-                             r'(.*)$', out, re.M)
-        assert reports, out
-        for bw, unit, n, sizes in reports:
-            one = kb if unit == 'KB' else f'{size} B'  # the unit follows the bandwidth
-            assert sizes == f'{one} min: {one} max: {one}', out
-        bw, unit, n, sizes = reports[-1]
-        if unit == 'KB' and n == '100' and \
-                float(bw) == pytest.approx(500 * size / 1000, rel=0.1):
-            return
-    raise AssertionError(f'not 500 x {size} B/s within 10 %:\n' + '\n'.join(outs))
+        return capsys.readouterr().out, reader.last(100)
+    out, ref = exp.check(measure)
+    assert out.startswith('Subscribed to [/nms/stick/state]\n')
+    reports = re.findall(r'^([0-9.]+) (K?B)/s from (\d+) messages\n\tMessage size mean: '
+                         r'(.*)$', out, re.M)
+    assert reports, out
+    for bw, unit, n, sizes in reports:
+        one = kb if unit == 'KB' else f'{size} B'  # the unit follows the bandwidth
+        assert sizes == f'{one} min: {one} max: {one}', out
+    bw, unit, n, sizes = reports[-1]
+    expected = size * _rate(ref[:, 1]) / 1000
+    assert unit == 'KB' and n == '100', out
+    assert float(bw) == pytest.approx(expected, rel=0.1), (out, expected)
 
 
 @pytest.mark.ros
