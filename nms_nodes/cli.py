@@ -149,7 +149,8 @@ def _bag_repair(args) -> int:
 
 def _analyze(args) -> int:
     from nms_nodes.analysis.virtual_limb import run_analyze
-    run_analyze(args.inputs, Path(args.out), Path(args.report) if args.report else None)
+    run_analyze(args.inputs, Path(args.out), Path(args.report) if args.report else None,
+                fit_learning=args.fit_learning)
     print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
     return 0
 
@@ -418,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     vl.add_argument('inputs', nargs='+', metavar='DIR_OR_FILE')
     vl.add_argument('--out', required=True, help='results.json')
     vl.add_argument('--report', help='directory for figures (PNG) and summary.md/.html')
+    vl.add_argument('--fit-learning', action='store_true', help="fit SPEC B6's learning "
+                    'model to each session: two-rate retentions and rates, the prior gain, '
+                    'vigor, motor noise, with profile-likelihood intervals')
     vl.set_defaults(func=_analyze)
     j = sub.add_parser('joystick', help="a person's input devices (joysticks, gamepads)")
     jsub = j.add_subparsers(dest='joystick_command', required=True)

@@ -391,3 +391,32 @@ def test_a_mixed_model_that_fails_falls_back_to_clustered_ols(monkeypatch):
     terms = {f['term']: f for f in mm['fixed_effects']}
     assert terms['practice: per unit ln(trial)']['estimate'] == pytest.approx(0.1, abs=0.01)
     assert all(f['test'] == 'Wald z-test (clustered OLS)' for f in mm['fixed_effects'])
+
+
+def test_cli_fits_the_learning_model_without_the_subject_s_record(tmp_path, full_fg, capsys):
+    """--fit-learning on a session in a person's form (no model-subject record): the same
+    estimates as with the record (the fit reads the samples and the task's trials only),
+    written to results.json, printed, and drawn."""
+    sd = full_fg[0]
+    person = replace(sd, trials={**sd.trials}, subject='p1')
+    n = len(person.trials['index'])
+    person.trials.update(has_record=np.zeros(n, bool), corrected=np.zeros(n, bool),
+                         t_correction=np.full(n, np.nan), theta_primary=np.full(n, np.nan))
+    sd.save_npz(tmp_path / 'in' / 'model.npz')
+    person.save_npz(tmp_path / 'in' / 'person.npz')
+    out, rep = tmp_path / 'results.json', tmp_path / 'report'
+    assert main(['analyze', 'virtual-limb', str(tmp_path / 'in'), '--out', str(out),
+                 '--report', str(rep), '--fit-learning']) == 0
+    text = capsys.readouterr().out
+    assert 'fitting the learning model 2/2' in text
+    assert text.count('learning model, ') == 2 and 'tau_s (trials)' in text
+    res = json.loads(out.read_text())['learning_model']
+    assert 'profile likelihood' in res['intervals']
+    fits = {r['subject']: r for r in res['sessions']}
+    assert fits['p1']['two_rate']['values'] == fits['fg1']['two_rate']['values']
+    assert fits['p1']['vigor']['values'] == fits['fg1']['vigor']['values']
+    f = fits['p1']['two_rate']
+    assert f['trials_used'] >= 270 and set(f['interval_95']) >= {'gain_prior', 'tau_slow'}
+    png = (rep / 'learning_model_force_generator_p1.png').read_bytes()
+    assert png[:8] == b'\x89PNG\r\n\x1a\n' and len(png) > 20000
+    assert 'Learning model (SPEC B6) per session' in (rep / 'summary.md').read_text()

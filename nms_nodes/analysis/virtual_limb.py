@@ -1114,6 +1114,10 @@ def write_report(res: dict, out: Path) -> list:
     out.mkdir(parents=True, exist_ok=True)
     files = _figures(res, out) if res.get('learning') else []
     tables = _tables(res)
+    if res.get('learning_model'):
+        from nms_nodes.analysis.limb_learning import learning_figures, learning_table
+        files += learning_figures(res['learning_model'], out)
+        tables.append(learning_table(res['learning_model']))
     md = ['# Study B: learning and generalisation (SPEC B5)', '']
     md += _intro(res)
     for title, head, rows in tables:
@@ -1217,7 +1221,7 @@ def summary_text(res: dict) -> str:
 
 
 def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams(),
-                echo=print) -> dict:
+                echo=print, fit_learning: bool = False) -> dict:
     """``nms analyze virtual-limb``: read the session files, analyse, write results.json and
     optionally the report; AnalysisError (one line) for paths that cannot be used, or when
     no session can be analysed (each one's reason echoed first; nothing written)."""
@@ -1232,7 +1236,16 @@ def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams
                             f'{", ".join(str(p) for p in paths)}')
     sessions, skipped = load_sessions(files)
     res = analyze(sessions, params, skipped=skipped)
+    if fit_learning and not res.get('problem'):
+        from nms_nodes.analysis.limb_learning import fit_sessions, learning_lines
+        used = {(r['group'], r['subject']) for r in res['sessions']}
+        res['learning_model'] = fit_sessions(
+            [sd for sd in sessions if (sd.group, sd.subject) in used], params=params,
+            progress=lambda i, n, who: echo(f'fitting the learning model {i + 1}/{n}: {who}'))
     echo(summary_text(res))
+    if res.get('learning_model'):
+        for line in learning_lines(res['learning_model']):
+            echo(line)
     for mm in (res.get('statistics') or {}).get('mixed_models', []):
         if mm.get('problem'):  # said where the user reads, not only in results.json
             echo(f'statistics: {mm["measure"]}: {mm["problem"]}')
