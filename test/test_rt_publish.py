@@ -112,3 +112,37 @@ def test_a_held_send_holds_neither_the_caller_nor_the_gil(node):
     assert put_s < 0.05, f'{put_s * 1e3:.1f} ms for 99 puts'
     assert [int(r[0]) for r in got] == list(range(100))
     assert w.stats()['longest_send_ms'] >= 290
+
+
+def test_an_urgent_record_goes_ahead_of_other_topics_not_of_its_own(node):
+    """A safe sample put while the sender is held behind other topics' records: it is sent
+    before those, after the records of its own topic put before it."""
+    w = PublishThread()
+    sent = []
+    release = threading.Event()
+    first = threading.Event()
+    a = node.create_publisher(Float64MultiArray, '/rt_publish/a', 10)
+    b = node.create_publisher(Float64MultiArray, '/rt_publish/b', 10)
+    names = {a.handle.pointer: 'a', b.handle.pointer: 'b'}
+
+    def record(ptr, msg, alloc):  # stands for the send: which topic, which record
+        first.set()
+        release.wait(2.0)
+        m = msg._obj  # (ctypes.byref's object)
+        sent.append((names[ptr], ctypes.string_at(m.buffer, m.buffer_length)))
+        return 0
+    w._publish = record
+    try:
+        w.put(a, b'a0')          # being sent (held)
+        assert first.wait(2.0)
+        w.put(b, b'b0')
+        w.put(a, b'a1')
+        w.put(b, b'b1')
+        w.put(b, b'b2')
+        mark = {'event': threading.Event()}
+        w.put(a, b'safe', mark, urgent=True)
+        release.set()
+        assert mark['event'].wait(2.0) and w.flush(2.0)
+    finally:
+        w.close()
+    assert [r for _, r in sent] == [b'a0', b'b0', b'a1', b'safe', b'b1', b'b2']

@@ -370,10 +370,11 @@ class CoreNode(StatusReporter, Node):
 
     def write(self, topic: str, raw: bytes, mark: dict | None = None):
         """Send a serialized record: from the publish thread if there is one (this node's
-        or its host's; ``mark``: see ``PublishThread.put``), else in this call."""
+        or its host's; ``mark``: see ``PublishThread.put``; a marked record, a safe sample,
+        goes ahead of the other topics' queued records), else in this call."""
         writer = self.publish_thread()
         if writer is not None:
-            writer.put(self.pubs[topic], raw, mark)
+            writer.put(self.pubs[topic], raw, mark, urgent=mark is not None)
             return
         if mark is not None:
             mark['call_ns'] = time.time_ns()

@@ -74,9 +74,22 @@ class PublishThread:
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def put(self, publisher, raw: bytes, mark: dict | None = None):
+    def put(self, publisher, raw: bytes, mark: dict | None = None, urgent: bool = False):
+        """Queue a record; ``urgent`` (a safe sample): ahead of every queued record of the
+        other publishers, behind those of its own (a topic stays in order)."""
         self._puts += 1  # (the loop's thread alone puts)
-        self._queue.append((publisher.handle.pointer, raw, mark))
+        ptr = publisher.handle.pointer
+        item = (ptr, raw, mark)
+        if urgent:
+            # list() copies in one step under the GIL (iterating the deque itself could
+            # meet the sender's popleft); the sender pops from the left meanwhile, so the
+            # index can only fall behind: the record still lands after its own topic's
+            snap = list(self._queue)
+            at = next((len(snap) - i for i, it in enumerate(reversed(snap)) if it[0] == ptr),
+                      0)
+            self._queue.insert(at, item)
+        else:
+            self._queue.append(item)
         self.max_queued = max(self.max_queued, len(self._queue))
         self._wake.set()
 
