@@ -142,10 +142,11 @@ def _node_pids(out: Path) -> list[int]:
 
 
 class Experiment:
-    """A real-time experiment of 600 s in the background (the stick's shipped guards; its
-    loop in the stick's process), started again if it ends."""
+    """A real-time experiment of 600 s in the background (every shipped guard, the
+    orchestrator's hang timeout included; its loop in the stick's process), started again
+    if it ends (``starts``, printed with -s: 1 in four runs of the module on 2026-12-24)."""
 
-    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime', 'hang_timeout_s=30')
+    SETS = ('runs=1', 'run_in_s=1.0', 'measure_s=600.0', 'clock=realtime')
 
     def __init__(self, root: Path, domain_id: int):
         self.root, self.domain_id, self.starts, self.proc = root, domain_id, 0, None
