@@ -160,7 +160,8 @@ def _study(args) -> int:
     groups = ['muscle', 'force'] if args.group == 'both' else [args.group]
     run_study(Path(args.out), groups=groups, subjects=args.subjects, seed=args.seed,
               trials=args.trials, limb_subject=args.subject, jobs=args.jobs,
-              scheduler=args.scheduler, progress=args.progress, analyse=not args.no_analysis)
+              scheduler=args.scheduler, progress=args.progress, analyse=not args.no_analysis,
+              fit_learning=args.fit_learning)
     return 0
 
 
@@ -406,6 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
                     'on this Dask distributed scheduler (tcp://host:8786) instead')
     sv.add_argument('--progress', choices=('auto', 'bar', 'lines', 'none'), default='auto')
     sv.add_argument('--no-analysis', action='store_true', help='only run the sessions')
+    sv.add_argument('--fit-learning', action='store_true', help="the analysis also fits "
+                    "SPEC B6's learning model to each session (nms analyze virtual-limb "
+                    '--fit-learning)')
     sv.set_defaults(func=_study)
     an = sub.add_parser('analyze', help='offline analyses of recorded studies')
     asub = an.add_subparsers(dest='analysis', required=True)

@@ -115,10 +115,11 @@ def _one(job: tuple) -> dict:
 def run_study(out: Path, *, groups, subjects: int, seed: int = 1, trials: int = 0,
               limb_subject: str | None = None, jobs: int | None = None,
               scheduler: str | None = None, progress: str = 'auto', analyse: bool = True,
-              echo=print) -> dict:
+              fit_learning: bool = False, echo=print) -> dict:
     """Run ``subjects`` model-subject sessions per group into ``out`` (one directory per
     session, as ``nms experiment`` leaves it), then analyse them; returns the study's
-    summary (also ``out/study.json``)."""
+    summary (also ``out/study.json``); with ``fit_learning`` the analysis also fits the
+    learning model to each session."""
     out = Path(out)
     if out.exists() and any(out.glob('*/run01')):
         raise ConfigError(f'--out {out}: already holds sessions; choose a new --out')
@@ -149,7 +150,8 @@ def run_study(out: Path, *, groups, subjects: int, seed: int = 1, trials: int = 
          f'({summary["cpu_s"]:.0f} s CPU) -> {out}')
     if analyse:
         from nms_nodes.analysis.virtual_limb import run_analyze
-        run_analyze([str(out)], out / 'results.json', out / 'report', echo=echo)
+        run_analyze([str(out)], out / 'results.json', out / 'report', echo=echo,
+                    fit_learning=fit_learning)
         summary['results'] = str(out / 'results.json')
     (out / 'study.json').write_text(json.dumps(summary, indent=1))
     return summary

@@ -211,3 +211,20 @@ def test_a_study_with_no_scheduler_there_is_one_line(tmp_path):
               str(tmp_path / 's'), '--scheduler', 'tcp://127.0.0.1:9', '--no-analysis')
     assert res.returncode == 2, res.stderr
     assert res.stderr.count('\n') == 1 and 'tcp://127.0.0.1:9' in res.stderr
+
+
+def test_a_study_can_fit_the_learning_model_to_each_session(tmp_path):
+    """--fit-learning: the study's analysis fits SPEC B6's model to every session (here 14
+    trials each: the estimates are poor, the fit runs and says what it cannot determine)."""
+    out = tmp_path / 'study'
+    res = nms('study', 'virtual-limb', '--subjects', '1', '--trials', '14', '--out', str(out),
+              '--progress', 'none', '--fit-learning')
+    assert res.returncode == 0, res.stderr
+    assert 'fitting the learning model 2/2' in res.stdout
+    lm = json.loads((out / 'results.json').read_text())['learning_model']
+    assert len(lm['sessions']) == 2
+    for r in lm['sessions']:
+        assert 'two_rate' in r or 'need at least 12' in r.get('two_rate_problem', ''), r
+    pngs = sorted(p.name for p in (out / 'report').glob('learning_model_*.png'))
+    assert len(pngs) == 2 and pngs[0].startswith('learning_model_force_generator_') \
+        and pngs[1].startswith('learning_model_muscle_'), pngs

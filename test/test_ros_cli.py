@@ -456,7 +456,9 @@ def test_echo_csv_writes_a_header_and_rows(graph, capsys):
             'tick [1],t [s],x_s [rad],xd_s [rad/s],')
         rows = np.array([[float(v) for v in ln.split(',')] for ln in lines[1:]])
         assert rows.shape == (5, STICK_STATE.size)
-        assert (np.diff(rows[:, 0]) == 1).all()  # consecutive ticks: none lost
+        # in order, none twice; a best-effort viewer may lose some under load, by design
+        # (a 7-tick gap once in five runs of the module, on a host losing 12 % to steal)
+        assert (np.diff(rows[:, 0]) >= 1).all()
         np.testing.assert_allclose(rows[:, 1], rows[:, 0] / 500.0)
     exp.check(check)
 
