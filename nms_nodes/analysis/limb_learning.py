@@ -156,7 +156,7 @@ def learning_figures(res: dict, out: Path) -> list:
             axs[0].plot(n, np.exp(r['two_rate']['fitted_y']), '-', lw=1.2, color='#c0392b',
                         label='two-rate fit')
         axs[0].set_xlabel('trial')
-        axs[0].set_ylabel('believed gain (Nm)')
+        axs[0].set_ylabel('believed gain (Nm per unit excitation)', fontsize=7)
         axs[0].legend(fontsize=6)
         axs[1].plot(n, ser['amplitude'], '.', ms=3, color='0.5', label='burst amplitude')
         if 'vigor' in r:
