@@ -41,14 +41,10 @@ def session_series(sd, params=None, excitation: ExcitationParams = ExcitationPar
                    fit: L.FitParams = L.FitParams()) -> dict:
     """Per completed trial (schedule order): practice, kind, target, the primary movement's
     end, its equivalent burst, y and e (see the module docstring)."""
-    from nms_nodes.analysis.virtual_limb import AnalysisParams, detect_correction
+    from nms_nodes.analysis.virtual_limb import (AnalysisParams, completed_rows,
+                                                 detect_correction)
     params = params or AnalysisParams()
     tr, s = sd.trials, sd.samples
-    vd = np.asarray(tr['voided'], bool)
-    rows = {}
-    for r in np.nonzero(~vd)[0]:
-        rows[int(tr['index'][r])] = r
-    order = [rows[k] for k in sorted(rows)]
     t = np.asarray(s['t'], float)
     exc = np.asarray(s['excitation'], float)
     theta = np.asarray(s['theta'], float)
@@ -56,21 +52,25 @@ def session_series(sd, params=None, excitation: ExcitationParams = ExcitationPar
     offset = L.rest_offset(sd.femg_rest, sd.femg_mvc, sd.thresh_factor)
     cols: dict = {k: [] for k in ('practice', 'kind', 'target', 'stop', 'corrected',
                                   'onset', 'amplitude', 'duration', 'rms')}
-    for r in order:
-        det = detect_correction(sd, int(r), plant, params)
+    for r in completed_rows(sd):
+        # the re-simulation (the muscle's is costly) only where the prediction has no answer
+        det = detect_correction(sd, int(r), plant, params, resimulate=False)
         end_t = float(tr['t_stop'][r])
         stop = float(tr['theta_end'][r])
         if det['detected'] and math.isfinite(det['activation_min_t']):
             end_t = det['activation_min_t']
-            if math.isfinite(det['theta_resim']):
-                stop = det['theta_resim']
         i0 = int(np.searchsorted(t, float(tr['t_free'][r]) - 1e-9))
         i1 = int(np.searchsorted(t, end_t + 1e-9))
         b = L.equivalent_burst(t[i0:i1], exc[i0:i1], excitation, fit, offset)
-        if det['detected'] and math.isfinite(b['duration']):
-            pred = L.predicted_stop(t[i0:i1], theta[i0:i1], b['onset'] + b['duration'], model)
+        if det['detected']:
+            pred = (L.predicted_stop(t[i0:i1], theta[i0:i1], b['onset'] + b['duration'],
+                                     model) if math.isfinite(b['duration']) else math.nan)
             if math.isfinite(pred):
                 stop = pred
+            elif math.isfinite(det['activation_min_t']):
+                resim = detect_correction(sd, int(r), plant, params)['theta_resim']
+                if math.isfinite(resim):
+                    stop = resim
         cols['practice'].append(int(tr['index'][r]))
         cols['kind'].append(str(tr['kind'][r]))
         cols['target'].append(float(tr['target'][r]))

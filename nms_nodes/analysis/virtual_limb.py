@@ -43,10 +43,11 @@ from nms_nodes.science.limb.plant import Plant, PlantState
 from nms_nodes.science.limb.protocol import FAR, NEAR, schedule, STANDARD, SWITCH
 
 __all__ = ['AnalysisError', 'AnalysisParams', 'analyze', 'activation_minimum',
-           'detect_correction', 'find_session_files', 'fit_exponential', 'FORMAT',
-           'learning_bins', 'load_sessions', 'mixed_model', 'performance', 'resimulate_stop',
-           'run_analyze', 'SAMPLE_COLUMNS', 'SessionData', 'SPEC_SPEEDS_DEG_S', 'summary_text',
-           'TRIAL_COLUMNS', 'ttest_1samp', 'ttest_ind', 'velocity_peaks', 'write_report']
+           'completed_rows', 'detect_correction', 'find_session_files', 'fit_exponential',
+           'FORMAT', 'learning_bins', 'load_sessions', 'mixed_model', 'performance',
+           'resimulate_stop', 'run_analyze', 'SAMPLE_COLUMNS', 'SessionData',
+           'SPEC_SPEEDS_DEG_S', 'summary_text', 'TRIAL_COLUMNS', 'ttest_1samp', 'ttest_ind',
+           'velocity_peaks', 'write_report']
 
 #: The NPZ export's format tag and version (``format`` and ``version`` entries).
 FORMAT = 'nms.virtual_limb.session'
@@ -654,6 +655,14 @@ def _clustered_ols(out: dict, smf, formula: str, df, names: dict) -> dict:
 # the analysis
 
 
+def completed_rows(sd: SessionData) -> np.ndarray:
+    """The trial-table rows of a session's completed trials in schedule order: per
+    schedule index, the last attempt that was not voided."""
+    tr = sd.trials
+    rows = {int(tr['index'][r]): r for r in np.nonzero(~np.asarray(tr['voided'], bool))[0]}
+    return np.array([rows[k] for k in sorted(rows)], int)
+
+
 def _subject_trials(sd: SessionData, params: AnalysisParams, voided: list) -> dict:
     """Per-trial measures of one session's completed trials (one row per schedule index:
     the last attempt that was not voided)."""
@@ -662,10 +671,7 @@ def _subject_trials(sd: SessionData, params: AnalysisParams, voided: list) -> di
     for r in np.nonzero(vd)[0]:
         voided.append({'subject': sd.subject, 'group': sd.group,
                        'trial': int(tr['index'][r]) + 1, 'reason': str(tr['reason'][r])})
-    rows = {}
-    for r in np.nonzero(~vd)[0]:
-        rows[int(tr['index'][r])] = r
-    order = np.array([rows[k] for k in sorted(rows)], int)
+    order = completed_rows(sd)
     t = np.asarray(sd.samples['t'], float)
     om = np.asarray(sd.samples['omega'], float)
     peak = np.full(order.size, np.nan)

@@ -208,9 +208,9 @@ def retention_regressor(e, a: float) -> np.ndarray:
     return f
 
 
-def _design(e, af, as_):
-    n = len(e)
-    return np.column_stack([np.ones(n), retention_regressor(e, af), retention_regressor(e, as_)])
+def _predict(e, lg0, af, bf, as_, bs) -> np.ndarray:
+    """The two-rate model's belief (ln gain) per trial, driven by the errors ``e``."""
+    return lg0 + bf * retention_regressor(e, af) + bs * retention_regressor(e, as_)
 
 
 @dataclass
@@ -317,9 +317,8 @@ def fit_two_rate(y, e, fit: FitParams = FitParams()) -> LearningFit:
         return p[0], 1.0 / (1.0 + math.exp(-p[1])), p[2], 1.0 / (1.0 + math.exp(-p[3])), p[4]
 
     def res(p):
-        lg0, af, bf, as_, bs = unpack(p)
-        return (lg0 + bf * retention_regressor(e, af) + bs * retention_regressor(e, as_))[ok] \
-            - yo
+        return _predict(e, *unpack(p))[ok] - yo
+
     def logit(a):
         return math.log(a / (1.0 - a))
     x0 = [c0[0], logit(grid[i0]), max(c0[1], 1e-6), logit(grid[j0]), max(c0[2], 1e-6)]
@@ -379,7 +378,7 @@ def fit_two_rate(y, e, fit: FitParams = FitParams()) -> LearningFit:
     if aic2 >= aic1:
         und['two_states'] = (f'a one-state model fits as well (AIC {aic1:.1f} against '
                              f'{aic2:.1f}): the fast/slow split is not determined')
-    yhat = lg0 + bf * retention_regressor(e, af) + bs * retention_regressor(e, as_)
+    yhat = _predict(e, lg0, af, bf, as_, bs)
     return LearningFit(values, se, interval, und, math.sqrt(s2), n, yhat, aic2, aic1)
 
 
