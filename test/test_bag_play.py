@@ -218,6 +218,8 @@ def test_topics_and_remap_and_max_rate(probe, tmp_path, domain_id):
     out, err = run_play(probe, bag, domain_id, '--rate', 'max', '--topics', REC_T,
                         '--remap', f'{REC_T}:=/nms_test_play/replayed')
     replayed = probe.got['/nms_test_play/replayed']
+    # acknowledged means in the probe's queue: its Python callback may be hundreds behind
+    probe.spin_while(lambda: len(replayed) < len(sent[REC_T]), 'every message', 10.0)
     assert [raw for _, raw in replayed] == [raw for _, raw in sent[REC_T]]
     assert probe.got[REC_T] == [] and probe.got[CHAT_T] == []
     assert 'played 2001 messages on 1 topics' in out and 'as fast as acknowledged' in out

@@ -206,38 +206,26 @@ class Experiment:
             wait_for(lambda: not _node_pids(out), 10, 'the node processes to exit')
 
 
-class Foreign:
-    """An rclpy node that is not nms': String publisher, String subscription, SetBool."""
+class Spun:
+    """An rclpy node of its own context on ``domain_id``, spun on a thread of its own until
+    :meth:`close`; ``setup(node)`` makes its endpoints before the spinning starts."""
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, name: str, namespace: str | None = None):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import String
-        from std_srvs.srv import SetBool
-        self.rclpy, self.received, self.flag = rclpy, [], None
+        self.rclpy = rclpy
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.node = rclpy.create_node('foreign_talker', namespace='/lab', context=self.ctx)
-        self.pub = self.node.create_publisher(String, '/chatter', 10)
-        self.node.create_subscription(String, '/lab/input',
-                                      lambda m: self.received.append(m.data), 10)
-        self.node.create_service(SetBool, '/lab/set_flag', self._set_flag)
-        self.n = 0
-        self.node.create_timer(0.05, self._talk)
+        self.node = rclpy.create_node(name, namespace=namespace, context=self.ctx)
+        self.setup(self.node)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.running = True
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
 
-    def _talk(self):
-        self.n += 1
-        self.pub.publish(self.pub.msg_type(data=f'hello {self.n}'))
-
-    def _set_flag(self, req, res):
-        self.flag = req.data
-        res.success, res.message = True, f'flag is {req.data}'
-        return res
+    def setup(self, node):
+        raise NotImplementedError
 
     def _spin(self):
         while self.running:
@@ -248,6 +236,32 @@ class Foreign:
         self.thread.join(5)
         self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.ctx)
+
+
+class Foreign(Spun):
+    """An rclpy node that is not nms': String publisher, String subscription, SetBool."""
+
+    def __init__(self, domain_id: int):
+        self.received, self.flag, self.n = [], None, 0
+        super().__init__(domain_id, 'foreign_talker', '/lab')
+
+    def setup(self, node):
+        from std_msgs.msg import String
+        from std_srvs.srv import SetBool
+        self.pub = node.create_publisher(String, '/chatter', 10)
+        node.create_subscription(String, '/lab/input', lambda m: self.received.append(m.data),
+                                 10)
+        node.create_service(SetBool, '/lab/set_flag', self._set_flag)
+        node.create_timer(0.05, self._talk)
+
+    def _talk(self):
+        self.n += 1
+        self.pub.publish(self.pub.msg_type(data=f'hello {self.n}'))
+
+    def _set_flag(self, req, res):
+        self.flag = req.data
+        res.success, res.message = True, f'flag is {req.data}'
+        return res
 
 
 @pytest.fixture(scope='module')
@@ -312,7 +326,7 @@ def test_topic_list_and_info_show_types_and_endpoints(graph, capsys):
     exp.check(check)
 
 
-class Reader:
+class Reader(Spun):
     """A second reader of ``topic`` in this process (its own rclpy context and thread, the
     tools' best-effort QoS): each message's writer stamp and reception stamp (ns), the
     reference that ``hz`` and ``bw`` are checked against. The real-time graph's own rate is
@@ -320,40 +334,23 @@ class Reader:
     on 2026-12-24) it published the stick state at 424-448 Hz (test_graph checks the loop)."""
 
     def __init__(self, domain_id: int, topic: str):
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import Float64MultiArray
-        self.rclpy, self.stamps, self.lock = rclpy, [], threading.Lock()
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.node = rclpy.create_node('reference_reader', context=self.ctx)
-        self.node.create_subscription(Float64MultiArray, topic, self._take, R._best_effort(),
-                                      raw=True)
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.running = True
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+        self.topic, self.stamps, self.lock = topic, [], threading.Lock()
+        super().__init__(domain_id, 'reference_reader')
         wait_for(lambda: len(self.stamps) > 100, 30, f'the reference reader to get {topic}')
+
+    def setup(self, node):
+        from std_msgs.msg import Float64MultiArray
+        node.create_subscription(Float64MultiArray, self.topic, self._take, R._best_effort(),
+                                 raw=True)
 
     def _take(self, _raw, info):
         with self.lock:
             self.stamps.append((info['source_timestamp'], info['received_timestamp']))
 
-    def _spin(self):
-        while self.running:
-            self.ex.spin_once(timeout_sec=0.05)
-
     def last(self, n: int) -> np.ndarray:
         """The last ``n`` messages' (writer, reception) stamps (ns), as an (n, 2) array."""
         with self.lock:
             return np.array(self.stamps[-n:], dtype=np.int64)
-
-    def close(self):
-        self.running = False
-        self.thread.join(5)
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.ctx)
 
 
 @pytest.fixture
