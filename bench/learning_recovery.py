@@ -60,7 +60,7 @@ def one(args) -> dict:
     t0 = time.perf_counter()
     sd = SessionData.from_session(simulate_session(group, p, seed=1000 + k), f'r{k:02d}')
     t1 = time.perf_counter()
-    r = fit_session(sd)
+    r = fit_session(sd, model=S.SubjectParams())  # the subjects' believed limb and rule
     truth = L.observable_truth(p, sd.femg_rest, sd.femg_mvc, sd.thresh_factor)
     out = {'k': k, 'group': group, 'params': values, 'truth': truth,
            'simulate_s': t1 - t0, 'fit_s': time.perf_counter() - t1}

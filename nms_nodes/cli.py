@@ -149,8 +149,9 @@ def _bag_repair(args) -> int:
 
 def _analyze(args) -> int:
     from nms_nodes.analysis.virtual_limb import run_analyze
+    refs = {h: r for h, r in (('h0', args.reference_h0), ('h1', args.reference_h1)) if r}
     run_analyze(args.inputs, Path(args.out), Path(args.report) if args.report else None,
-                fit_learning=args.fit_learning)
+                fit_learning=args.fit_learning, hypotheses=refs or None)
     print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
     return 0
 
@@ -161,7 +162,7 @@ def _study(args) -> int:
     run_study(Path(args.out), groups=groups, subjects=args.subjects, seed=args.seed,
               trials=args.trials, limb_subject=args.subject, jobs=args.jobs,
               scheduler=args.scheduler, progress=args.progress, analyse=not args.no_analysis,
-              fit_learning=args.fit_learning)
+              fit_learning=args.fit_learning, hypothesis=args.hypothesis or '')
     return 0
 
 
@@ -410,6 +411,10 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument('--fit-learning', action='store_true', help="the analysis also fits "
                     "SPEC B6's learning model to each session (nms analyze virtual-limb "
                     '--fit-learning)')
+    sv.add_argument('--hypothesis', choices=('h0', 'h1'), default=None, help="the model "
+                    "subjects' internal model (issue 24): h0 naive (a force generator), h1 a "
+                    'prior representation of muscle dynamics, only its gain learned (default: '
+                    "the subject file's, naive)")
     sv.set_defaults(func=_study)
     an = sub.add_parser('analyze', help='offline analyses of recorded studies')
     asub = an.add_subparsers(dest='analysis', required=True)
@@ -426,6 +431,12 @@ def build_parser() -> argparse.ArgumentParser:
     vl.add_argument('--fit-learning', action='store_true', help="fit SPEC B6's learning "
                     'model to each session: two-rate retentions and rates, the prior gain, '
                     'vigor, motor noise, with profile-likelihood intervals')
+    for h, what in (('h0', 'naive internal model'), ('h1', 'muscle prior')):
+        vl.add_argument(f'--reference-{h}', metavar='DIR', nargs='+', help=f'sessions of '
+                        f'model subjects under {h.upper()} ({what}: nms study virtual-limb '
+                        f'--hypothesis {h}); with both references, the analysis says which '
+                        "hypothesis each group's sessions support (a likelihood ratio per "
+                        'session, calibrated on the references)')
     vl.set_defaults(func=_analyze)
     j = sub.add_parser('joystick', help="a person's input devices (joysticks, gamepads)")
     jsub = j.add_subparsers(dest='joystick_command', required=True)

@@ -191,6 +191,11 @@ def load_limb_subject(name: str) -> dict:
                               f'{", ".join(known)})')
         if isinstance(known[key], bool):
             _bool(str(path), key, value)
+        elif isinstance(known[key], str):
+            from nms_nodes.science.limb.internal import INTERNAL_MODELS
+            if value not in INTERNAL_MODELS:
+                raise ConfigError(f'{path}: {key}={value!r}: must be one of '
+                                  f'{", ".join(INTERNAL_MODELS)}')
         else:
             _number(str(path), key, value)
     try:
@@ -262,6 +267,9 @@ EXPERIMENT_KEYS = {
                'SPEC B4)'),
     'limb_subject': (str, 'limb_subject1', None, 'virtual_limb: model subject name in '
                      'config/limb_subjects or a path (SPEC B6 parameters)'),
+    'hypothesis': (str, '', ('', 'h0', 'h1'), "virtual_limb: the model subject's internal "
+                   'model as a hypothesis (issue 24): h0 naive (a force generator), h1 a '
+                   "prior representation of muscle dynamics; empty: the subject file's"),
     **{f'calib_{k}': (float, d, (0.0, 600.0), f'virtual_limb: EMG calibration (SPEC B2) '
                       f'{what} (s)') for k, d, what in (
         ('settle_s', 3.0, 'rest before the first rest trial'), ('rest_s', 2.0, 'each rest '
@@ -298,10 +306,12 @@ ONLY_FOR = {**{k: 'roll_tracking' for k in ('runs', 'measure_s', 'remnant', 'dis
             **{k: 'hardware_perturbation' for k in ('offsets_n', 'signals', 'repetitions',
                                                      'calibration_moments_nm',
                                                      'calibration_hold_s', 'run_out_s')},
-            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject',
+            **{k: 'virtual_limb' for k in ('group', 'trials', 'limb_subject', 'hypothesis',
                                             'calib_settle_s', 'calib_rest_s', 'calib_gap_s',
                                             'calib_mvc_s', 'calib_mvc_rest_s',
                                             'leave_timeout_s', 'stop_timeout_s')}}
+#: Study B's hypotheses (issue 24) as the model subject's internal model family
+HYPOTHESES = {'h0': 'naive', 'h1': 'muscle'}
 #: A replay runs the stick servo (and the recorder) only.
 REPLAY_ABSENT = ('arm_plant', 'nms_controller', 'pilot_display')
 REPLAY_WATCHDOG_S = 30.0  # a replay stick's lock-step watchdog beyond the player's discovery
@@ -721,6 +731,8 @@ def node_parameters(exp: Experiment) -> dict[str, dict]:
         limb = {'group': v['group'], 'n_trials': v['trials'],
                 **{k: v[k] for k in LIMB_TIMING}}
         sub = load_limb_subject(v['limb_subject'])
+        if v['hypothesis']:
+            sub['internal_model'] = HYPOTHESES[v['hypothesis']]
         params['virtual_limb_task'].update(limb)
         params['nms_controller'].update(limb, **{f'limb_{k}': x for k, x in sub.items()})
         params['emg_acquisition'].update(

@@ -108,6 +108,11 @@ def _limb_subject_specs() -> dict[str, Spec]:
         if isinstance(default, bool):
             out[f'limb_{f.name}'] = Spec('bool', f'virtual limb: model subject {f.name} (SPEC '
                                          'B6)', default=default)
+        elif isinstance(default, str):
+            from nms_nodes.science.limb.internal import INTERNAL_MODELS
+            out[f'limb_{f.name}'] = Spec('string', f'virtual limb: model subject {f.name} '
+                                         '(SPEC B6, issue 24)', choices=INTERNAL_MODELS,
+                                         default=default)
         else:
             out[f'limb_{f.name}'] = Spec('double', f'virtual limb: model subject {f.name} '
                                          '(SPEC B6)', -1e3, 1e3, default=float(default))

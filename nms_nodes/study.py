@@ -115,16 +115,18 @@ def _one(job: tuple) -> dict:
 def run_study(out: Path, *, groups, subjects: int, seed: int = 1, trials: int = 0,
               limb_subject: str | None = None, jobs: int | None = None,
               scheduler: str | None = None, progress: str = 'auto', analyse: bool = True,
-              fit_learning: bool = False, echo=print) -> dict:
+              fit_learning: bool = False, hypothesis: str = '', echo=print) -> dict:
     """Run ``subjects`` model-subject sessions per group into ``out`` (one directory per
     session, as ``nms experiment`` leaves it), then analyse them; returns the study's
     summary (also ``out/study.json``); with ``fit_learning`` the analysis also fits the
-    learning model to each session."""
+    learning model to each session. ``hypothesis`` (``h0``, ``h1``; issue 24) sets
+    the model subjects' internal model (``C.HYPOTHESES``) over the subject file's."""
     out = Path(out)
     if out.exists() and any(out.glob('*/run01')):
         raise ConfigError(f'--out {out}: already holds sessions; choose a new --out')
     overrides = [f'trials={trials}'] + ([f'limb_subject={limb_subject}'] if limb_subject
-                                        else [])
+                                        else []) + ([f'hypothesis={hypothesis}'] if hypothesis
+                                                    else [])
     names = [GROUPS[g] for g in groups]
     for g in names:  # every configuration is valid before anything runs
         _experiment(g, seed, overrides)
@@ -144,6 +146,7 @@ def run_study(out: Path, *, groups, subjects: int, seed: int = 1, trials: int = 
     wall = time.monotonic() - t0
     summary = {'sessions': sorted(done, key=lambda d: (d['group'], d['subject'])),
                'groups': names, 'subjects_per_group': subjects, 'seed': seed,
+               'hypothesis': hypothesis or None,
                'trials': trials or 276, 'wall_s': wall, 'ran_on': where,
                'cpu_s': sum(d['cpu_s'] for d in done)}
     echo(f'{len(done)} session(s) in {wall:.1f} s on {where} '

@@ -228,3 +228,38 @@ def test_a_study_can_fit_the_learning_model_to_each_session(tmp_path):
     pngs = sorted(p.name for p in (out / 'report').glob('learning_model_*.png'))
     assert len(pngs) == 2 and pngs[0].startswith('learning_model_force_generator_') \
         and pngs[1].startswith('learning_model_muscle_'), pngs
+
+
+def test_a_study_of_each_hypothesis_and_the_test_between_them(tmp_path):
+    """--hypothesis sets the model subjects' internal model (recorded with the study and in
+    each session's parameters); nms analyze --reference-h0/--reference-h1 says which
+    hypothesis each group's sessions support, calibrated on those two studies."""
+    studies = {}
+    for h in ('h0', 'h1'):
+        out = tmp_path / h
+        res = nms('study', 'virtual-limb', '--group', 'muscle', '--subjects', '2', '--trials',
+                  '40', '--out', str(out), '--progress', 'none', '--no-analysis',
+                  '--hypothesis', h)
+        assert res.returncode == 0, res.stderr
+        assert json.loads((out / 'study.json').read_text())['hypothesis'] == h
+        config = B.manifest(out / 'muscle_s01' / 'run01')['config']
+        assert config['experiment']['hypothesis'] == h
+        assert config['node_parameters']['nms_controller']['limb_internal_model'] == (
+            'naive' if h == 'h0' else 'muscle')
+        studies[h] = out
+    res = nms('analyze', 'virtual-limb', str(studies['h1']), '--out', str(tmp_path / 'r.json'),
+              '--reference-h0', str(studies['h0']), '--reference-h1', str(studies['h1']))
+    assert res.returncode == 0, res.stderr
+    assert 'hypothesis likelihoods 2/2: h1 reference' in res.stdout
+    hyp = json.loads((tmp_path / 'r.json').read_text())['hypotheses']
+    assert [r.get('problem') for r in hyp['sessions']] == [None, None], hyp['sessions']
+    g = hyp['groups']['muscle']
+    assert g['sessions'] == 2 and g['reference']['h1']['mean'] == pytest.approx(
+        g['mean_log_lr_h1_h0'])
+    # the sessions are H1's reference itself: named H1
+    assert g['verdict'] == 'h1', g
+    assert 'hypotheses, muscle group (2 sessions)' in res.stdout and '-> H1' in res.stdout
+    one = nms('analyze', 'virtual-limb', str(studies['h1']), '--out', str(tmp_path / 'x.json'),
+              '--reference-h0', str(studies['h0']))
+    assert one.returncode == 2 and one.stderr.count('\n') == 1 and '--reference-h1' in \
+        one.stderr, one.stderr

@@ -111,6 +111,21 @@ def test_a_one_state_learner_is_told_apart():
     assert 'two_states' in f.undetermined
 
 
+def test_a_learner_that_unlearns_is_fitted_at_the_bound_and_flagged():
+    """Beliefs that move against the errors (every pair's least squares wants a negative
+    rate): the constrained estimate has its rates at 0, with the gain still estimated, and
+    says so instead of failing."""
+    rng = np.random.default_rng(4)
+    e = 0.3 * rng.standard_normal(40)
+    y = math.log(50.0) - 0.3 * L.retention_regressor(e, 0.9) + 0.02 * rng.standard_normal(40)
+    f = L.fit_two_rate(y, e)
+    assert f.values['b_fast'] < 0.05 and f.values['b_slow'] < 0.05
+    assert f.values['gain_prior'] == pytest.approx(50.0, rel=0.1)
+    assert 'learning' in f.undetermined and 'b_slow' in f.undetermined
+    lo, hi = f.interval['gain_prior']
+    assert lo < f.values['gain_prior'] < hi
+
+
 def test_two_rate_fit_refuses_too_few_trials():
     with pytest.raises(ValueError, match='need at least 12'):
         L.fit_two_rate(np.full(20, np.nan), np.zeros(20))
@@ -171,8 +186,9 @@ def unlike_fits():
     for (name, values), group in zip(UNLIKE.items(), ('force_generator', 'muscle')):
         p = replace(S.SubjectParams(), **values)
         sd = SessionData.from_session(simulate_session(group, p, seed=7), name)
-        out[name] = (fit_session(sd), L.observable_truth(p, sd.femg_rest, sd.femg_mvc,
-                                                        sd.thresh_factor))
+        # the fit reads the session with the subject's own believed limb and rule
+        out[name] = (fit_session(sd, model=S.SubjectParams()),
+                     L.observable_truth(p, sd.femg_rest, sd.femg_mvc, sd.thresh_factor))
     return out
 
 

@@ -32,15 +32,28 @@ from nms_nodes.science.limb import learning as L
 from nms_nodes.science.limb.params import ExcitationParams
 from nms_nodes.science.limb.subject import SubjectParams
 
-__all__ = ['fit_session', 'fit_sessions', 'learning_figures', 'learning_lines', 'learning_table',
-           'session_series']
+__all__ = ['analysis_model', 'classify_ratios', 'compare_hypotheses', 'fit_session',
+           'fit_sessions', 'hypothesis_likelihoods', 'hypothesis_lines', 'learning_figures',
+           'learning_lines', 'learning_table', 'reference_ratios', 'session_series']
+
+
+def analysis_model() -> SubjectParams:
+    """What the fit assumes of a subject it reads: the shipped model subject's
+    (``config/limb_subjects/limb_subject1.yaml``) believed limb (SPEC B1's inertia and
+    friction) and correction rule, a naive internal model. **[choice]** A person's session
+    is read with the same assumptions; a model subject's with its own."""
+    from dataclasses import replace
+    from nms_nodes.config import load_limb_subject
+    return replace(SubjectParams(**load_limb_subject('limb_subject1')), internal_model='naive')
 
 
 def session_series(sd, params=None, excitation: ExcitationParams = ExcitationParams(),
-                   model: SubjectParams = SubjectParams(),
+                   model: SubjectParams | None = None,
                    fit: L.FitParams = L.FitParams()) -> dict:
     """Per completed trial (schedule order): practice, kind, target, the primary movement's
-    end, its equivalent burst, y and e (see the module docstring)."""
+    end, its equivalent burst, y and e (see the module docstring); ``model``: the subject's
+    believed limb and correction rule (default :func:`analysis_model`)."""
+    model = model or analysis_model()
     from nms_nodes.analysis.virtual_limb import (AnalysisParams, completed_rows,
                                                  detect_correction)
     params = params or AnalysisParams()
@@ -85,7 +98,7 @@ def session_series(sd, params=None, excitation: ExcitationParams = ExcitationPar
 
 
 def fit_session(sd, params=None, excitation: ExcitationParams = ExcitationParams(),
-                model: SubjectParams = SubjectParams(), fit: L.FitParams = L.FitParams()
+                model: SubjectParams | None = None, fit: L.FitParams = L.FitParams()
                 ) -> dict:
     """The two-rate and vigor fits of one session (JSON-ready but for the series arrays)."""
     ser = session_series(sd, params, excitation, model, fit)
@@ -101,6 +114,131 @@ def fit_session(sd, params=None, excitation: ExcitationParams = ExcitationParams
     except ValueError as exc:
         res['vigor_problem'] = str(exc)
     return res
+
+
+def hypothesis_likelihoods(sd, params=None, excitation: ExcitationParams = ExcitationParams(),
+                           model: SubjectParams | None = None,
+                           fit: L.FitParams = L.FitParams(), series: dict | None = None) -> dict:
+    """The two-rate model fitted to one session under each internal-model family
+    (:data:`~nms_nodes.science.limb.internal.INTERNAL_MODELS`: H0 naive, H1 muscle), and the
+    maximum log-likelihood of what both explain: the log durations of the trials' bursts.
+
+    Each family reads the same bursts, targets and stops as other beliefs ``y`` and errors
+    ``e``, so the fits' own likelihoods (of ``y``) do not compare; the durations do: with
+    Gaussian motor noise in ``y``, ``ln p(ln D) = ln p(y) + ln |dy / d ln D|`` at each
+    trial (the amplitude and the target given), the derivative by central differences of
+    the family's inverse. The families have as many parameters, so the difference of the
+    log-likelihoods is the log of the likelihood ratio and half the AIC difference."""
+    from nms_nodes.science.limb.internal import INTERNAL_MODELS
+    from dataclasses import replace
+    model = model or analysis_model()
+    ser = series if series is not None else session_series(sd, params, excitation, model, fit)
+    a, d, tg, st = (ser[k] for k in ('amplitude', 'duration', 'target', 'stop'))
+    h = 1e-3
+    per: dict = {}
+    for kind in INTERNAL_MODELS:
+        m = replace(model, internal_model=kind)
+        y, z = L.log_gains(a, d, tg, st, m)
+        y_up, _ = L.log_gains(a, d * math.exp(h), tg, tg, m)
+        y_dn, _ = L.log_gains(a, d * math.exp(-h), tg, tg, m)
+        per[kind] = (y, z - y, np.abs((y_up - y_dn) / (2 * h)))
+    ok = np.logical_and.reduce([np.isfinite(y) & np.isfinite(j) & (j > 0)
+                                for y, _, j in per.values()])
+    out: dict = {'subject': sd.subject, 'group': sd.group, 'trials_used': int(ok.sum()),
+                 'log_likelihood': {}, 'fits': {}}
+    for kind, (y, e, jac) in per.items():
+        yk = np.where(ok, y, np.nan)
+        f = L.fit_two_rate(yk, e, fit)
+        n = int(ok.sum())
+        rss = float(np.nansum((f.yhat - yk) ** 2))
+        ll = -0.5 * n * (math.log(2 * math.pi * rss / n) + 1.0) + float(np.sum(np.log(jac[ok])))
+        out['log_likelihood'][kind] = ll
+        out['fits'][kind] = {k: f.values[k] for k in ('gain_prior', 'tau_fast', 'tau_slow',
+                                                      'b_fast', 'b_slow')}
+        out['fits'][kind]['motor_noise_log_gain_sd'] = f.sigma
+    ll = out['log_likelihood']
+    out['log_lr_h1_h0'] = ll['muscle'] - ll['naive']
+    return out
+
+
+def _ratios(sessions, progress=None, what='', **kw) -> list:
+    rows = []
+    for i, sd in enumerate(sessions):
+        if progress is not None:
+            progress(i, len(sessions), f'{what}{sd.label}')
+        try:
+            rows.append(hypothesis_likelihoods(sd, **kw))
+        except ValueError as exc:
+            rows.append({'subject': sd.subject, 'group': sd.group, 'problem': str(exc)})
+    return rows
+
+
+def _by_group(rows) -> dict:
+    out: dict = {}
+    for r in rows:
+        if 'log_lr_h1_h0' in r:
+            out.setdefault(r['group'], []).append(r['log_lr_h1_h0'])
+    return out
+
+
+def reference_ratios(references: dict, progress=None, **kw) -> dict:
+    """{hypothesis: {group: [log-likelihood ratio H1/H0 per session]}} of reference sessions
+    (``{'h0': [SessionData], 'h1': [...]}``), for :func:`compare_hypotheses`."""
+    return {h: _by_group(_ratios(sds, progress, f'{h} reference ', **kw))
+            for h, sds in references.items()}
+
+
+def classify_ratios(lr, reference: dict, group: str) -> dict:
+    """A group's per-session log-likelihood ratios ``lr`` against the reference's of the
+    same ``group`` under each hypothesis (see :func:`compare_hypotheses`)."""
+    from nms_nodes.analysis.virtual_limb import ttest_1samp
+    n, mean = len(lr), float(np.mean(lr))
+    res: dict = {'sessions': n, 'mean_log_lr_h1_h0': mean,
+                 'sum_log_lr_h1_h0': float(np.sum(lr)),
+                 'sessions_favouring_h1': int(np.sum(np.asarray(lr) > 0)),
+                 't_test_against_0': ttest_1samp(lr), 'reference': {}}
+    ll = {}
+    for h, by in reference.items():
+        r = by.get(group, [])
+        if len(r) < 2:
+            continue
+        mu, sd = float(np.mean(r)), float(np.std(r, ddof=1))
+        # the group's mean and the reference's mean are both estimates
+        se = math.hypot(sd / math.sqrt(n), sd / math.sqrt(len(r)))
+        res['reference'][h] = {'sessions': len(r), 'mean': mu, 'sd': sd}
+        ll[h] = -0.5 * ((mean - mu) / se) ** 2 - math.log(se)
+    if len(ll) == 2:
+        res['log_bayes_factor_h1_h0'] = ll['h1'] - ll['h0']
+        res['verdict'] = 'h1' if ll['h1'] > ll['h0'] else 'h0'
+    else:
+        res['problem'] = (f'needs 2 or more reference sessions of the {group} group under '
+                          'each hypothesis')
+    return res
+
+
+def compare_hypotheses(sessions, reference: dict, progress=None, **kw) -> dict:
+    """Which hypothesis (H0: the naive internal model, H1: a muscle prior) each group's
+    sessions support, calibrated on reference sessions of each (model subjects of either
+    hypothesis, both groups: ``reference`` is :func:`reference_ratios`' answer).
+
+    The log-likelihood ratio H1/H0 of a session (:func:`hypothesis_likelihoods`) is not
+    centred on 0 under either hypothesis: each family also reads the plant's physics (the
+    muscle family explains a muscle's bursts better whatever the subject believed, by 3 per
+    session in the shipped subjects' sessions, the naive one a force generator's). So the
+    group's mean ratio is set against its distribution under each hypothesis, from the
+    reference sessions of the same group: Gaussian, mean and sd of the references' ratios,
+    the sd over sqrt(n) for a mean of n sessions (the sessions are independent). The
+    verdict is the hypothesis under which the group's mean is likelier; the log of their
+    ratio (a log Bayes factor with equal priors) says by how much."""
+    from nms_nodes.science.limb.internal import NAIVE
+    rows = _ratios(sessions, progress, **kw)
+    groups = {g: classify_ratios(lr, reference, g) for g, lr in _by_group(rows).items()}
+    return {'method': 'per session: the two-rate fit under each internal-model family ('
+            f"{NAIVE}: H0, muscle: H1) and the log-likelihood of the bursts' log durations "
+            "(the belief's Gaussian likelihood and the Jacobian of the family's inverse); "
+            'per group: the mean log-likelihood ratio H1/H0 against its distribution under '
+            'each hypothesis in reference sessions of that group (Gaussian), the likelier '
+            'hypothesis named', 'sessions': rows, 'groups': groups}
 
 
 METHOD = ('per completed trial: the rectangular burst whose response through the B2 filter '
@@ -237,3 +375,21 @@ def learning_lines(res: dict) -> list:
         else:
             lines.append(f'  vigor: {r.get("vigor_problem")}')
     return lines
+
+
+def hypothesis_lines(res: dict | None) -> list:
+    """Terminal lines of the hypothesis test (none without one)."""
+    if not res:
+        return []
+    out = []
+    for g, r in res['groups'].items():
+        refs = ', '.join(f'{h.upper()} {v["mean"]:+.2f} +- {v["sd"]:.2f} ({v["sessions"]})'
+                         for h, v in r['reference'].items())
+        head = (f'hypotheses, {g} group ({r["sessions"]} sessions): mean log-likelihood ratio '
+                f'H1/H0 {r["mean_log_lr_h1_h0"]:+.2f} per session; references {refs}')
+        if 'verdict' in r:
+            out.append(f'{head} -> {r["verdict"].upper()} (log Bayes factor H1/H0 '
+                       f'{r["log_bayes_factor_h1_h0"]:+.1f})')
+        else:
+            out.append(f'{head}: {r["problem"]}')
+    return out

@@ -1226,21 +1226,34 @@ def summary_text(res: dict) -> str:
     return '\n'.join(lines)
 
 
+def _sessions_in(paths) -> tuple[list, list]:
+    files = find_session_files(paths)
+    if not files:
+        raise AnalysisError(f'no session (.npz file or virtual-limb bag) in '
+                            f'{", ".join(str(p) for p in paths)}')
+    return load_sessions(files)
+
+
 def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams(),
-                echo=print, fit_learning: bool = False) -> dict:
+                echo=print, fit_learning: bool = False, hypotheses: dict | None = None
+                ) -> dict:
     """``nms analyze virtual-limb``: read the session files, analyse, write results.json and
     optionally the report; AnalysisError (one line) for paths that cannot be used, or when
-    no session can be analysed (each one's reason echoed first; nothing written)."""
+    no session can be analysed (each one's reason echoed first; nothing written).
+
+    hypotheses : ``{'h0': paths, 'h1': paths}`` of reference sessions (model subjects under
+        each hypothesis): the analysis then says which one each group's sessions support
+        (:func:`nms_nodes.analysis.limb_learning.compare_hypotheses`)."""
     out = Path(out)
     if out.is_dir():
         raise AnalysisError(f'{out}: is a directory; --out must be a file name')
     if report is not None and Path(report).exists() and not Path(report).is_dir():
         raise AnalysisError(f'{report}: exists and is not a directory (--report)')
-    files = find_session_files(paths)
-    if not files:
-        raise AnalysisError(f'no session (.npz file or virtual-limb bag) in '
-                            f'{", ".join(str(p) for p in paths)}')
-    sessions, skipped = load_sessions(files)
+    if hypotheses is not None and set(hypotheses) != {'h0', 'h1'}:
+        raise AnalysisError('the hypothesis test needs reference sessions of both h0 and h1 '
+                            '(--reference-h0 and --reference-h1)')
+    refs = {h: _sessions_in(p)[0] for h, p in (hypotheses or {}).items()}
+    sessions, skipped = _sessions_in(paths)
     res = analyze(sessions, params, skipped=skipped)
     if fit_learning and not res.get('problem'):
         from nms_nodes.analysis.limb_learning import fit_sessions, learning_lines
@@ -1248,7 +1261,20 @@ def run_analyze(paths, out, report=None, params: AnalysisParams = AnalysisParams
         res['learning_model'] = fit_sessions(
             [sd for sd in sessions if (sd.group, sd.subject) in used], params=params,
             progress=lambda i, n, who: echo(f'fitting the learning model {i + 1}/{n}: {who}'))
+    if refs and not res.get('problem'):
+        from nms_nodes.analysis.limb_learning import compare_hypotheses, reference_ratios
+
+        def tell(i, n, who):
+            echo(f'hypothesis likelihoods {i + 1}/{n}: {who}')
+        used = {(r['group'], r['subject']) for r in res['sessions']}
+        res['hypotheses'] = compare_hypotheses(
+            [sd for sd in sessions if (sd.group, sd.subject) in used],
+            reference_ratios(refs, tell, params=params), tell, params=params)
     echo(summary_text(res))
+    if res.get('hypotheses'):
+        from nms_nodes.analysis.limb_learning import hypothesis_lines
+        for line in hypothesis_lines(res['hypotheses']):
+            echo(line)
     if res.get('learning_model'):
         for line in learning_lines(res['learning_model']):
             echo(line)

@@ -308,10 +308,18 @@ def fit_two_rate(y, e, fit: FitParams = FitParams()) -> LearningFit:
     c1 = (yo.sum() - b1 * ssum) / n
     rss1 = np.sum((yo[None, :] - c1[:, None] - b1[:, None] * regs) ** 2, axis=1)
     valid = np.isfinite(rss) & (coef[:, :, 1] >= 0) & (coef[:, :, 2] >= 0)
-    if not valid.any():
-        raise ValueError('two-rate fit: no retention pair with non-negative learning rates')
-    i0, j0 = np.unravel_index(np.argmin(np.where(valid, rss, np.inf)), rss.shape)
-    c0 = coef[i0, j0]
+    boundary = not valid.any()
+    if boundary:
+        # every pair's least squares wants a negative rate: the constrained optimum has a
+        # rate at 0, i.e. is a one-state fit (or no learning at all); refined from there
+        one_ok = np.isfinite(rss1) & (b1 >= 0)
+        i1 = int(np.argmin(np.where(one_ok, rss1, np.inf))) if one_ok.any() else m - 1
+        i0, j0 = 0, i1
+        c0 = ([c1[i1], 0.0, b1[i1]] if one_ok.any() else [float(np.mean(yo)), 0.0, 0.0])
+    else:
+        ij = np.unravel_index(np.argmin(np.where(valid, rss, np.inf)), rss.shape)
+        i0, j0 = int(ij[0]), int(ij[1])
+        c0 = coef[i0, j0]
 
     def unpack(p):
         return p[0], 1.0 / (1.0 + math.exp(-p[1])), p[2], 1.0 / (1.0 + math.exp(-p[3])), p[4]
@@ -327,7 +335,8 @@ def fit_two_rate(y, e, fit: FitParams = FitParams()) -> LearningFit:
     lg0, af, bf, as_, bs = unpack(r.x)
     if af > as_:  # the labels: the fast state forgets faster
         af, bf, as_, bs = as_, bs, af, bf
-    rss_min = min(float(np.sum(r.fun ** 2)), float(rss[valid].min()))
+    rss_min = min(float(np.sum(r.fun ** 2)), float(rss[valid].min()) if not boundary
+                  else math.inf)
     s2 = rss_min / max(n - 5, 1)
     # Fisher information of (ln g0, a_f, b_f, a_s, b_s) at the estimate
     h = 1e-6
@@ -358,6 +367,12 @@ def fit_two_rate(y, e, fit: FitParams = FitParams()) -> LearningFit:
             interval['gain_prior'] = (math.exp(lo), math.exp(hi))
         else:
             interval[name] = (max(lo, 0.0), hi)
+    if boundary:  # no pair inside the constraints to profile over: the whole grid, and
+        # Fisher intervals for the gain and the rates
+        interval['a_fast'] = interval['a_slow'] = (float(grid[0]), float(grid[-1]))
+        interval['gain_prior'] = (math.exp(lg0 - 1.96 * sd[0]), math.exp(lg0 + 1.96 * sd[0]))
+        for name, est, k in (('b_fast', bf, 2), ('b_slow', bs, 4)):
+            interval[name] = (max(est - 1.96 * sd[k], 0.0), est + 1.96 * sd[k])
     for state in ('fast', 'slow'):  # retention time constants (trials): -1 / ln a
         a = values[f'a_{state}']
         tau = -1.0 / math.log(a)
@@ -375,6 +390,10 @@ def fit_two_rate(y, e, fit: FitParams = FitParams()) -> LearningFit:
         if not (lo > 0 and hi / lo <= fit.max_ratio) or edge:
             und[key] = (f'95 % interval {lo:.3g} to {hi:.3g}'
                         + (', at the edge of the grid' if edge else ''))
+    if boundary:
+        und['learning'] = ('every retention pair fits best with a negative learning rate: '
+                           'the estimate has a rate at its bound 0 (less learning than the '
+                           'noise shows)')
     if aic2 >= aic1:
         und['two_states'] = (f'a one-state model fits as well (AIC {aic1:.1f} against '
                              f'{aic2:.1f}): the fast/slow split is not determined')

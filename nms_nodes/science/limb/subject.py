@@ -1,9 +1,10 @@
 """A model subject for Study B (SPEC B6): plans bursts, has motor noise, learns.
 
 The subject's internal forward model maps a rectangular excitation burst (amplitude A,
-duration D) to an end angle: a torque ``G A`` on the limb it believes in (inertia,
-viscous and Coulomb friction, no Stribeck term) for D, then coasting to rest (closed form,
-:func:`model_end_angle`). Only the actuator gain G (Nm per unit excitation) is learned: its
+duration D) to an end angle: by default (``internal_model: naive``) a torque ``G A`` on the
+limb it believes in (inertia, viscous and Coulomb friction, no Stribeck term) for D, then
+coasting to rest (closed form, :func:`naive_end_angle`); or a muscle on that limb
+(``muscle``, :mod:`.internal`). Only the actuator gain G (Nm per unit excitation) is learned: its
 log is ``ln(gain_prior) + x_fast + x_slow``, the two states of Smith et al. (2006)'s
 two-rate model, updated after each trial from the error between the log gain that would
 have produced the observed end angle and the believed one:
@@ -33,9 +34,11 @@ import numpy as np
 
 from nms_nodes.science.emg import BASELINE_V, GAIN_V
 from nms_nodes.science.limb import task as T
+from nms_nodes.science.limb.internal import INTERNAL_MODELS, MUSCLE_MODEL, muscle_end_angle
 
 __all__ = ['Burst', 'calibration_excitation', 'coast', 'Correction', 'earliest_new_onset',
-           'excitation', 'gain', 'learn', 'model_end_angle', 'observed_gain', 'perceive', 'Plan',
+           'excitation', 'gain', 'learn', 'model_end_angle', 'naive_end_angle', 'observed_gain',
+           'perceive', 'Plan',
            'plan_duration', 'Record', 'SubjectParams', 'SubjectState', 'vigor']
 
 
@@ -43,6 +46,16 @@ __all__ = ['Burst', 'calibration_excitation', 'coast', 'Correction', 'earliest_n
 class SubjectParams:
     """Parameters of a model subject (SPEC B6) [choice values, documented defaults].
 
+    The shipped subject (``config/limb_subjects/limb_subject1.yaml``, what ``nms
+    experiment`` and ``nms study`` run) differs from these defaults where issue 24
+    calibrated it to the study's practised speeds: weaker, longer bursts (amplitude 3.2 to
+    4.6 %, up to 2.5 s), a prior gain of 45, corrections decided at 70 % of the peak speed
+    with a burst as strong as the primary one. The defaults are the faster subject the
+    estimators' tests and the recovery benchmark were built on.
+
+    internal_model : the family of its internal forward model (:mod:`.internal`):
+        ``naive`` (a force generator; hypothesis H0) or ``muscle`` (a prior representation
+        of muscle dynamics, H1).
     model_inertia, model_damping, model_coulomb : the limb the subject believes in
         (kg m^2, Nm s/rad, Nm; defaults SPEC B1's).
     gain_prior : believed actuator gain before practice (Nm per unit excitation).
@@ -67,6 +80,7 @@ class SubjectParams:
     emg_gain_v, emg_baseline_v : this subject's EMG sd at full excitation and at rest (V).
     """
 
+    internal_model: str = 'naive'
     model_inertia: float = 0.5
     model_damping: float = 1.5
     model_coulomb: float = 0.4659
@@ -95,6 +109,9 @@ class SubjectParams:
     emg_baseline_v: float = BASELINE_V
 
     def __post_init__(self):
+        if self.internal_model not in INTERNAL_MODELS:
+            raise ValueError(f'SubjectParams.internal_model must be one of '
+                             f'{", ".join(INTERNAL_MODELS)}, got {self.internal_model!r}')
         for name in ('model_inertia', 'model_damping', 'model_coulomb', 'gain_prior',
                      'amp_trials', 'dur_min', 'amp_start', 'amp_final', 'mvc_level'):
             if not getattr(self, name) > 0.0:
@@ -173,7 +190,16 @@ class SubjectState:
 # -- the internal forward model --------------------------------------------------------------
 
 def model_end_angle(gain, amplitude, duration, p: SubjectParams = SubjectParams()):
-    """End angle (rad) the internal model predicts for a burst from rest.
+    """End angle (rad) the subject's internal model (``p.internal_model``, see
+    :mod:`.internal`) predicts for a burst from rest."""
+    if p.internal_model == MUSCLE_MODEL:
+        return muscle_end_angle(gain, amplitude, duration, p.model_inertia, p.model_damping,
+                                p.model_coulomb)
+    return naive_end_angle(gain, amplitude, duration, p)
+
+
+def naive_end_angle(gain, amplitude, duration, p: SubjectParams = SubjectParams()):
+    """End angle (rad) the naive internal model predicts for a burst from rest.
 
     I w' = G A - T_C - f w during the burst (if G A > T_C; else no motion), then
     I w' = -T_C - f w until rest: both closed form.
