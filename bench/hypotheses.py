@@ -70,11 +70,11 @@ def main(argv=None) -> int:
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--out', default='bench/out/hypotheses')
     a = ap.parse_args(argv)
-    from nms_nodes.analysis.limb_learning import _by_group, classify_ratios
+    from nms_nodes.analysis.limb_learning import ratios_by_group, classify_ratios
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = []
-    for hi, h in enumerate(HYPOTHESES):
+    for h in HYPOTHESES:
         for gi, g in enumerate(GROUPS):
             for k in range(1, a.subjects + a.test_subjects + 1):
                 # the study's seeds (nms study: seed + 1000 group + s), the same per hypothesis
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
                     'wall_s': None, 'studies': {}, 'test': {}}
     for h in HYPOTHESES:
         report['studies'][h] = measures([r[3] for r in study[h]])
-    reference = {h: _by_group([r[4] for r in study[h]]) for h in HYPOTHESES}
+    reference = {h: ratios_by_group([r[4] for r in study[h]]) for h in HYPOTHESES}
     report['reference_log_lr'] = reference
     correct = 0
     for h in HYPOTHESES:

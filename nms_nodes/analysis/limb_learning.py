@@ -34,7 +34,8 @@ from nms_nodes.science.limb.subject import SubjectParams
 
 __all__ = ['analysis_model', 'classify_ratios', 'compare_hypotheses', 'fit_session',
            'fit_sessions', 'hypothesis_likelihoods', 'hypothesis_lines', 'learning_figures',
-           'learning_lines', 'learning_table', 'reference_ratios', 'session_series']
+           'learning_lines', 'learning_table', 'ratios_by_group', 'reference_ratios',
+           'session_series']
 
 
 def analysis_model() -> SubjectParams:
@@ -139,8 +140,8 @@ def hypothesis_likelihoods(sd, params=None, excitation: ExcitationParams = Excit
     for kind in INTERNAL_MODELS:
         m = replace(model, internal_model=kind)
         y, z = L.log_gains(a, d, tg, st, m)
-        y_up, _ = L.log_gains(a, d * math.exp(h), tg, tg, m)
-        y_dn, _ = L.log_gains(a, d * math.exp(-h), tg, tg, m)
+        y_up, _ = L.log_gains(a, d * math.exp(h), tg, p=m)
+        y_dn, _ = L.log_gains(a, d * math.exp(-h), tg, p=m)
         per[kind] = (y, z - y, np.abs((y_up - y_dn) / (2 * h)))
     ok = np.logical_and.reduce([np.isfinite(y) & np.isfinite(j) & (j > 0)
                                 for y, _, j in per.values()])
@@ -173,7 +174,8 @@ def _ratios(sessions, progress=None, what='', **kw) -> list:
     return rows
 
 
-def _by_group(rows) -> dict:
+def ratios_by_group(rows) -> dict:
+    """{group: [log-likelihood ratio H1/H0]} of :func:`hypothesis_likelihoods`' answers."""
     out: dict = {}
     for r in rows:
         if 'log_lr_h1_h0' in r:
@@ -184,7 +186,7 @@ def _by_group(rows) -> dict:
 def reference_ratios(references: dict, progress=None, **kw) -> dict:
     """{hypothesis: {group: [log-likelihood ratio H1/H0 per session]}} of reference sessions
     (``{'h0': [SessionData], 'h1': [...]}``), for :func:`compare_hypotheses`."""
-    return {h: _by_group(_ratios(sds, progress, f'{h} reference ', **kw))
+    return {h: ratios_by_group(_ratios(sds, progress, f'{h} reference ', **kw))
             for h, sds in references.items()}
 
 
@@ -232,7 +234,7 @@ def compare_hypotheses(sessions, reference: dict, progress=None, **kw) -> dict:
     ratio (a log Bayes factor with equal priors) says by how much."""
     from nms_nodes.science.limb.internal import NAIVE
     rows = _ratios(sessions, progress, **kw)
-    groups = {g: classify_ratios(lr, reference, g) for g, lr in _by_group(rows).items()}
+    groups = {g: classify_ratios(lr, reference, g) for g, lr in ratios_by_group(rows).items()}
     return {'method': 'per session: the two-rate fit under each internal-model family ('
             f"{NAIVE}: H0, muscle: H1) and the log-likelihood of the bursts' log durations "
             "(the belief's Gaussian likelihood and the Jacobian of the family's inverse); "

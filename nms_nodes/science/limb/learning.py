@@ -172,10 +172,13 @@ def _log_gain(amplitude, duration, theta, p: SubjectParams) -> float:
     return float(optimize.brentq(f, lo + 1e-12, hi, xtol=1e-10))
 
 
-def log_gains(amplitude, duration, target, stop, p: SubjectParams = SubjectParams()):
+def log_gains(amplitude, duration, target, stop=None, p: SubjectParams = SubjectParams()):
     """Per trial: (y, z) = ln of the gain that ends the burst on the target (the belief)
-    and where the primary movement stopped (the outcome), NaN where undefined."""
+    and where the primary movement stopped (the outcome; None without ``stop``), NaN where
+    undefined."""
     y = np.array([_log_gain(a, d, th, p) for a, d, th in zip(amplitude, duration, target)])
+    if stop is None:
+        return y, None
     z = np.array([_log_gain(a, d, th, p) for a, d, th in zip(amplitude, duration, stop)])
     return y, z
 
