@@ -35,14 +35,14 @@ GROUPS = ('muscle', 'force_generator')
 def one(job):
     import os
     os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
-    hyp, group, k, seed = job
+    hyp, group, k, seed, values = job
     from nms_nodes.analysis.limb_learning import hypothesis_likelihoods
     from nms_nodes.analysis.virtual_limb import SessionData
-    from nms_nodes.config import HYPOTHESES as KIND
+    from nms_nodes.config import HYPOTHESES as KIND, load_limb_subject
     from nms_nodes.science.limb import subject as S
     from nms_nodes.science.limb.simulate import simulate_session
-    from nms_nodes.config import load_limb_subject
-    p = replace(S.SubjectParams(**load_limb_subject(SUBJECT)), internal_model=KIND[hyp])
+    p = replace(S.SubjectParams(**load_limb_subject(SUBJECT)), internal_model=KIND[hyp],
+                **values)
     sd = SessionData.from_session(simulate_session(group, p, seed=seed), f'{hyp}_{group}_{k}')
     sd.subject = k
     return hyp, group, k, sd, hypothesis_likelihoods(sd)
@@ -69,7 +69,10 @@ def main(argv=None) -> int:
     ap.add_argument('--test-subjects', type=int, default=10)
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--out', default='bench/out/hypotheses')
+    ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
+                    help="a subject parameter over the shipped subject's (both hypotheses)")
     a = ap.parse_args(argv)
+    values = {k: float(v) for k, v in (kv.split('=', 1) for kv in a.set)}
     from nms_nodes.analysis.limb_learning import ratios_by_group, classify_ratios
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -78,7 +81,7 @@ def main(argv=None) -> int:
         for gi, g in enumerate(GROUPS):
             for k in range(1, a.subjects + a.test_subjects + 1):
                 # the study's seeds (nms study: seed + 1000 group + s), the same per hypothesis
-                jobs.append((h, g, k, 1 + 1000 * gi + k))
+                jobs.append((h, g, k, 1 + 1000 * gi + k, values))
     t0 = time.time()
     rows = []
     with ProcessPoolExecutor(a.workers) as ex:
@@ -88,25 +91,25 @@ def main(argv=None) -> int:
                   f'{r[4]["log_lr_h1_h0"]:+.1f}  [{time.time() - t0:.0f} s]', flush=True)
     study = {h: [r for r in rows if r[0] == h and r[2] <= a.subjects] for h in HYPOTHESES}
     test = {h: [r for r in rows if r[0] == h and r[2] > a.subjects] for h in HYPOTHESES}
-    report: dict = {'subjects': a.subjects, 'test_subjects': a.test_subjects,
+    report: dict = {'subjects': a.subjects, 'test_subjects': a.test_subjects, 'set': values,
                     'wall_s': None, 'studies': {}, 'test': {}}
     for h in HYPOTHESES:
         report['studies'][h] = measures([r[3] for r in study[h]])
     reference = {h: ratios_by_group([r[4] for r in study[h]]) for h in HYPOTHESES}
     report['reference_log_lr'] = reference
     correct = 0
-    for h in HYPOTHESES:
+    for h in HYPOTHESES if a.test_subjects else ():
         for g in GROUPS:
             sds = [r[3] for r in test[h] if r[1] == g]
             # the ratios were computed with the sessions (compare_hypotheses' first step)
             lr = [r[4]['log_lr_h1_h0'] for r in test[h] if r[1] == g]
-            res = classify_ratios(lr, reference, g)
+            res = classify_ratios(lr, reference, g) | {'log_lr_h1_h0': lr}
             report['test'][f'{h}_{g}'] = res
             correct += res.get('verdict') == h
             print(f'{h} {g} ({len(sds)} sessions): mean log LR '
                   f'{res["mean_log_lr_h1_h0"]:+.2f} -> verdict {res.get("verdict")} (log BF '
                   f'{res.get("log_bayes_factor_h1_h0", math.nan):+.1f})')
-    report['test_correct'] = f'{correct}/4'
+    report['test_correct'] = f'{correct}/4' if a.test_subjects else 'not run'
     report['wall_s'] = time.time() - t0
     for h in HYPOTHESES:
         s = report['studies'][h]

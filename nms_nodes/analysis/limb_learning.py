@@ -199,16 +199,21 @@ def classify_ratios(lr, reference: dict, group: str) -> dict:
                  'sum_log_lr_h1_h0': float(np.sum(lr)),
                  'sessions_favouring_h1': int(np.sum(np.asarray(lr) > 0)),
                  't_test_against_0': ttest_1samp(lr), 'reference': {}}
+    refs = {h: np.asarray(by.get(group, []), float) for h, by in reference.items()}
+    refs = {h: r for h, r in refs.items() if r.size >= 2}
     ll = {}
-    for h, by in reference.items():
-        r = by.get(group, [])
-        if len(r) < 2:
-            continue
-        mu, sd = float(np.mean(r)), float(np.std(r, ddof=1))
-        # the group's mean and the reference's mean are both estimates
-        se = math.hypot(sd / math.sqrt(n), sd / math.sqrt(len(r)))
-        res['reference'][h] = {'sessions': len(r), 'mean': mu, 'sd': sd}
-        ll[h] = -0.5 * ((mean - mu) / se) ** 2 - math.log(se)
+    if len(refs) == 2:
+        # one sd pooled over both references: a few sessions estimate each one's poorly, and
+        # a narrow distribution beside a broad one would win at the broad one's own centre
+        dof = sum(r.size - 1 for r in refs.values())
+        sd = math.sqrt(sum(float(np.sum((r - r.mean()) ** 2)) for r in refs.values()) / dof)
+        for h, r in refs.items():
+            # the group's mean and the reference's mean are both estimates
+            se = sd * math.sqrt(1.0 / n + 1.0 / r.size)
+            res['reference'][h] = {'sessions': int(r.size), 'mean': float(r.mean()),
+                                   'sd': float(np.std(r, ddof=1))}
+            ll[h] = -0.5 * ((mean - float(r.mean())) / se) ** 2 - math.log(se)
+        res['pooled_sd'] = sd
     if len(ll) == 2:
         res['log_bayes_factor_h1_h0'] = ll['h1'] - ll['h0']
         res['verdict'] = 'h1' if ll['h1'] > ll['h0'] else 'h0'
@@ -225,11 +230,11 @@ def compare_hypotheses(sessions, reference: dict, progress=None, **kw) -> dict:
 
     The log-likelihood ratio H1/H0 of a session (:func:`hypothesis_likelihoods`) is not
     centred on 0 under either hypothesis: each family also reads the plant's physics (the
-    muscle family explains a muscle's bursts better whatever the subject believed, by 3 per
-    session in the shipped subjects' sessions, the naive one a force generator's). So the
-    group's mean ratio is set against its distribution under each hypothesis, from the
-    reference sessions of the same group: Gaussian, mean and sd of the references' ratios,
-    the sd over sqrt(n) for a mean of n sessions (the sessions are independent). The
+    muscle family explains a muscle's bursts better, and the naive one a force
+    generator's, whatever the subject believed). So the group's mean ratio is set against
+    its distribution under each hypothesis, from the reference sessions of the same group:
+    Gaussian about each reference's mean, with the two references' pooled sd (over sqrt(n)
+    for a mean of n sessions: the sessions are independent). The
     verdict is the hypothesis under which the group's mean is likelier; the log of their
     ratio (a log Bayes factor with equal priors) says by how much."""
     from nms_nodes.science.limb.internal import NAIVE

@@ -49,7 +49,7 @@ class SubjectParams:
     The shipped subject (``config/limb_subjects/limb_subject1.yaml``, what ``nms
     experiment`` and ``nms study`` run) differs from these defaults where issue 24
     calibrated it to the study's practised speeds: weaker, longer bursts (amplitude 3.2 to
-    4.6 %, up to 2.5 s), a prior gain of 45, corrections decided at 70 % of the peak speed
+    4.6 %, up to 2.5 s), a prior gain of 65, corrections decided at 70 % of the peak speed
     with a burst as strong as the primary one. The defaults are the faster subject the
     estimators' tests and the recovery benchmark were built on.
 
