@@ -119,7 +119,7 @@ def fit_session(sd, params=None, excitation: ExcitationParams = ExcitationParams
 
 def hypothesis_likelihoods(sd, params=None, excitation: ExcitationParams = ExcitationParams(),
                            model: SubjectParams | None = None,
-                           fit: L.FitParams = L.FitParams(), series: dict | None = None) -> dict:
+                           fit: L.FitParams = L.FitParams()) -> dict:
     """The two-rate model fitted to one session under each internal-model family
     (:data:`~nms_nodes.science.limb.internal.INTERNAL_MODELS`: H0 naive, H1 muscle), and the
     maximum log-likelihood of what both explain: the log durations of the trials' bursts.
@@ -133,13 +133,15 @@ def hypothesis_likelihoods(sd, params=None, excitation: ExcitationParams = Excit
     from nms_nodes.science.limb.internal import INTERNAL_MODELS
     from dataclasses import replace
     model = model or analysis_model()
-    ser = series if series is not None else session_series(sd, params, excitation, model, fit)
+    ser = session_series(sd, params, excitation, model, fit)
     a, d, tg, st = (ser[k] for k in ('amplitude', 'duration', 'target', 'stop'))
     h = 1e-3
     per: dict = {}
     for kind in INTERNAL_MODELS:
         m = replace(model, internal_model=kind)
-        y, z = L.log_gains(a, d, tg, st, m)
+        # the series holds the beliefs and errors of the model's own family already
+        y, z = ((ser['y'], ser['z']) if kind == model.internal_model
+                else L.log_gains(a, d, tg, st, m))
         y_up, _ = L.log_gains(a, d * math.exp(h), tg, p=m)
         y_dn, _ = L.log_gains(a, d * math.exp(-h), tg, p=m)
         per[kind] = (y, z - y, np.abs((y_up - y_dn) / (2 * h)))

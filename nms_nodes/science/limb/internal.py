@@ -33,7 +33,8 @@ import math
 import numpy as np
 
 from nms_nodes.science.limb.params import ActivationParams, LimbParams, MuscleParams
-from nms_nodes.science.limb.plant import actuator_length, force_length, moment_arm
+from nms_nodes.science.limb.plant import (actuator_length, force_length,
+                                          force_velocity, moment_arm)
 
 __all__ = ['INTERNAL_MODELS', 'MUSCLE_MODEL', 'muscle_end_angle', 'muscle_table', 'NAIVE',
            'reference_gain']
@@ -52,16 +53,6 @@ _DT = 1.0 / 300.0  # RK4 step (s): end angles move < 0.01 deg when halved (teste
 def reference_gain(limb: LimbParams = LimbParams(), m: MuscleParams = MuscleParams()) -> float:
     """g_ref = F0 MA(0) (Nm): a muscle's torque per unit activation at rest at the start."""
     return m.f0 * float(moment_arm(0.0, limb))
-
-
-def _fv(v_ce, m: MuscleParams):
-    # force-velocity (SPEC B3's branches), the concentric one held at 0 beyond v_max
-    v = v_ce / m.l0
-    vs = np.maximum(-v, 0.0)
-    conc = np.maximum((1.0 + m.a_rel) * m.b_rel / (vs + m.b_rel) - m.a_rel, 0.0)
-    e, ce = m.ecc_plateau, m.c_e
-    ecc = e - (e - 1.0) * ce / (ce + np.maximum(v, 0.0))
-    return np.where(v <= 0.0, conc, ecc)
 
 
 def _activation(a, drive, on, s, c1, c2):
@@ -90,7 +81,8 @@ def _simulate(drive, duration, inertia, damping, coulomb, limb, m, act, dt=_DT):
     def acc(th, om, a):
         ma = moment_arm(th, limb)
         l_ce = actuator_length(th, limb) - l_mt0 + l_ce0
-        f = a * m.f0 * force_length(l_ce, m) * _fv(-ma * om, m)
+        # SPEC B3's force-velocity relation, no force beyond the maximal shortening speed
+        f = a * m.f0 * force_length(l_ce, m) * np.maximum(force_velocity(-ma * om, m), 0.0)
         net = f * ma - damping * om - coulomb
         # at rest, friction holds the limb until the torque exceeds Coulomb's
         return np.where((om <= 0.0) & (net < 0.0), 0.0, net / inertia)
