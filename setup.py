@@ -29,7 +29,8 @@ setup(
     install_requires=_requirements(),
     # ruff and mypy run as tests (test/test_lint.py), so the one test command covers them
     extras_require={'test': ['pytest==9.2.0', 'hypothesis==6.155.2', 'ruff==0.17.7',
-                             'mypy==2.4.1', 'pytest-rerunfailures==16.1']},
+                             'mypy==2.4.1', 'pytest-rerunfailures==16.1',
+                             'pytest-timeout==2.4.0']},
     zip_safe=True,
     maintainer='nms maintainers',
     maintainer_email='maintainers@users.noreply.nms.example',

@@ -37,6 +37,7 @@ import importlib
 import math
 import os
 import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -123,12 +124,34 @@ class GraphSession:
     def __exit__(self, *exc):
         self.close()
 
+    #: how long :meth:`close` waits for the participant to go (s)
+    CLOSE_TIMEOUT_S = 5.0
+
     def close(self):
-        try:
-            self.ex.remove_node(self.node)
-            self.node.destroy_node()
-        finally:
-            self.rclpy.try_shutdown(context=self.ctx)
+        """Destroy the node and shut the context down, waiting at most
+        :data:`CLOSE_TIMEOUT_S`: deleting a Fast DDS participant can hang inside rmw while
+        another participant of the process is busy (seen once in 10 CI runs, a foreign
+        node spinning beside the command), and a command that has done its work must still
+        end. A participant left behind is reported on stderr and goes with the process."""
+        failed: list[BaseException] = []
+
+        def _close():
+            try:
+                try:
+                    self.ex.remove_node(self.node)
+                    self.node.destroy_node()
+                finally:
+                    self.rclpy.try_shutdown(context=self.ctx)
+            except BaseException as exc:  # re-raised on the caller's thread
+                failed.append(exc)
+        t = threading.Thread(target=_close, name='nms-cli-close', daemon=True)
+        t.start()
+        t.join(self.CLOSE_TIMEOUT_S)
+        if t.is_alive():
+            print(f'nms: the ROS participant did not close within {self.CLOSE_TIMEOUT_S:g} s '
+                  '(inside Fast DDS); left to the process exit', file=sys.stderr)
+        elif failed:
+            raise failed[0]
 
     def spin(self, seconds: float):
         """Run callbacks for ``seconds``."""

@@ -537,3 +537,25 @@ def test_what_is_not_there_is_said_in_one_line(graph, monkeypatch):
         with pytest.raises(ConfigError, match=r"ROS_DOMAIN_ID='lab': not a ROS domain"):
             nms('node', 'list')
     exp.check(check)
+
+
+@pytest.mark.ros
+def test_a_participant_that_will_not_close_does_not_hold_the_command(capsys):
+    # the hang once seen in CI (destroy_node inside Fast DDS), stood in for by a destroy
+    # that waits: close returns after its timeout, says so, and the participant goes later
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    session = R.GraphSession(1 + (os.getpid() * 11 + 7) % 100)
+    release, real = threading.Event(), session.node.destroy_node
+
+    def held():
+        release.wait(30)
+        real()
+    session.node.destroy_node = held
+    session.CLOSE_TIMEOUT_S = 0.5
+    t0 = time.monotonic()
+    session.close()
+    took = time.monotonic() - t0
+    release.set()
+    assert 0.5 <= took < 5, took
+    assert 'did not close within 0.5 s' in capsys.readouterr().err
+    wait_for(lambda: not session.ctx.ok(), 10, 'the context to shut down')
