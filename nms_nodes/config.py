@@ -192,10 +192,9 @@ def load_limb_subject(name: str) -> dict:
         if isinstance(known[key], bool):
             _bool(str(path), key, value)
         elif isinstance(known[key], str):
-            from nms_nodes.science.limb.internal import INTERNAL_MODELS
-            if value not in INTERNAL_MODELS:
-                raise ConfigError(f'{path}: {key}={value!r}: must be one of '
-                                  f'{", ".join(INTERNAL_MODELS)}')
+            # its choices are SubjectParams' own check (below), not repeated here
+            if not isinstance(value, str):
+                raise ConfigError(f'{path}: {key}={value!r}: must be a string')
         else:
             _number(str(path), key, value)
     try:

@@ -58,6 +58,17 @@ def verdict(b, name: str) -> tuple[bool, str]:
                   f'the value)')
 
 
+def _pooled_line(wins, truth: dict, cfg, n_rec: int) -> str:
+    """The bound of K_q and tau_q pooled over the session (hardware_pooled): one value of
+    each for all tests, each test's hardware its own."""
+    from nms_nodes.science import hardware_pooled as hp
+    sd, one = hp.pooled_bound(wins, truth, cfg, n_rec)
+    parts = [f'{n} sd {s:.3g} ({100 * s / abs(truth[n]):.1f} % of {truth[n]:.3g}; one '
+             f'recording: {100 * o / abs(truth[n]):.0f} %)' for n, s, o in zip(hp.POOLED, sd, one)]
+    return (f'  pooled over the session (nms identify hardware: one K_q and tau_q for the '
+            f'{n_rec} tests, the hardware per test): ' + ', '.join(parts))
+
+
 def design_hardware(path=None, overrides=()) -> str:
     """The report of ``nms design hardware`` (text)."""
     from nms_nodes.config import load_subject
@@ -111,6 +122,7 @@ def design_hardware(path=None, overrides=()) -> str:
              f'fixed):', six.text(),
              f'  over {n_rec} recordings the sd of a mean is about 1/{np.sqrt(n_rec):.1f} of '
              f'these',
+             _pooled_line(wins, truth, cfg, n_rec),
              'All eight free (can the test signal identify K_e and K_c?):', eight.text()]
     cost = [f'{n} x{eight.sd[eight.names.index(n)] / six.sd[six.names.index(n)]:.2f}'
             for n in hi.FREE]

@@ -271,7 +271,29 @@ def _identify_one(item: dict) -> dict:
     except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
         return {'error': f'no estimate: {type(exc).__name__}: {_first(exc)}',
                 'cpu_s': time.process_time() - t0}
-    return {'estimate': est, 'cpu_s': time.process_time() - t0}
+    # the window and its settings go back for the session's pooled fit
+    return {'estimate': est, 'window': win, 'cfg': cfg, 'cpu_s': time.process_time() - t0}
+
+
+def _pool_one(item: dict) -> dict:
+    """Worker: one session's K_q and tau_q pooled over its accepted tests."""
+    from nms_nodes.science import hardware_pooled as hp
+    t0 = time.process_time()
+    try:
+        pe = hp.identify_pooled(item['windows'], item['cfgs'], item['starts'])
+    except NmsError as exc:
+        return {'session': item['session'], 'error': _first(exc),
+                'cpu_s': time.process_time() - t0}
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        return {'session': item['session'],
+                'error': f'no pooled estimate: {type(exc).__name__}: {_first(exc)}',
+                'cpu_s': time.process_time() - t0}
+    return {'session': item['session'], 'n_tests': pe.n,
+            'estimates': {n: {'value': float(v), 'cramer_rao_sd': float(sd)}
+                          for n, v, sd in zip(pe.names, pe.values, pe.sd)},
+            'correlation': float(pe.corr[0, 1]), 'nll': pe.nll,
+            'iterations': pe.iterations, 'converged': pe.converged,
+            'cpu_s': time.process_time() - t0}
 
 
 def _safe_load(bag) -> dict:
@@ -384,6 +406,7 @@ def identify_sessions(paths, *, jobs: int | None = None, progress: str = 'auto')
     """Every recording among ``paths``: the results dictionary (JSON-ready but for
     numpy floats, see :func:`run_identify`)."""
     from nms_nodes.science import hardware_id as hi
+    from nms_nodes.science import hardware_pooled as hp
     t_start = time.monotonic()
     jobs = (os.cpu_count() or 1) if jobs is None else int(jobs)
     if jobs < 1:
@@ -433,6 +456,22 @@ def identify_sessions(paths, *, jobs: int | None = None, progress: str = 'auto')
         bar = _Progress(progress, len(work), 'identifying')
         outs = _map(_identify_one, [w[1] for w in work], jobs, bar, pool)
         bar.close()
+        # K_q and tau_q once per session, over its accepted tests (one recording does
+        # not determine them: hardware_pooled)
+        by_session: dict[str, dict] = {}
+        for (rec, _), out in zip(work, outs):
+            e = out.get('estimate')
+            if e is None or not e.accepted:
+                continue
+            b = by_session.setdefault(rec['session'], {'session': rec['session'],
+                                                       'windows': [], 'cfgs': [],
+                                                       'starts': []})
+            b['windows'].append(out.pop('window'))
+            b['cfgs'].append(out.pop('cfg'))
+            b['starts'].append(dict(zip(e.names, e.values)))
+        bar = _Progress(progress, len(by_session), 'pooling')
+        pooled = _map(_pool_one, list(by_session.values()), jobs, bar, pool)
+        bar.close()
     finally:
         if pool is not None:
             pool.shutdown()
@@ -440,7 +479,8 @@ def identify_sessions(paths, *, jobs: int | None = None, progress: str = 'auto')
             os.environ.pop('OPENBLAS_NUM_THREADS', None)
         else:
             os.environ['OPENBLAS_NUM_THREADS'] = old
-    cpu = 0.0
+    cpu = sum(p['cpu_s'] for p in pooled)
+    pooled_of = {p['session']: p for p in pooled}
     ests: dict[str, list] = {}
     for (rec, t), out in zip(work, outs):
         cpu += out['cpu_s']
@@ -472,6 +512,8 @@ def identify_sessions(paths, *, jobs: int | None = None, progress: str = 'auto')
                        'm_max': tests[0]['m_max']} if tests else None),
             'subject_file_values': tests[0]['subject_file_values'] if tests else None,
             'table2': hi.summarize([e for e, _ in got]),
+            'undetermined': hp.undetermined([e for e, _ in got if e.accepted]),
+            'pooled': [pooled_of[p] for p in sub['sessions'] if p in pooled_of],
             'by_offset_n': {f'{f:g}': v for f, v in
                             hi.by_offset([e for e, _ in got], [o for _, o in got]).items()},
         })
@@ -496,6 +538,11 @@ def identify_sessions(paths, *, jobs: int | None = None, progress: str = 'auto')
                          'Levenberg-Marquardt steps (nms_nodes.science.hardware_id)',
             'cramer_rao_sd': "each recording's from the inverse Fisher information at its "
                              'estimate; table2.cr_sd is their root mean square',
+            'pooled': 'K_q and tau_q once per session: ML over its accepted tests, the '
+                      'hardware per test (nms_nodes.science.hardware_pooled); their sd the '
+                      'inverse Schur complement of the information; "undetermined" names '
+                      'what one recording does not determine (median CR sd > '
+                      f'{100 * hp.UNDETERMINED_REL_SD:.0f} % of the value)',
             'emg': 'raw EMG: cardiac template removed, SRE at the raw rate, sampled at the '
                    'ticks, q_e by the session calibration (holds: last 3/4, measured '
                    'moment)'},
@@ -522,17 +569,28 @@ def _clean(obj):
 
 def write_table(result: dict, path: Path) -> None:
     """SPEC A5's Table 2 as CSV: one row per subject, per parameter its mean, sigma_(n-1)
-    and Cramer-Rao sd (rms over the recordings), then the counts."""
+    and Cramer-Rao sd (rms over the recordings; no mean or sigma where one recording does
+    not determine the parameter), the pooled K_q and tau_q with their sds, then the
+    counts."""
     from nms_nodes.science.hardware_id import UNITS
+    from nms_nodes.science.hardware_pooled import POOLED
     with open(path, 'w', newline='') as f:
         w = csv.writer(f)
         w.writerow(['subject'] + [f'{p} {k} ({UNITS[p]})' for p in TABLE_PARAMS
                                   for k in ('mean', 'sigma', 'cr_sd')]
+                   + [f'{p} pooled {k} ({UNITS[p]})' for p in POOLED for k in ('value', 'sd')]
                    + ['n_accepted', 'n_rejected', 'n_skipped'])
         for name, s in result['subjects'].items():
-            t2 = s['table2']
-            w.writerow([name] + [f'{t2[p][k]:.5g}' if t2 and t2[p][k] is not None else ''
+            t2, und = s['table2'], s.get('undetermined') or {}
+            # one session's pooled values (a subject with several gets them in the JSON)
+            pe = [p for p in s.get('pooled') or [] if 'error' not in p]
+            pe = pe[0] if len(pe) == 1 else None
+            w.writerow([name] + [f'{t2[p][k]:.5g}' if t2 and t2[p][k] is not None
+                                 and not (p in und and k != 'cr_sd') else ''
                                  for p in TABLE_PARAMS for k in ('mean', 'sigma', 'cr_sd')]
+                       + [f'{pe["estimates"][p][k]:.5g}' if pe and pe['estimates'][p][k]
+                          is not None else '' for p in POOLED
+                          for k in ('value', 'cramer_rao_sd')]
                        + [s['n_accepted'], s['n_rejected'], s['n_skipped']])
 
 
@@ -587,13 +645,16 @@ def write_report(result: dict, out: Path) -> list[Path]:
                f'physical value), {s["n_skipped"]} skipped; fixed {_fixed_text(s)}.', '',
                '| parameter | mean | sigma (n-1) | Cramer-Rao sd (rms) | n | subject file |',
                '|---|---|---|---|---|---|']
+        und = s.get('undetermined') or {}
         for p in TABLE_PARAMS:
             t = (s['table2'] or {}).get(p)
             ref = (s.get('subject_file_values') or {}).get(p)
-            if t:
+            if t and p not in und:
                 md.append(f'| {p} ({UNITS[p]}) | {t["mean"]:.4g} | '
                           f'{_g(t["sigma"])} | {t["cr_sd"]:.3g} | {t["n"]} | '
                           f'{"" if ref is None else f"{ref:.4g}"} |')
+        md.append('')
+        md += [f'- {ln.strip()}' for ln in _pooled_lines(s)]
         md.append('')
     why = [r for r in result['recordings'] if r['status'] != 'accepted']
     if why or result['skipped']:
@@ -629,13 +690,17 @@ def summary_text(result: dict) -> str:
                      f'{s["n_rejected"]} rejected (negative value), {s["n_skipped"]} skipped; '
                      f'K_e {s["fixed"]["K_e"] if s["fixed"] else "?"} and K_c '
                      f'{s["fixed"]["K_c"] if s["fixed"] else "?"} fixed')
+        und = s.get('undetermined') or {}
         if s['table2']:
             lines.append(f'  {"param":6s} {"mean":>10s} {"sigma":>10s} {"CR sd":>10s} '
                          f'{"n":>4s}')
             for p in TABLE_PARAMS:
+                if p in und:
+                    continue
                 t = s['table2'][p]
                 lines.append(f'  {p:6s} {t["mean"]:10.4g} {_g(t["sigma"]):>10s} '
                              f'{t["cr_sd"]:10.3g} {t["n"]:4d}')
+            lines += [f'  {ln}' for ln in _pooled_lines(s)]
     for r in result['recordings']:
         if r['status'] != 'accepted':
             lines.append(f'  {r["status"]}: {Path(r["bag"]).name}: {r["reason"]}')
@@ -645,6 +710,29 @@ def summary_text(result: dict) -> str:
     lines.append(f'{result["n_tests_identified"]} tests identified in {result["wall_s"]:.1f} '
                  f's on {result["jobs"]} job(s) ({result["cpu_s"]:.1f} s CPU in the fits)')
     return '\n'.join(lines)
+
+
+def _pooled_lines(s: dict) -> list[str]:
+    """Per undetermined parameter: why no per-test mean is given, and the session's pooled
+    estimate instead."""
+    from nms_nodes.science.hardware_id import UNITS
+    lines = []
+    for p, why in (s.get('undetermined') or {}).items():
+        lines.append(f'{p}: no per-test mean: {why}')
+        for pe in s.get('pooled') or []:
+            if 'error' in pe:
+                lines.append(f'  pooled over session {pe["session"]}: {pe["error"]}')
+                continue
+            e = pe['estimates'][p]
+            lines.append(f'  pooled over the {pe["n_tests"]} accepted tests of '
+                         f'{Path(pe["session"]).name}: {e["value"]:.4g} {UNITS[p]} '
+                         f'(Cramer-Rao sd {_g(e["cramer_rao_sd"])}, '
+                         f'{_pct(e["cramer_rao_sd"], e["value"])})')
+    return lines
+
+
+def _pct(sd, v) -> str:
+    return 'n/a' if sd is None or not v else f'{100 * abs(sd / v):.0f} %'
 
 
 def _writable(path: Path | None, what: str) -> Path | None:

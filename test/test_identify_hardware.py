@@ -65,6 +65,20 @@ def test_mean_hardware_estimates_of_each_subject_are_near_the_truth(tmp_path):
             assert t2[p]['n'] == 8 and t2[p]['sigma'] > 0
         assert sub['fixed'] == {'K_e': truth(key)['K_e'], 'K_c': truth(key)['K_c'],
                                 'm_max': 40.0}
+        # K_q and tau_q: not determined per recording (no per-test mean printed), pooled
+        # over the session (their accuracy: test_hardware_pooled; through the EMG the
+        # pooled fit meets the errors-in-variables bias of docs/methods.md)
+        assert set(sub['undetermined']) == {'K_q', 'tau_q'}, sub['undetermined']
+        (pe,) = sub['pooled']
+        assert pe['n_tests'] == 8 and pe['converged'] and pe['session'] == sub['sessions'][0]
+        for p in ('K_q', 'tau_q'):
+            e = pe['estimates'][p]
+            assert e['value'] > 0 and 0 < e['cramer_rao_sd'] < t2[p]['cr_sd'], (key, p, e)
+    text = IH.summary_text(IH._clean(res))
+    assert not any(ln.split()[:1] in (['K_q'], ['tau_q']) for ln in text.splitlines()
+                   if ln.startswith('  K_q ') or ln.startswith('  tau_q ')), text
+    assert text.count('K_q: no per-test mean: one recording does not determine K_q') == 5
+    assert text.count('pooled over the 8 accepted tests') == 10, text
 
 
 def _break(i, recs, man):

@@ -93,7 +93,7 @@ def test_a_muscle_subject_plans_and_learns_through_its_family():
 
 
 def test_the_family_is_configuration():
-    with pytest.raises(ValueError, match='internal_model must be one of naive, muscle'):
+    with pytest.raises(ValueError, match="internal_model='hill': must be one of naive, muscle"):
         S.SubjectParams(internal_model='hill')
     params = C.node_parameters(C.load_experiment(VL_FILE, ['domain_id=0', 'hypothesis=h1']))
     assert params['nms_controller']['limb_internal_model'] == 'muscle'
@@ -114,6 +114,9 @@ def test_a_subject_file_names_its_family(tmp_path):
     f.write_text('internal_model: hill\n')
     with pytest.raises(C.ConfigError, match="internal_model='hill': must be one of naive, "
                                             'muscle'):
+        C.load_experiment(VL_FILE, ['domain_id=0', f'limb_subject={f}'])
+    f.write_text('internal_model: 3\n')
+    with pytest.raises(C.ConfigError, match='internal_model=3: must be a string'):
         C.load_experiment(VL_FILE, ['domain_id=0', f'limb_subject={f}'])
 
 

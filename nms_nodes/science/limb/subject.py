@@ -110,8 +110,8 @@ class SubjectParams:
 
     def __post_init__(self):
         if self.internal_model not in INTERNAL_MODELS:
-            raise ValueError(f'SubjectParams.internal_model must be one of '
-                             f'{", ".join(INTERNAL_MODELS)}, got {self.internal_model!r}')
+            raise ValueError(f'internal_model={self.internal_model!r}: must be one of '
+                             f'{", ".join(INTERNAL_MODELS)}')
         for name in ('model_inertia', 'model_damping', 'model_coulomb', 'gain_prior',
                      'amp_trials', 'dur_min', 'amp_start', 'amp_final', 'mvc_level'):
             if not getattr(self, name) > 0.0:
