@@ -19,6 +19,7 @@ from nms_nodes.graph import roll_tracking as rt
 from nms_nodes.science import emg
 from nms_nodes.science import params as P
 from nms_nodes.science import perturbation as pt
+from nms_nodes.science.models import ADMITTANCE, arm_stick_ss, POSITION, ServoModel
 
 HW_FILE = C.config_dir() / 'experiments' / 'hardware_perturbation.yaml'
 #: A short session: two calibration holds and two tests (one of each signal).
@@ -55,19 +56,20 @@ def _run_cores(arm, trial, *, stick=P.StickParams.from_table(1), noise_free=True
              'arm_plant': hw.HwArmCore(arm, run, trial),
              'nms_controller': hw.HoldSubjectCore(sub, run, trial),
              'emg_acquisition': hw.EmgCore(_Silent(), 2, run, trial)}
-    return sub, hw.simulate_graph(cores, hw.block_sizes(8, 2), hw.planned_records(n, 2))
+    return sub, hw.simulate_graph(cores, hw.block_sizes(8, 2), hw.planned_records(n, 2)), cores
 
 
 @pytest.mark.parametrize('which', [1, 2, 3, 4, 'unlike'])
 def test_cores_agree_with_the_exact_simulation(which):
-    """Noise-free, the graph's RK4 exchange follows SPEC A5's exactly discretised test
-    (simulate_test) to a small fraction of the signal: x_s within 2e-4 rad of a 0.28 rad
-    signal, the measured moment within 1 % of its range (the force sensor's noise v is
-    0.1 Nm)."""
+    """Noise-free, the cores follow SPEC A5's exactly discretised test (simulate_test) to a
+    small fraction of the signal: x_s within 2e-4 rad of a 0.28 rad signal, the measured
+    moment within 1 % of its range (the force sensor's noise v is 0.1 Nm). What differs is
+    the command between ticks (simulate_test holds it linear; the cores' stick follows it
+    at the stage times); the mechanics itself is checked below."""
     arm = P.ArmParams(**(UNLIKE if which == 'unlike' else P.HARDWARE[which]))
     for force, sign in ((4.5, 1), (-12.0, -1)):
         trial = hw.Trial('test', 0, force, sign, 0)
-        sub, out = _run_cores(arm, trial)
+        sub, out, _ = _run_cores(arm, trial)
         ref = pt.simulate_test(sub, pt.TestSpec(0, force, sign, 0), np.random.default_rng(1),
                                ideal_q_e=True, cardiac=False)
         n = trial.n_ticks(500.0)
@@ -91,12 +93,88 @@ def test_cores_agree_with_the_exact_simulation(which):
         assert not out['/nms/stick/state'][:, STICK_STATE.index['status']].any()
 
 
+def _exact_mechanics(arm, trial, q_m, x0, sub=32):
+    """(x_s, m_s) at the ticks with the stick and arm integrated exactly (matrix exponential
+    on ``sub`` first-order-hold sub-steps per tick; q_m linear between ticks, the command
+    x0 + the test signal continuous), from the equilibrium the cores start at."""
+    n, h = len(q_m), 1 / 500
+    tl, M = trial.timeline(500.0), trial.target_moment
+    frac = np.arange(sub + 1) / sub
+    maps = {}
+    for mode in (ADMITTANCE, POSITION):
+        ss = arm_stick_ss(arm, ServoModel.of(P.StickParams.from_table(1), mode))
+        Phi, G0, G1 = pt.foh(ss.A, ss.B[:, [0, 2]], h / sub)
+        W, Pj = np.zeros((5, sub + 1, 2)), np.eye(5)
+        for j in reversed(range(sub)):   # one tick as a map of x_k and the sub-step inputs
+            W[:, j] += Pj @ G0
+            W[:, j + 1] += Pj @ G1
+            Pj = Pj @ Phi
+        maps[mode] = (Pj, W.reshape(5, -1))
+    t = (np.arange(n - 1)[:, None] + frac) * h
+    u = np.full_like(t, -M)
+    u[tl.start:tl.stop] = x0 + pt.spec_test_signal(trial.signal).x(
+        t[tl.start:tl.stop] - tl.start * h)
+    U = np.stack((q_m[:-1, None] + np.diff(q_m)[:, None] * frac, u), axis=-1).reshape(n - 1, -1)
+    x = np.concatenate((hw.arm_equilibrium(arm, M), [0.0, 0.0]))
+    X = np.empty((n, 5))
+    for k, mode in enumerate(tl.mode()):
+        X[k] = x
+        if k + 1 < n:
+            Pk, Wk = maps[mode]
+            x = Pk @ x + Wk @ U[k]
+    return X[:, 3], X @ arm_stick_ss(arm, ServoModel.of(P.StickParams(), ADMITTANCE)).C[0]
+
+
+@pytest.mark.parametrize('which', [1, 2, 3, 4, 'unlike'])
+def test_cores_give_the_exact_mechanics(which):
+    """Issue 23: with the subject's noise on, the stick's x_s and the measured moment are the
+    exact solution for the same inputs (q_m, the command, v) to 1e-7 rad and 5e-4 Nm over
+    the whole test (the graph's RK4 exchange was 3e-6 rad and 3e-3 to 1.6e-2 Nm off,
+    B_c-like: +0.6 to +0.8 % in SPEC A5's estimate). The rest is the command held quadratic
+    within a tick by the stage values, not the mechanics."""
+    arm = P.ArmParams(**(UNLIKE if which == 'unlike' else P.HARDWARE[which]))
+    trial = hw.Trial('test', 0, -7.5, -1, 0)
+    _, out, cores = _run_cores(arm, trial, noise_free=False)
+    n, i0 = trial.n_ticks(500.0), trial.timeline(500.0).start
+    x_s = out['/nms/stick/state'][:n, STICK_STATE.index['x_s']]
+    m_s = out['/nms/perturbation/state'][:, PS['m_meas']] - cores['stick_servo'].v[:n]
+    x_ref, m_ref = _exact_mechanics(arm, trial, cores['nms_controller'].q_m[:n], x_s[i0])
+    assert np.max(np.abs(x_s - x_ref)) < 1e-7
+    assert np.max(np.abs(m_s - m_ref)) < 5e-4
+
+
+def test_hardware_estimates_from_the_cores_are_the_exact_mechanics():
+    """Issue 23: SPEC A5's estimates from the cores' recordings are those of the same
+    recordings with the mechanics exact (same inputs and noise, so paired): B_c within
+    0.05 % and I_a within 0.03 % on each of two tests of subject 3 (they are 0.003 % and
+    0.005 % apart; with the graph's RK4 exchange +0.8 % and +0.25 %, bench/results.md)."""
+    from nms_nodes.science import hardware_id as hi
+    arm = P.ArmParams(**P.HARDWARE[3])
+    sos = signal.butter(emg.SRE_ORDER, emg.SRE_CUTOFF_HZ, fs=500.0, output='sos')
+    for seed, (force, sign) in ((12, (-12.0, -1)), (13, (13.0, 1))):
+        trial = hw.Trial('test', 0, force, sign, 0)
+        sub, out, cores = _run_cores(arm, trial, noise_free=False, seed=seed)
+        n, tl = trial.n_ticks(500.0), trial.timeline(500.0)
+        x_s = out['/nms/stick/state'][:n, STICK_STATE.index['x_s']]
+        m_s = out['/nms/perturbation/state'][:, PS['m_meas']]
+        subj = cores['nms_controller']
+        x_ref, m_ref = _exact_mechanics(arm, trial, subj.q_m[:n], x_s[tl.start])
+        a = subj.a[:n]
+        q_e = (signal.sosfilt(sos, a, zi=signal.sosfilt_zi(sos) * a[0])[0]
+               * sub.K_q * pt.isometric_gain(arm) / arm.m_max)
+        got, ref = (hi.identify(hi.data_window(x, m, q_e, 500.0, tl.start, tl.stop))
+                    for x, m in ((x_s, m_s), (x_ref, m_ref + cores['stick_servo'].v[:n])))
+        assert got.accepted and ref.accepted
+        assert abs(got.value('B_c') / ref.value('B_c') - 1) < 5e-4
+        assert abs(got.value('I_a') / ref.value('I_a') - 1) < 3e-4
+
+
 def test_a_calibration_hold_is_isometric_at_the_target_moment():
     """Noise-free, a hold keeps the stick at neutral (position mode) and the measured moment
     at the target from the first sample (the arm starts at its equilibrium)."""
     arm = P.ArmParams(**P.HARDWARE[2])
     trial = hw.Trial('calibration', 0, 6.0 / 0.35, hold_s=1.0)
-    _, out = _run_cores(arm, trial)
+    _, out, _ = _run_cores(arm, trial)
     st, ps = out['/nms/stick/state'], out['/nms/perturbation/state']
     assert (st[:, STICK_STATE.index['mode']] == 1).all()
     assert np.max(np.abs(st[:, STICK_STATE.index['x_s']])) < 1e-12

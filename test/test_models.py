@@ -1,8 +1,9 @@
 """Unit tests of the Study A models and their integration (SPEC A1-A4, A6).
 
-Covers the RK4 stage-exchange integrator, the split stick/arm coupling, the state-space
-models against the closed-form responses, static and energy facts, the stick limits, the
-Hermite delay history and the accuracy of the full closed-loop reference simulation.
+Covers the RK4 stage-exchange integrator (and the exact step of the same exchange), the
+split stick/arm coupling, the state-space models against the closed-form responses, static
+and energy facts, the stick limits, the Hermite delay history and the accuracy of the full
+closed-loop reference simulation.
 """
 
 import dataclasses
@@ -141,6 +142,33 @@ def test_rk4map_equals_rk4_stages():
         x1m, ym = step(x, U)
         assert_allclose(x1m, x1, rtol=1e-12, atol=1e-14)
         assert_allclose(ym, y, rtol=1e-12, atol=1e-14)
+
+
+def test_exact_map_is_the_exact_step_with_quadratic_inputs():
+    """ExactMap: the next state and the outputs at the stage times are the exact solution
+    (solve_ivp at 1e-12) with each input the quadratic through its stage values, for the
+    stiff position servo coupled to an arm as for a random block."""
+    from scipy.integrate import solve_ivp
+    from nms_nodes.science.linear import ExactMap
+    rng = np.random.default_rng(5)
+    servo = ServoModel.of(P.StickParams.from_table(1), POSITION)
+    blocks = [arm_stick_ss(P.ArmParams(**P.HARDWARE[3]), servo),
+              StateSpace(rng.normal(size=(4, 4)) * 20 - 40 * np.eye(4), rng.normal(size=(4, 2)),
+                         rng.normal(size=(2, 4)), rng.normal(size=(2, 2)))]
+    for ss in blocks:
+        m = ss.B.shape[1]
+        coef = rng.normal(size=(3, m))
+
+        def u(t):
+            return coef[0] + coef[1] * (t / H) + coef[2] * (t / H) ** 2
+
+        x = rng.normal(size=ss.A.shape[0])
+        x1, y = ExactMap(ss, H)(x, np.array([u(c * H) for c in STAGE_C]))
+        sol = solve_ivp(lambda t, z: ss.A @ z + ss.B @ u(t), (0.0, H), x, method='DOP853',
+                        rtol=1e-12, atol=1e-14, dense_output=True)
+        assert_allclose(x1, sol.y[:, -1], rtol=0, atol=1e-11 * np.max(np.abs(x)))
+        ref = np.array([ss.C @ sol.sol(c * H) + ss.D @ u(c * H) for c in STAGE_C])
+        assert_allclose(y, ref, rtol=0, atol=1e-11 * np.max(np.abs(ref)))
 
 
 def test_lead_lag_block():

@@ -17,9 +17,12 @@ between). Each run is one bag. The cores:
 * :class:`EmgCore` (emg_acquisition): raw EMG from a source (:mod:`nms_nodes.emg_sources`)
   per servo tick, the online envelope and the subject's error bar.
 
-The same science as :func:`~nms_nodes.science.perturbation.simulate_test` (that one
-integrates exactly, these with the graph's RK4 exchange; test_graph_hardware.py checks
-that the two agree).
+The same science as :func:`~nms_nodes.science.perturbation.simulate_test`, and exact too:
+the stick and arm exchange stage values as in roll tracking, but each step is integrated
+exactly (:class:`~nms_nodes.science.linear.ExactMap`, inputs quadratic through their stage
+values), not by RK4: the 50 Hz position servo (h lambda = -0.63) made RK4's mid-step stick
+states feed the arm a skin velocity that biased SPEC A5's B_c by +0.6 to +0.8 % and I_a by
+up to +0.26 % (issue 23; test_graph_hardware.py checks the cores against the exact mechanics).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from nms_msgs_py import ARM_STATE, EMG_SLOTS, GRAPHS, SUBJECT_STATE
 from nms_nodes.graph import roll_tracking as rt
 from nms_nodes.science import emg
 from nms_nodes.science import perturbation as pt
+from nms_nodes.science.linear import ExactMap
 from nms_nodes.science.models import ADMITTANCE, POSITION, ServoModel
 from nms_nodes.science.params import ArmParams, StickParams
 
@@ -132,6 +136,8 @@ class PerturbationStickCore(rt.StickCore):
     a position hold at neutral in a calibration hold. After each step it also gives the
     protocol state of the tick with the force sensor's reading (m_s + white noise v)."""
 
+    stepper = ExactMap   # the arm plant's too (HwArmCore)
+
     def __init__(self, stick: StickParams, run: rt.RunSpec, trial: Trial,
                  sensor_noise: float):
         self.trial = trial
@@ -146,7 +152,7 @@ class PerturbationStickCore(rt.StickCore):
             self.u = rt.StageSignal(lambda t: np.full_like(t, -M), run.h)
             self.admittance = (self.servo, self.step_map, self.u)
             self.position = ServoModel.of(stick, POSITION)
-            self.position_map = rt.Rk4Map(rt.stick_ss(self.position), run.h)
+            self.position_map = self.stepper(rt.stick_ss(self.position), run.h)
         self.sign = trial.signal
         self.v = sensor_noise * run.rng(3).standard_normal(run.n_ticks + 1)
         self.x_cmd = np.full(run.n_ticks + 1, np.nan)
@@ -198,6 +204,7 @@ class HwArmCore(rt.ArmCore):
 
     inputs = (STICK_T, SUBJ_T)
     qm_slice = SUBJECT_STATE.slice('qm')
+    stepper = ExactMap   # the stick servo's too (PerturbationStickCore)
 
     def __init__(self, arm: ArmParams, run: rt.RunSpec, trial: Trial):
         super().__init__(arm, run)

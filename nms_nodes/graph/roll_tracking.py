@@ -15,6 +15,7 @@ exchange; the pilot runs up to dt_p and the controller up to dt_n ahead.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 import math
 
@@ -23,7 +24,7 @@ import numpy as np
 from nms_msgs_py import ARM_STATE, CONTROLLER_STATE, CORE_NODES, PILOT_COMMAND, STICK_STATE
 from nms_nodes.errors import SequenceError
 from nms_nodes.science.history import HermiteHistory
-from nms_nodes.science.linear import Rk4Map, STAGE_C
+from nms_nodes.science.linear import Rk4Map, STAGE_C, StateSpace, StepMap
 from nms_nodes.science.models import (ADMITTANCE, arm_stick_ss, controller_ss, pilot_ss,
                                       roll_ss, ServoModel, stick_ss)
 from nms_nodes.science.multisine import Multisine
@@ -155,12 +156,14 @@ class StickCore:
     """
 
     inputs = (ARM_T,)
+    #: the step's integrator; the arm plant's must be the same (SPEC A6: RK4)
+    stepper: Callable[[StateSpace, float], StepMap] = Rk4Map
 
     def __init__(self, stick: StickParams, run: RunSpec, mode: int = ADMITTANCE,
                  x_cmd=None):
         self.p, self.run, self.mode = stick, run, mode
         self.servo = ServoModel.of(stick, mode)
-        self.step_map = Rk4Map(stick_ss(self.servo), run.h)  # y = x: stages are states
+        self.step_map = self.stepper(stick_ss(self.servo), run.h)  # y = x: stages are states
         self.i1 = StageSignal(run.i_1, run.h)
         if mode == ADMITTANCE:
             self.u = self.i1
@@ -185,7 +188,7 @@ class StickCore:
         a critically damped position hold at where it is (a real servo's safe mode)."""
         hold = ServoModel.of(self.p, 1)
         self.servo = ServoModel(hold.a0, hold.a1, 0.0, hold.b_u)
-        self.step_map = Rk4Map(stick_ss(self.servo), self.run.h)
+        self.step_map = self.stepper(stick_ss(self.servo), self.run.h)
         x_hold = float(self.x[0])
         self.u = StageSignal(lambda t: np.full_like(t, x_hold), self.run.h)
         self.i1 = StageSignal(None, self.run.h)
@@ -295,6 +298,8 @@ class ArmCore:
 
     inputs = (STICK_T, CTRL_T)
     qm_slice = CONTROLLER_STATE.slice('qm')  # the activation's stage values in its input
+    #: the step's integrator; the stick servo's must be the same (SPEC A6: RK4)
+    stepper: Callable[[StateSpace, float], StepMap] = Rk4Map
 
     def __init__(self, arm: ArmParams, run: RunSpec):
         self.p, self.run = arm, run
@@ -313,7 +318,8 @@ class ArmCore:
     def _ss(self, servo: ServoModel):
         ss = self._ss_cache.get(servo)
         if ss is None:
-            ss = self._ss_cache[servo] = Rk4Map(arm_stick_ss(self.p, servo), self.run.h)
+            ss = self._ss_cache[servo] = self.stepper(arm_stick_ss(self.p, servo),
+                                                      self.run.h)
         return ss
 
     def offer(self, topic: str, rec: np.ndarray):

@@ -206,7 +206,7 @@ def identify_pooled(windows, cfgs=hi.Config(), starts=None, *, max_iter: int = 6
             try:
                 with np.errstate(all='ignore'):
                     dTH, dph = ses.step(G, F, lam)
-                ok = np.all(np.isfinite(dTH)) and np.all(np.isfinite(dph))
+                ok = bool(np.all(np.isfinite(dTH)) and np.all(np.isfinite(dph)))
             except np.linalg.LinAlgError:
                 ok = False
             if (ok and ses.nll(TH + dTH, ph + dph) < nll) or lam > 1e8:
@@ -259,7 +259,7 @@ def undetermined(estimates, names=POOLED, rel_sd: float = UNDETERMINED_REL_SD) -
     """Which of ``names`` one recording does not determine: {name: why} where the median
     over ``estimates`` of the recording's Cramer-Rao sd is above ``rel_sd`` of the
     median estimate's size."""
-    out = {}
+    out: dict[str, str] = {}
     if not estimates:
         return out
     for n in names:

@@ -5,6 +5,8 @@ One RK4 step evaluates the derivative at four stages (c = 0, 1/2, 1/2, 1). A blo
 receives the *stage values* of its inputs from another block, and returns the stage values
 of its outputs, computes exactly what one RK4 step of the coupled system would: splitting
 the model across processes then costs no accuracy (SPEC A6, "Numerical accuracy").
+:class:`ExactMap` is the same exchange with the step integrated exactly: each input the
+quadratic through its stage values, the stages' outputs the exact solution at their times.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ['lead_lag', 'rk4_stages', 'Rk4Map', 'STAGE_C', 'StateSpace']
+__all__ = ['ExactMap', 'lead_lag', 'rk4_stages', 'Rk4Map', 'STAGE_C', 'StateSpace',
+           'StepMap']
 
 #: RK4 stage times as fractions of the step.
 STAGE_C = (0.0, 0.5, 0.5, 1.0)
@@ -84,7 +87,26 @@ def lead_lag(gain: float, tau_l: float, tau_i: float):
     return -1.0 / tau_i, 1.0 / tau_i, gain * (1.0 - tau_l / tau_i), gain * tau_l / tau_i
 
 
-class Rk4Map:
+class StepMap:
+    """One step of a linear block as an affine map of its start state and stage inputs:
+    ``x_next = Phi x + Gamma u``, ``y_stages = Psi x + Omega u`` (u = U.ravel(), U (4, m)
+    the inputs at the stages :data:`STAGE_C`). Subclasses say how the step is integrated."""
+
+    n: int
+    m: int
+    p: int
+    Phi: np.ndarray
+    Gamma: np.ndarray
+    Psi: np.ndarray
+    Omega: np.ndarray
+
+    def __call__(self, x: np.ndarray, U: np.ndarray):
+        """(x_next (n,), y_stages (4, p)) for start state x and stage inputs U (4, m)."""
+        u = U.ravel()
+        return self.Phi @ x + self.Gamma @ u, (self.Psi @ x + self.Omega @ u).reshape(4, self.p)
+
+
+class Rk4Map(StepMap):
     """One RK4 step of ``ss`` with step h, precomputed as an affine map of (x, U).
 
     RK4 on a linear system is linear in the start state and the stage inputs, so
@@ -106,7 +128,37 @@ class Rk4Map:
         self.Phi, self.Gamma = xn[:, :n].copy(), xn[:, n:].copy()
         self.Psi, self.Omega = ys[:, :n].copy(), ys[:, n:].copy()
 
-    def __call__(self, x: np.ndarray, U: np.ndarray):
-        """(x_next (n,), y_stages (4, p)) for start state x and stage inputs U (4, m)."""
-        u = U.ravel()
-        return self.Phi @ x + self.Gamma @ u, (self.Psi @ x + self.Omega @ u).reshape(4, self.p)
+
+class ExactMap(StepMap):
+    """One step of ``ss`` integrated exactly, as an affine map of (x, U) like
+    :class:`Rk4Map`: each input is the quadratic through its stage values at 0, h/2 (the
+    mean of stages 2 and 3) and h, and the stage outputs are the exact solution at the stage
+    times. A stiff block (a 50 Hz position servo: h lambda = -0.63 at 500 Hz) is then as
+    accurate as its inputs; RK4's mid-step stage states are not (issue 23)."""
+
+    def __init__(self, ss: StateSpace, h: float):
+        from scipy.linalg import expm   # here: the roll-tracking nodes import this module
+        n, m, p = ss.A.shape[0], ss.B.shape[1], ss.C.shape[0]
+        self.n, self.m, self.p = n, m, p
+        # u(tau) = c0 + c1 tau + c2 tau^2 / 2 as a chain of integrators behind B
+        N = n + 3 * m
+        Z = np.zeros((N, N))
+        Z[:n, :n], Z[:n, n:n + m] = ss.A, ss.B
+        Z[n:n + m, n + m:n + 2 * m] = Z[n + m:n + 2 * m, n + 2 * m:] = np.eye(m)
+        # (c0, c1, c2) from the stage values u = U.ravel() (stage-major, m per stage)
+        w = np.array([[1.0, 0.0, 0.0, 0.0],
+                      [-3.0 / h, 2.0 / h, 2.0 / h, -1.0 / h],
+                      [4.0 / h ** 2, -4.0 / h ** 2, -4.0 / h ** 2, 4.0 / h ** 2]])
+        K = np.kron(w, np.eye(m))                                   # (3 m, 4 m)
+        half, full = expm(Z * (0.5 * h)), expm(Z * h)
+        self.Phi, self.Gamma = full[:n, :n].copy(), full[:n, n:] @ K
+        sel = [np.kron(np.eye(4)[i], np.eye(m)) for i in range(4)]  # U[i] from u
+        Psi, Omega = [], []
+        for i, E in enumerate((None, half, half, full)):
+            if E is None:
+                Psi.append(ss.C)
+                Omega.append(ss.D @ sel[0])
+            else:
+                Psi.append(ss.C @ E[:n, :n])
+                Omega.append(ss.C @ E[:n, n:] @ K + ss.D @ sel[i])
+        self.Psi, self.Omega = np.vstack(Psi), np.vstack(Omega)
