@@ -235,11 +235,11 @@ EXPERIMENT_KEYS = {
                    'the arm share one CPU, every other process the others (faster '
                    'lock-step: their hand-off stays on one CPU); free: the OS places '
                    'them; auto: loop_core in lock-step, free in real time'),
-    'process_layout': (str, 'loop', ('loop', 'apart'), 'loop: in real time the nodes the '
+    'process_layout': (str, 'loop', ('loop', 'apart'), 'loop: the nodes the '
                        "stick's loop closes through (a model subject's arm, controller and "
                        "pilot; a person's joystick) run in the stick's process, called in its "
-                       'tick, each still its own node; apart: one process per node. '
-                       'Lock-step: one process per node either way'),
+                       'tick, each still its own node (real time and lock-step); apart: one '
+                       'process per node'),
     'dds_transport': (str, 'shm', ('shm', 'udp'), "shm: Fast DDS's own transports (shared "
                       'memory between processes); udp: UDP on the loopback interface alone, '
                       'with no shared-memory port checks (they held a publish ~333 ms when '

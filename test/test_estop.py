@@ -259,8 +259,10 @@ def test_lockstep_watchdog_safe_on_the_wire(tmp_path, domain_id):
     the stopped process; Fast DDS's shared-memory port health check waits 1 s), so the
     bound allows 1.2 s more, and the braking samples' spacing is not checked
     (docs/safety.md, known limits)."""
+    # apart: the arm a process of its own (with the shipped layout it runs in the stick's
+    # process, and a stop of it is the stick's)
     proc = start_running(tmp_path, domain_id, *LONG, 'nodes.stick_servo.lockstep_watchdog_s=0.5',
-                         'hang_timeout_s=5.0')
+                         'hang_timeout_s=5.0', 'process_layout=apart')
     from test_safety import node_pids
     os.kill(node_pids(tmp_path)['arm_plant'], signal.SIGSTOP)
     rc, err = finish(proc)

@@ -66,17 +66,26 @@ def test_runs_are_bags_with_manifest(short_runs):
         assert m['config']['experiment']['subject'] == 'subject3'
         assert m['config']['subject']['K_p'] == 0.52
         assert m['software']['nms']
-        cpus = m['cpus']  # lock-step: the stick and the arm share one CPU, the rest others
+        # lock-step: the loop's nodes in the stick's process (process_layout: loop), on one
+        # CPU, the recorder and the orchestrator on the others
+        pid = m['nodes']['stick_servo']['pid']
+        for n in ('arm_plant', 'nms_controller', 'pilot_display'):
+            assert m['nodes'][n]['pid'] == pid
+            assert m['nodes'][n]['stats']['scheduling'] == 'in the stick_servo process'
+        assert m['nodes']['recorder']['pid'] != pid
+        cpus = m['cpus']
         if len(os.sched_getaffinity(0)) > 1:
-            assert cpus['layout'] == 'loop_core'
-            assert cpus['stick_servo'] == cpus['arm_plant'] and len(cpus['arm_plant']) == 1
-            for n in ('nms_controller', 'pilot_display', 'recorder', 'orchestrator'):
-                assert not set(cpus[n]) & set(cpus['arm_plant']), cpus
+            assert cpus['layout'] == 'loop_core' and len(cpus['stick_servo']) == 1
+            assert set(cpus) == {'layout', 'stick_servo', 'recorder', 'orchestrator'}, cpus
+            for n in ('recorder', 'orchestrator'):
+                assert not set(cpus[n]) & set(cpus['stick_servo']), cpus
         end = m['nodes']['stick_servo']['stats']['end_state']  # each run ends safe, at rest
         assert end['safe'] and abs(end['xd_s']) < 1e-3
-    # every state transition of every node is in its log, in order
+    # every state transition of every node is in its log (its process's: the loop's
+    # nodes share the stick's), in order
     for node in ('stick_servo', 'arm_plant', 'nms_controller', 'pilot_display'):
-        log = (out / 'logs' / f'{node}.log').read_text()
+        log = '\n'.join(ln for ln in (out / 'logs' / 'stick_servo.log').read_text()
+                        .splitlines() if f'[{node}]:' in ln)
         steps = ['connecting -> ready', 'ready -> armed (run 1)', 'armed -> running (run 1)',
                  'running -> done (run 1)', 'done -> armed (run 2)', 'running -> done (run 2)']
         at = [log.find(f'state {t}') for t in steps]

@@ -1,8 +1,8 @@
 """Which nodes share a process (nms_nodes.orchestrator.processes.loop_guests,
-process_groups, spawn): in real time the nodes the stick's loop closes through (a person's
-joystick; a model subject's arm, controller and pilot) run in the stick servo's process, on
-one host, so that the loop closes in the stick's own tick; everything else, and everything
-in lock-step, one process per node."""
+process_groups, spawn): the nodes the stick's loop closes through (a person's joystick; a
+model subject's arm, controller and pilot) run in the stick servo's process, on one host, so
+that the loop closes in the stick's own tick, in real time and in lock-step; everything
+else, and everything with ``process_layout: apart``, one process per node."""
 
 import subprocess
 
@@ -15,18 +15,16 @@ JOY = {'joystick': 'stick_servo'}
 
 
 def test_the_loop_partners_are_the_nodes_another_core_waits_on_but_the_stick():
-    rt = 'realtime'
-    assert loop_guests(graph_for('roll_tracking', True, True), rt) == JOY
-    assert loop_guests(graph_for('hardware_perturbation', True, True), rt) == JOY
+    assert loop_guests(graph_for('roll_tracking', True, True)) == JOY
+    assert loop_guests(graph_for('hardware_perturbation', True, True)) == JOY
     model = {n: 'stick_servo' for n in ('arm_plant', 'nms_controller', 'pilot_display')}
-    assert loop_guests(graph_for('roll_tracking'), rt) == model
+    assert loop_guests(graph_for('roll_tracking')) == model
     # the stick-perturbation EMG node feeds no core (the recorder and the display only)
-    assert loop_guests(graph_for('hardware_perturbation'), rt) == {
+    assert loop_guests(graph_for('hardware_perturbation')) == {
         'arm_plant': 'stick_servo', 'nms_controller': 'stick_servo'}
-    # the virtual limb's pace-maker is the task, not a stick; lock-step, apart: none
-    assert loop_guests(graph_for('virtual_limb'), rt) == {}
-    assert loop_guests(graph_for('roll_tracking'), 'lockstep') == {}
-    assert loop_guests(graph_for('roll_tracking', True), rt, 'apart') == {}
+    # the virtual limb's pace-maker is the task, not a stick; apart: none
+    assert loop_guests(graph_for('virtual_limb')) == {}
+    assert loop_guests(graph_for('roll_tracking', True), 'apart') == {}
 
 
 def test_the_guests_share_the_stick_s_process_on_one_host_only():
@@ -43,7 +41,7 @@ def test_the_guests_share_the_stick_s_process_on_one_host_only():
     assert together == {'stick_servo': ['stick_servo', 'joystick']}
     model = ['stick_servo', 'arm_plant', 'nms_controller', 'pilot_display', 'recorder']
     assert process_groups(model) == {n: [n] for n in model}
-    guests = loop_guests(graph_for('roll_tracking'), 'realtime')
+    guests = loop_guests(graph_for('roll_tracking'))
     assert process_groups(model, None, guests) == {'stick_servo': model[:4],
                                                    'recorder': ['recorder']}
     # the arm on another host: it and the nodes there run apart, the rest with the stick

@@ -128,13 +128,22 @@ def _log_tails(args, lines=6) -> str:
     return '; '.join(tails) or f'no logs in {logs}'
 
 
+def node_log(out: Path, node: str) -> str:
+    """The lines of ``node`` in its process's log (the loop's nodes share the stick's)."""
+    return '\n'.join(ln for log in sorted((out / 'logs').glob('*.log'))
+                     for ln in log.read_text(errors='replace').splitlines()
+                     if f'[{node}]:' in ln)
+
+
 def assert_no_orphans(out):
     wait_for(lambda: not node_pids(out), 5.0, 'node processes to exit')
 
 
 @pytest.mark.parametrize('victim', ['arm_plant', 'pilot_display'])
 def test_crashed_node_aborts_within_a_second(tmp_path, domain_id, victim):
-    proc = start_running(tmp_path, domain_id, *LONG)
+    # apart: the victim a process of its own (with the shipped layout it runs in the
+    # stick's process, and its crash is the stick's: test_process_groups)
+    proc = start_running(tmp_path, domain_id, *LONG, 'process_layout=apart')
     t_kill = time.time()
     os.kill(node_pids(tmp_path)[victim], signal.SIGKILL)
     t0 = time.monotonic()
@@ -368,7 +377,7 @@ def test_a_second_experiment_on_the_same_domain_is_refused(tmp_path, domain_id):
     assert not list((tmp_path / 'b').glob('logs/*.log')) and took < 10, took
     finish(first, 300)
     for node in ('stick_servo', 'arm_plant', 'recorder'):
-        log = (tmp_path / 'a' / 'logs' / f'{node}.log').read_text()
+        log = node_log(tmp_path / 'a', node)
         assert log.count('-> armed') == 1, (node, log)
     assert not (tmp_path / 'b' / 'run01').exists()  # the second never prepared a run
     assert_no_orphans(tmp_path / 'a')

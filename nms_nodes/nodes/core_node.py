@@ -147,6 +147,12 @@ class CoreNode(StatusReporter, Node):
         try:
             while self.to_guest and self.core is not None:
                 self.stall.beat()  # the loop's own input: its guests' answers, each tick
+                # a lock-step loop holds the executor for as long as the recorder lets it
+                # run ahead: the host's duties of an executor return (its status, the
+                # stick's e-stop port) are done from here meanwhile
+                if time.monotonic() - self._last_status > HEARTBEAT_S:
+                    self._heartbeat()
+                self.serve_poll()
                 topic, rec, origin = self.to_guest.popleft()
                 if origin is not None and topic in mine and self.feed(topic, [rec]) is None:
                     return  # (this node's fault: its safe state, in feed)
@@ -163,6 +169,9 @@ class CoreNode(StatusReporter, Node):
         finally:
             self.serving = False
 
+    def serve_poll(self):
+        """Hook: run in :meth:`serve`'s loop, between records (the stick: its e-stop port)."""
+
     def guest_failed(self, guest: 'CoreNode'):
         """Hook: the guest ``guest``'s core failed in this node's loop: so does this run."""
         self.model_fault(guest.failed)
@@ -178,7 +187,12 @@ class CoreNode(StatusReporter, Node):
         and the viewers) and returned to the host."""
         if self.core is None:
             return []
-        return self.feed(topic, [rec]) or []
+        out = self.feed(topic, [rec]) or []
+        # a lock-step loop in one process holds the executor for as long as the recorder
+        # lets it run ahead: a guest also reports from its data path (as _data_cb does)
+        if time.monotonic() - self._last_status > HEARTBEAT_S:
+            self._heartbeat()
+        return out
 
     def core_kw(self) -> dict:
         """Hook: what the core needs beyond the parameters (the EMG node: its source)."""

@@ -52,6 +52,7 @@ MAX_TAIL_S = 3.0       # longest safe tail on the wire; the hold settles within 
 # but a publish to a stopped subscriber blocked for about 1 s over shared memory
 # (dds_transport: shm, docs/safety.md)
 REST_SAMPLES = 5       # consecutive samples at rest that end the tail
+SERVE_POLL_S = 0.001   # the e-stop port's reading while the loop runs in this process
 
 
 def _json_dict(text: str) -> dict | None:
@@ -132,6 +133,7 @@ class StickServoNode(CoreNode):
             qos_profile(RECORDER_PROGRESS_TOPIC.qos))
         self.watchdog = self.create_timer(0.05, self._lockstep_watchdog)
         self.estop_port = self._open_estop_port()
+        self._port_polled = 0.0
 
     def destroy_node(self):
         if self.estop_port is not None:  # frees the address at once (in-process tests)
@@ -266,7 +268,8 @@ class StickServoNode(CoreNode):
             out = [(topic, rec) for topic, rec in out if topic == STICK_T]
         if not self.realtime:
             if not self.gate:
-                return super().emit(out)
+                super().emit(out)
+                return self.serve(out)
             self.gated.extend(out)
             return self._release_gated()
         # encoded on arrival, so that the tick itself only hands the bytes over
@@ -288,7 +291,9 @@ class StickServoNode(CoreNode):
 
     def _release_gated(self):
         while self.gated and int(self.gated[0][1][0]) <= self.recorded + LOCKSTEP_WINDOW:
-            super().emit([self.gated.popleft()])
+            out = [self.gated.popleft()]
+            super().emit(out)
+            self.serve(out)
 
     def _progress(self, msg: Int64):
         self.recorded = int(msg.data)
@@ -311,6 +316,14 @@ class StickServoNode(CoreNode):
             self.pub_times.append(t)  # the state's release: the period is measured here
         self.serve([(topic, rec)])
         self._check_done()
+
+    def serve_poll(self):
+        # the loop in this process (lock-step: for up to LOCKSTEP_WINDOW ticks on end) reads
+        # the e-stop port as often as a returning executor would
+        now = time.monotonic()
+        if now - self._port_polled >= SERVE_POLL_S:
+            self._port_polled = now
+            self._poll_estop_port()
 
     def guest_failed(self, guest):
         # a device lost, a sample too old, a model fault: the safe state now, for its

@@ -196,8 +196,7 @@ class Orchestrator:
             self._start_ros()
             v = self.exp.values
             self.procs = spawn(self.out, self.node_names, self.params, env, self.exp_id,
-                               self.hosts, loop_guests(self.exp.graph, v['clock'],
-                                                       v['process_layout']))
+                               self.hosts, loop_guests(self.exp.graph, v['process_layout']))
             self._wait_ready()
             urls = self.procs['display'].status.get('urls') if 'display' in self.procs else None
             if urls:

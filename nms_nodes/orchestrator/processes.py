@@ -123,14 +123,16 @@ class Proc:
         return ' | '.join(lines[-n:])
 
 
-def loop_guests(graph, clock: str, layout: str = 'loop') -> dict[str, str]:
-    """{guest: host}: in real time with ``process_layout: loop``, the nodes the stick's loop
-    closes through (``GraphSpec.loop_partners``: a person's joystick, a model subject's arm,
+def loop_guests(graph, layout: str = 'loop') -> dict[str, str]:
+    """{guest: host}: with ``process_layout: loop``, the nodes the stick's loop closes
+    through (``GraphSpec.loop_partners``: a person's joystick, a model subject's arm,
     controller and pilot) run inside the stick servo's process and are called in its tick,
     so that no DDS hop, and no other process's preemption, stands inside the loop
     (docs/safety.md, "The loop in one process"). Each keeps its name, parameters, status,
-    topics and manifest entry. Lock-step runs one process per node."""
-    if clock != 'realtime' or layout != 'loop':
+    topics and manifest entry. In lock-step the same layout closes the loop with no round
+    trip over DDS per tick: 2.7-2.9 times faster, the bags bit for bit the same
+    (bench/results.md, 2026-12-24, 23:45)."""
+    if layout != 'loop':
         return {}
     return {n: 'stick_servo' for n in graph.loop_partners}
 
