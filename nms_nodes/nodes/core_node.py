@@ -149,10 +149,12 @@ class CoreNode(StatusReporter, Node):
                 self.stall.beat()  # the loop's own input: its guests' answers, each tick
                 # a lock-step loop holds the executor for as long as the recorder lets it
                 # run ahead: the host's duties of an executor return (its status, the
-                # stick's e-stop port) are done from here meanwhile
-                if time.monotonic() - self._last_status > HEARTBEAT_S:
-                    self._heartbeat()
-                self.serve_poll()
+                # stick's e-stop port) are done from here meanwhile (in real time the
+                # executor returns every tick)
+                if self.lockstep_loop():
+                    if time.monotonic() - self._last_status > HEARTBEAT_S:
+                        self._heartbeat()
+                    self.serve_poll()
                 topic, rec, origin = self.to_guest.popleft()
                 if origin is not None and topic in mine and self.feed(topic, [rec]) is None:
                     return  # (this node's fault: its safe state, in feed)
@@ -190,9 +192,13 @@ class CoreNode(StatusReporter, Node):
         out = self.feed(topic, [rec]) or []
         # a lock-step loop in one process holds the executor for as long as the recorder
         # lets it run ahead: a guest also reports from its data path (as _data_cb does)
-        if time.monotonic() - self._last_status > HEARTBEAT_S:
+        if self.lockstep_loop() and time.monotonic() - self._last_status > HEARTBEAT_S:
             self._heartbeat()
         return out
+
+    def lockstep_loop(self) -> bool:
+        """A lock-step run is going (its loop, in one process, may hold the executor)."""
+        return bool(self.run) and self.run.get('clock') != 'realtime'
 
     def core_kw(self) -> dict:
         """Hook: what the core needs beyond the parameters (the EMG node: its source)."""
