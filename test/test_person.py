@@ -693,6 +693,12 @@ def test_a_model_subjects_run_can_be_watched_live_in_foxglove(tmp_path, domain_i
     finally:
         s.close()
     recs = np.concatenate([records(raw, 'nms/stick_state/1', STICK_STATE.size) for raw in got])
-    assert len(recs) >= 200 and np.all(np.diff(recs[:, 0]) == 1)  # in order, none lost
+    # in order, none twice, each message a whole block; the bridge reads the graph as a
+    # viewer (best-effort, keep-last: docs/safety.md), so a lock-step run faster than it
+    # reads (9x real time since the loop closes in one process) may lose some, by design
+    assert len(recs) >= 200 and np.all(np.diff(recs[:, 0]) >= 1)
+    for raw in got:
+        block = records(raw, 'nms/stick_state/1', STICK_STATE.size)
+        assert np.all(np.diff(block[:, 0]) == 1)
     man = json.loads((tmp_path / 'fox' / 'run01' / 'manifest.json').read_text())
     assert man['display']['frames'] == 0  # nobody looked at the subject display
