@@ -75,7 +75,8 @@ from nms_nodes.science.perturbation import (coloured_ss, NoiseModel, poly_hold, 
 
 __all__ = ['AFTER_S', 'ALL', 'BEFORE_S', 'Bound', 'by_offset', 'Config', 'continuous_model',
            'data_window', 'derivative', 'design_bound', 'Discrete', 'discretize', 'Estimate',
-           'expected_K_q', 'fisher_at', 'FREE', 'GRID', 'HARDWARE_FIRST', 'hold_values',
+           'expected_K_q', 'fisher_at', 'fit_alone', 'FREE', 'GRID', 'grid_points',
+           'HARDWARE_FIRST', 'hold_values',
            'identify', 'innovations', 'likelihoods', 'LOG_PARAMS', 'MEAN_S', 'MUST_BE_POSITIVE',
            'neg_log_likelihood', 'PRIOR_SD', 'rejection', 'scoring', 'START', 'summarize',
            'truth_values', 'UNITS', 'Window']
@@ -716,6 +717,33 @@ def _lm(prob: _Problem, th, cfg: Config, max_iter: int, first=None):
     return th, nll, e, S, de, dS, it, converged
 
 
+def grid_points(prob: _Problem, grid: dict, th0) -> list:
+    """The points of ``grid`` (values per name; names not free in ``prob`` left out) in
+    ``prob``'s coordinates, the other parameters at ``th0`` (natural units, ``prob.free``'s
+    order); none for an empty grid."""
+    grid = {k: v for k, v in grid.items() if k in prob.free}
+    if not grid:
+        return []
+    keys = list(grid)
+    combos = np.array(np.meshgrid(*grid.values())).reshape(len(keys), -1).T
+    return [prob.coords([dict(zip(keys, c)).get(n, t) for n, t in zip(prob.free, th0)])
+            for c in combos]
+
+
+def fit_alone(prob: _Problem, th, names: tuple) -> np.ndarray:
+    """``th`` (``prob``'s coordinates) with ``names`` refitted alone, the others held, for
+    ``hardware_iter`` iterations; ``th`` unchanged if that fit finds no likelihood."""
+    idx = [prob.free.index(n) for n in names]
+    sub = _Problem(prob.win, prob.cfg, names,
+                   {**prob.base, **dict(zip(prob.free, prob.natural(th)))})
+    r = _lm(sub, np.asarray(th, float)[idx], prob.cfg, prob.cfg.hardware_iter)
+    if not np.isfinite(r[1]):
+        return th
+    th = np.array(th, float)
+    th[idx] = r[0]
+    return th
+
+
 def identify(win: Window, cfg: Config = Config()) -> Estimate:
     """SPEC A5 maximum-likelihood estimate of one recording (module text).
 
@@ -734,12 +762,8 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
         raise IdentificationError(f'the start {dict(zip(free, th0))} gives no likelihood '
                                   f'(tau_q must be > 0)')
     starts = [prob.coords(th0)]
-    grid = {k: v for k, v in cfg.grid.items() if k in free}
-    if grid and cfg.n_starts > 1:
-        keys = list(grid)
-        combos = np.array(np.meshgrid(*grid.values())).reshape(len(keys), -1).T
-        pts = [prob.coords([dict(zip(keys, c)).get(n, t) for n, t in zip(free, th0)])
-               for c in combos]
+    pts = grid_points(prob, cfg.grid, th0)
+    if pts and cfg.n_starts > 1:
         nll = prob.nlls(pts)
         if nll is not None:
             order = np.argsort(nll)
@@ -751,12 +775,7 @@ def identify(win: Window, cfg: Config = Config()) -> Estimate:
             # the hardware alone first, the EMG path held at the start's: from a far start
             # the full fit can run off along K_q, tau_q with B_m and K_pec off (a local
             # maximum of the likelihood)
-            sub = _Problem(win, cfg, hw, {**prob.base, **dict(zip(free, prob.natural(st)))})
-            r = _lm(sub, np.array([st[free.index(n)] for n in hw]), cfg, cfg.hardware_iter)
-            if np.isfinite(r[1]):
-                st = st.copy()
-                for n, v in zip(hw, r[0]):
-                    st[free.index(n)] = v
+            st = fit_alone(prob, st, hw)
         runs.append(_lm(prob, st, cfg, cfg.probe_iter))
     best = min(runs, key=lambda r: r[1])
     if not np.isfinite(best[1]):

@@ -168,16 +168,11 @@ def identify_pooled(windows, cfgs=hi.Config(), starts=None, *, max_iter: int = 6
     TH = np.array([[s.get(n, hi.START[n]) for n in PER_TEST] for s in starts], float)
     if not given:
         # no estimates to start from: each test's best point of identify's grid of starts
-        grid = {k: v for k, v in hi.GRID.items() if k in PER_TEST}
-        keys = list(grid)
-        combos = np.array(np.meshgrid(*grid.values())).reshape(len(keys), -1).T
+        # over the hardware, the EMG path at START
         for i, p in enumerate(probs):
-            pts = []
-            for c in combos:
-                th = dict(zip(PER_TEST, TH[i]), **dict(zip(keys, c)))
-                pts.append(p.coords([th[n] for n in PER_TEST]
-                                    + [hi.START['K_q'], hi.START['tau_q']]))
-            nll = p.nlls(pts)
+            grid = {k: v for k, v in p.cfg.grid.items() if k in PER_TEST}
+            pts = hi.grid_points(p, grid, list(TH[i]) + [hi.START[n] for n in POOLED])
+            nll = p.nlls(pts) if pts else None
             if nll is not None:
                 TH[i] = pts[int(np.argmin(nll))][:len(PER_TEST)]
     # phi: the grid's best by the session's likelihood, the hardware held at its starts
@@ -192,11 +187,8 @@ def identify_pooled(windows, cfgs=hi.Config(), starts=None, *, max_iter: int = 6
     # each test's hardware alone first, phi held (as hardware_id.identify does from each
     # start): one damping factor for all tests would hold every test to the pace of the
     # one that starts farthest off
-    for i, (w, p) in enumerate(zip(windows, probs)):
-        sub = hi._Problem(w, p.cfg, PER_TEST, {**p.base, 'K_q': kq, 'tau_q': tq})
-        r = hi._lm(sub, TH[i].copy(), p.cfg, p.cfg.hardware_iter)
-        if np.isfinite(r[1]):
-            TH[i] = r[0]
+    for i, p in enumerate(probs):
+        TH[i] = hi.fit_alone(p, np.concatenate([TH[i], ph]), PER_TEST)[:len(PER_TEST)]
     nll, G, F = ses.derivatives(TH, ph)
     if not np.isfinite(nll):
         raise IdentificationError("no likelihood at the pooled fit's start")
