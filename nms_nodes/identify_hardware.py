@@ -542,7 +542,8 @@ def identify_sessions(paths, *, jobs: int | None = None, progress: str = 'auto')
                       'hardware per test (nms_nodes.science.hardware_pooled); their sd the '
                       'inverse Schur complement of the information; "undetermined" names '
                       'what one recording does not determine (median CR sd > '
-                      f'{100 * hp.UNDETERMINED_REL_SD:.0f} % of the value)',
+                      f'{100 * hp.UNDETERMINED_REL_SD:.0f} % of the value); '
+                      + POOLED_CAVEAT,
             'emg': 'raw EMG: cardiac template removed, SRE at the raw rate, sampled at the '
                    'ticks, q_e by the session calibration (holds: last 3/4, measured '
                    'moment)'},
@@ -724,11 +725,20 @@ def _pooled_lines(s: dict) -> list[str]:
                 lines.append(f'  pooled over session {pe["session"]}: {pe["error"]}')
                 continue
             e = pe['estimates'][p]
+            unit = '' if UNITS[p] == '1' else f' {UNITS[p]}'
             lines.append(f'  pooled over the {pe["n_tests"]} accepted tests of '
-                         f'{Path(pe["session"]).name}: {e["value"]:.4g} {UNITS[p]} '
+                         f'{Path(pe["session"]).name}: {e["value"]:.4g}{unit} '
                          f'(Cramer-Rao sd {_g(e["cramer_rao_sd"])}, '
                          f'{_pct(e["cramer_rao_sd"], e["value"])})')
+    if lines:
+        lines.append(POOLED_CAVEAT)
     return lines
+
+
+#: What the pooled values through the EMG are not yet corrected for (docs/methods.md).
+POOLED_CAVEAT = ("caveat: q_e from the EMG carries the EMG's own noise, which the model "
+                 'takes as input: the pooled K_q comes out low and tau_q high (an '
+                 'errors-in-variables bias, docs/methods.md)')
 
 
 def _pct(sd, v) -> str:

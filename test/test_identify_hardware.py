@@ -79,6 +79,7 @@ def test_mean_hardware_estimates_of_each_subject_are_near_the_truth(tmp_path):
                    if ln.startswith('  K_q ') or ln.startswith('  tau_q ')), text
     assert text.count('K_q: no per-test mean: one recording does not determine K_q') == 5
     assert text.count('pooled over the 8 accepted tests') == 10, text
+    assert text.count(IH.POOLED_CAVEAT) == 5 and ' 1 (Cramer-Rao' not in text, text
 
 
 def _break(i, recs, man):
