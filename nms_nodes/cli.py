@@ -47,7 +47,8 @@ def _config_check(args) -> int:
 
 def _design(args) -> int:
     from nms_nodes.design import design_roll_tracking
-    print(design_roll_tracking(args.file, args.set, free=args.free, target=args.target))
+    print(design_roll_tracking(args.file, args.set, free=args.free, target=args.target,
+                               bandwidth=args.bandwidth, remnant_family=args.remnant_family))
     return 0
 
 
@@ -86,7 +87,8 @@ def _identify(args) -> int:
     run_identify(args.bags, Path(args.out), report=Path(args.report) if args.report else None,
                  table=Path(args.table) if args.table else None, subject_file=args.subject,
                  bias_correction=not args.no_bias_correction, variance=args.variance,
-                 criterion=args.criterion,
+                 criterion=args.criterion, bandwidth=args.bandwidth,
+                 remnant_family=args.remnant_family,
                  hardware=Path(args.hardware) if args.hardware else None, **kw)
     print(f'wrote {args.out}' + (f', report in {args.report}' if args.report else ''))
     return 0
@@ -290,6 +292,13 @@ def build_parser() -> argparse.ArgumentParser:
                     'subject=subject4, measure_s=163.84. Keys: ' + _keys())
     gr.add_argument('--free', help='comma-separated free parameters '
                     '(default K_p,dt_p,K_n,tau_nI,K_f)')
+    gr.add_argument('--bandwidth', type=float, default=20.0, metavar='RAD_S',
+                    help='the all-bin bound (criterion whittle): top of the band of '
+                    'remnant-only bins (default 20 rad/s)')
+    gr.add_argument('--remnant-family', choices=('lowpass', 'first-order'),
+                    default='lowpass',
+                    help='the all-bin bound: the remnant family estimated beside the loop '
+                    '(as nms identify roll-tracking --remnant-family)')
     gr.add_argument('--target', default='15%',
                     help='relative precision asked for: a percentage (15%%) or a fraction '
                     '(0.15); default 15%%')
@@ -320,11 +329,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help='variance of the estimates: run-to-run scatter, remnant at '
                     'non-excited bins, or both (auto: noise for noise-free runs, runs with '
                     '6+ runs x periods, else pooled)')
-    rt.add_argument('--criterion', choices=('spec', 'ml'), default='spec',
+    rt.add_argument('--criterion', choices=('spec', 'ml', 'whittle'), default='spec',
                     help="fit criterion (default spec): SPEC A6's J over the describing "
                     'functions (spec), '
-                    'or the likelihood of the stick responses (ml: reaches the Cramer-Rao '
-                    'bound, several times tighter for some parameters)')
+                    'the likelihood of the stick responses (ml: reaches the Cramer-Rao '
+                    'bound, several times tighter for some parameters), or the likelihood '
+                    'of x_s over every bin of the band, the remnant spectrum fitted too '
+                    '(whittle: K_f, K_p and dt_p several times tighter again; checked '
+                    'against ml)')
+    rt.add_argument('--bandwidth', type=float, default=20.0, metavar='RAD_S',
+                    help='whittle: top of the band of remnant-only bins (default 20 rad/s)')
+    rt.add_argument('--remnant-family', choices=('lowpass', 'first-order'),
+                    default='lowpass',
+                    help='whittle: the remnant spectrum fitted beside the loop: lowpass '
+                    '(std, corner and roll-off order; default) or first-order (SPEC A4: '
+                    'the order held at 1, tighter if it is right)')
     rt.add_argument('--no-bias-correction', action='store_true',
                     help='compare with the closed form itself, not as seen by the estimator')
     rt.add_argument('--hardware', metavar='HW_RESULTS.json',

@@ -16,6 +16,7 @@ from nms_nodes.config import config_dir, Experiment, load_experiment, node_param
 from nms_nodes.errors import ConfigError, IdentificationError
 from nms_nodes.identify import excitation_problems, Model, model_of, model_problems
 from nms_nodes.science.cramer_rao import bound, bound_error, design_text
+from nms_nodes.science import whittle as wh
 from nms_nodes.science.identification import check_free, FREE_DEFAULT
 from nms_nodes.science.stability import closed_loop
 
@@ -100,7 +101,8 @@ def identifiability_problems(exp: Experiment) -> list[str]:
 
 
 def design_roll_tracking(path=None, overrides=(), *, free: str | None = None,
-                         target='15%') -> str:
+                         target='15%', bandwidth: float = wh.BANDWIDTH,
+                         remnant_family: str = wh.FAMILY) -> str:
     """Cramer-Rao bound of the roll-tracking identification for an experiment file: the
     text ``nms design roll-tracking`` prints.
 
@@ -109,6 +111,8 @@ def design_roll_tracking(path=None, overrides=(), *, free: str | None = None,
     run with, for ``runs`` x the whole multisine periods in ``measure_s`` (a period more is
     worth a run more), with the remnant held over the step of ``rate_hz``. ConfigError
     (one line) where the experiment cannot be identified or the bound does not apply.
+    The all-bin bound (criterion whittle, remnant-only bins up to ``bandwidth`` rad/s, the
+    parameters of ``remnant_family`` estimated too) follows the two-input one.
     """
     target = parse_target(target)
     path = path or config_dir() / 'experiments' / 'roll_tracking.yaml'
@@ -142,4 +146,23 @@ def design_roll_tracking(path=None, overrides=(), *, free: str | None = None,
         tail.append(f'measure_s={exp.values["measure_s"]:g} s is not a whole number of '
                     f'{window:g} s periods: {periods} whole period{"s" * (periods > 1)} '
                     f'used, the last {unused:.6g} s not')
-    return '\n'.join([head, design_text(b, runs, target, periods=periods), *tail])
+    if not (math.isfinite(bandwidth) and bandwidth > 0):
+        raise ConfigError(f'design: --bandwidth {bandwidth!r}: expected a positive number of '
+                          f'rad/s')
+    if remnant_family not in wh.FAMILIES:
+        raise ConfigError(f'design: --remnant-family {remnant_family!r}: one of '
+                          f'{", ".join(wh.FAMILIES)}')
+    try:
+        wb = wh.bound(model.subject, model.stick, model.i_1, model.i_2, runs * periods,
+                      free=names, roll=model.roll, bandwidth=bandwidth, family=remnant_family)
+    except np.linalg.LinAlgError:
+        wb = None
+    if wb is None or not np.all(np.isfinite(wb.cr)):
+        all_bin = ('All-bin bound (criterion whittle): the Fisher information is singular: '
+                   'these parameters and the remnant family cannot be told apart')
+    else:
+        all_bin = design_text(wb, runs, target, periods=periods,
+                              what=f'criterion whittle: {wb.n_bins} bins to {bandwidth:g} '
+                                   f'rad/s, the {remnant_family} remnant fitted too; it '
+                                   f'holds only if the remnant is of that family')
+    return '\n'.join([head, design_text(b, runs, target, periods=periods), all_bin, *tail])

@@ -30,7 +30,8 @@ from nms_nodes.science.cramer_rao import bound, bound_error
 from nms_nodes.science.describing import estimate, stick_responses
 from nms_nodes.science.identification import (check_free, FREE_DEFAULT, fit, fit_responses,
                                               fit_warnings, SAME_J, SAME_VALUE,
-                                              START_SPREAD, with_values)
+                                              START_SPREAD)
+from nms_nodes.science import whittle as wh
 from nms_nodes.science.stability import closed_loop
 
 __all__ = ['clean_json', 'CRITERIA', 'excitation_problems', 'identify', 'label', 'LIMIT_FRACTION',
@@ -42,6 +43,9 @@ CRITERIA = {
     'spec': 'SPEC A6 J over the describing functions (each weighted by its variance)',
     'ml': 'maximum likelihood: the x_s responses to i_1 and i_2, each weighted by its '
           'variance (run scatter pooled with the neighbouring non-excited bins)',
+    'whittle': 'all-bin maximum likelihood: the exact Gaussian likelihood of x_s over every '
+               'bin of the band, the excited ones and those that hold the remnant alone, '
+               'with the remnant spectrum (std, corner) fitted beside the loop',
 }
 #: Largest fraction of the measurement in which the stick may be at a limit (or in its
 #: safe state): beyond it the loop was not the linear one the analysis fits.
@@ -348,14 +352,18 @@ def _segments(runs: list) -> list[dict]:
 
 def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
              bias_correction: bool = True, variance: str = 'auto', detrend: int = 3,
-             criterion: str = 'spec', hardware: Path | None = None) -> dict:
+             criterion: str = 'spec', hardware: Path | None = None,
+             bandwidth: float = wh.BANDWIDTH, remnant_family: str = wh.FAMILY) -> dict:
     """Identify one configuration; returns the results dictionary (JSON-ready).
 
     runs: one group of :func:`load_runs`. Each whole period of the measurement of each run
     is one repetition: they are averaged (SPEC A6 step 1) and their scatter is the
     run-to-run variance. criterion: 'spec' (SPEC A6's J over the describing functions) or
     'ml' (the likelihood of the stick responses, which reaches the Cramer-Rao bound; see
-    ``fit_responses``). The describing functions are estimated and reported either way.
+    ``fit_responses``) or 'whittle' (every bin up to ``bandwidth`` rad/s, the remnant's
+    ``remnant_family`` fitted too; started from the ml fit, and checked against it:
+    :func:`nms_nodes.science.whittle.check`).
+    The describing functions are estimated and reported either way.
     """
     if criterion not in CRITERIA:
         raise IdentificationError(f'criterion must be one of {", ".join(CRITERIA)}, got '
@@ -364,6 +372,10 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         raise IdentificationError(f'variance must be auto, runs, noise or pooled, got '
                                   f'{variance!r}')
     free = check_free(free)
+    wh.family_names(remnant_family)
+    if not (math.isfinite(bandwidth) and bandwidth > 0):
+        raise IdentificationError(f'bandwidth must be a positive number of rad/s, got '
+                                  f'{bandwidth!r}')
     t0 = time.monotonic()
     bag0, m0 = runs[0][0], runs[0][1]
     model = model_of(_get(bag0, m0, 'config', 'node_parameters'), f'{bag0}: manifest.json')
@@ -384,16 +396,24 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
     if variance == 'runs' and noise_free:
         raise IdentificationError('the runs are noise-free (remnant off): their run-to-run '
                                   'scatter is zero; use --variance noise (or auto)')
+    if criterion == 'whittle' and noise_free:
+        raise IdentificationError("criterion whittle fits the remnant's spectrum: these runs "
+                                  'are noise-free (remnant off); use --criterion ml or spec')
     df = estimate(segs, i1.k, i2.k, window, variance=variance, detrend=detrend)
     stick_no = _get(bag0, m0, 'config', 'experiment', 'stick')
     from nms_nodes.identify_hardware import subject_name
     subject, fixed, source = _subject_for(model, subject_file, stick_no, hardware,
                                           subject_name(m0))
-    sr = None
-    if criterion == 'ml':
+    sr = sp = ml = None
+    if criterion in ('ml', 'whittle'):
         sr = stick_responses(segs, i1.k, i2.k, window, detrend=detrend)
-        res = fit_responses(sr, subject, stick, free=free, roll=roll)
-    else:
+        res = ml = fit_responses(sr, subject, stick, free=free, roll=roll)
+    if criterion == 'whittle':
+        sp = wh.spectra_from_runs(segs, i1.k, i2.k, window, bandwidth=bandwidth,
+                                  detrend=detrend)
+        res = wh.fit(sp, subject, stick, free=free, start=dict(zip(ml.names, ml.values)),
+                     roll=roll, family=remnant_family)
+    elif criterion == 'spec':
         res = fit(df, subject, stick, free=free, bias_correction=bias_correction, roll=roll)
     if not res.converged:
         raise IdentificationError(f'fit did not converge: {res.message}')
@@ -406,12 +426,15 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         true_stab = closed_loop(model.subject, stick, roll).as_dict()
         if bound_error(model.subject) is None and true_stab['stable']:
             h = 1.0 / model.rate_hz
-            cr = bound(model.subject, stick, i1, i2, n_seg, free=res.names, roll=roll,
-                       h=h).cr
+
+            def cr_at(sub):
+                if criterion == 'whittle':
+                    return wh.bound(sub, stick, i1, i2, n_seg, free=free, roll=roll,
+                                    bandwidth=bandwidth, family=remnant_family).cr
+                return bound(sub, stick, i1, i2, n_seg, free=res.names, roll=roll, h=h).cr
+            cr = cr_at(model.subject)
             if res.stability.stable:  # the Fisher sd is taken there: compare like with like
-                at_fit = with_values(model.subject, dict(zip(res.names, res.values)))
-                cr_fit = bound(at_fit, stick, i1, i2, n_seg, free=res.names, roll=roll,
-                               h=h).cr
+                cr_fit = cr_at(wh.subject_at(model.subject, res.names, res.values))
 
     def cplx(h, v):
         return [{'re': float(a.real), 'im': float(a.imag), 'var': float(b)}
@@ -419,14 +442,17 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
     params = {}
     for i, name in enumerate(res.names):
         params[name] = {'value': float(res.values[i]), 'sd': float(res.sd[i])}
-        if truth is not None:
-            params[name]['true'] = float(truth[name])
+        if truth is not None:  # a model subject's remnant is SPEC A4's first-order one
+            params[name]['true'] = float(truth.get(name, wh.true_value(model.subject, name)))
         if cr is not None:  # what any unbiased estimator could do with these runs
             params[name]['cramer_rao_sd'] = float(cr[i])
         if cr_fit is not None:  # the same at the estimate, where the reported sd is taken
             params[name]['cramer_rao_sd_at_estimate'] = float(cr_fit[i])
     extra = {}
-    if sr is not None:
+    if sp is not None:
+        J_at = wh.two_input_J(sr, subject, stick, res.names, res.values, roll)
+        extra['whittle'] = whittle_summary(sp, res, ml, J_at)
+    if sr is not None and ml is res:
         extra['stick_responses'] = {
             'i_1': cplx(sr.y1, sr.var1), 'i_2': cplx(sr.y2, sr.var2),
             'model': {'i_1': cplx(res.model[0], np.zeros(len(sr.y1))),
@@ -445,6 +471,11 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
     how = (f"SPEC A4's population means (its seven stable columns) and "
            f'{len(res.starts) - 1} Latin-hypercube points within a factor {START_SPREAD:g} of '
            f'them')
+    if criterion == 'whittle':
+        how = ("the two-input ml estimate (itself from SPEC A4's population means and a Latin "
+               'hypercube around them) and the population means, the remnant from a grid of '
+               f'corners {", ".join(f"{c:g}" for c in wh.CORNER_GRID)} rad/s, its std '
+               'profiled')
     return {
         'format': 'nms-identification/1', 'software': __version__,
         'analysis': 'roll_tracking', 'bags': [str(r[0]) for r in runs], 'n_runs': len(runs),
@@ -461,6 +492,8 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         'method': {'free': list(res.names), 'bias_correction': bias_correction,
                    'variance': variance, 'variance_asked': asked, 'detrend_order': detrend,
                    'criterion': criterion, 'criterion_text': CRITERIA[criterion],
+                   **({'bandwidth_rad_s': bandwidth, 'remnant_family': remnant_family}
+                      if criterion == 'whittle' else {}),
                    'starts': {
                        'n': len(res.starts), 'reached_best': res.n_best,
                        'unstable_ends_set_aside': res.unstable_ends,
@@ -476,7 +509,8 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         'H_x': {'i_1': cplx(df.H_x1, df.var_x1), 'i_2': cplx(df.H_x2, df.var_x2)},
         'parameters': params,
         'correlation': {'names': list(res.names), 'matrix': res.corr.tolist()},
-        'warnings': fit_warnings(res) + _below_bound(res, cr_fit, criterion),
+        'warnings': (fit_warnings(res) + _below_bound(res, cr_fit, criterion)
+                     + (extra['whittle']['check']['warnings'] if sp is not None else [])),
         'notes': notes,
         'J': res.J, 'n_residuals': res.n_residuals, 'iterations': res.iterations,
         'stability': res.stability.as_dict(),
@@ -484,6 +518,22 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         **extra,
         'wall_s': time.monotonic() - t0,
     }
+
+
+def whittle_summary(sp: 'wh.Spectra', res, ml, J_ml_at_res: float) -> dict:
+    """What the all-bin fit used and found beside the loop's values: the band, x_s's
+    spectrum (the mean over repetitions of |Z - mu|^2 at each bin) against the fitted one,
+    the two-input ML estimate it started from, and :func:`~nms_nodes.science.whittle.check`."""
+    mu, S = res.model
+    per = np.mean(np.abs(sp.Z - mu) ** 2, axis=0)
+    return {'bandwidth_rad_s': float(sp.band.w[~sp.band.excited].max()),
+            'n_bins': int(len(sp.band.w)), 'n_excited': int(sp.band.excited.sum()),
+            'lowest_bin_rad_s': float(sp.band.w.min()),
+            'w_rad_s': sp.band.w.tolist(), 'excited': sp.band.excited.tolist(),
+            'periodogram': per.tolist(), 'spectrum_fit': S.tolist(),
+            'two_input_ml': {n: {'value': float(v), 'sd': float(d)}
+                             for n, v, d in zip(ml.names, ml.values, ml.sd)},
+            'check': wh.check(ml, res, J_ml_at_res)}
 
 
 def _below_bound(res, cr, criterion) -> list:
@@ -580,6 +630,27 @@ def write_report(result: dict, out: Path) -> list[Path]:
     png = out / 'bode.png'
     fig.savefig(png, dpi=120)
     plt.close(fig)
+    pngs = [png]
+    wt = result.get('whittle')
+    if wt:  # what the all-bin fit saw: x_s's spectrum bin by bin against the fitted one
+        w, ex = np.array(wt['w_rad_s']), np.array(wt['excited'])
+        per, S = np.array(wt['periodogram']), np.array(wt['spectrum_fit'])
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        ax.loglog(w[~ex], per[~ex], '.', ms=3, color='0.55', label='remnant-only bins')
+        ax.loglog(w[ex], per[ex], 'o', ms=4, mfc='none', label='excited bins (about the '
+                  'model response)')
+        ax.loglog(w, S, 'k-', lw=1.2, label='fitted S_x = |T_x|^2 S_r')
+        ax.set_xlabel('frequency (rad/s)')
+        ax.set_ylabel('x_s spectrum (rad^2 per rad/s, two-sided)')
+        reps = result['measurement']['repetitions']
+        ax.set_title(f'{label(result)}: x_s spectrum, mean over {reps} repetitions; '
+                     f'{wt["check"]["verdict"].split(":")[0]}', fontsize=8)
+        ax.grid(True, which='both', alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        pngs.append(out / 'spectrum.png')
+        fig.savefig(pngs[-1], dpi=120)
+        plt.close(fig)
     rows = []
     for n, p in result['parameters'].items():
         true = p.get('true')
@@ -610,6 +681,8 @@ def write_report(result: dict, out: Path) -> list[Path]:
     md += ['', loop.replace(verdict, f'**{verdict}**', 1), '']
     md += [f'- {k}: {v}' for k, v in items]
     md += ['', '![Bode plots](bode.png)', '']
+    if wt:
+        md += ['![x_s spectrum](spectrum.png)', '']
     (out / 'summary.md').write_text('\n'.join(md))
     tr = ''.join('<tr>' + ''.join(f'<td>{html.escape(c)}</td>' for c in r) + '</tr>'
                  for r in rows)
@@ -621,8 +694,9 @@ def write_report(result: dict, out: Path) -> list[Path]:
         f'<tr><th>parameter</th><th>estimate</th><th>sd</th><th>true</th>'
         f'<th>(est-true)/sd</th><th>Cramer-Rao sd</th></tr>{tr}</table>'
         f'<p>{html.escape(loop)}</p><ul>{li}</ul>'
-        f'<p><img src="bode.png" width="900"></p>')
-    return [png, out / 'summary.md', out / 'summary.html']
+        f'<p><img src="bode.png" width="900"></p>'
+        + ('<p><img src="spectrum.png" width="800"></p>' if wt else ''))
+    return [*pngs, out / 'summary.md', out / 'summary.html']
 
 
 def _writable(path: Path, what: str) -> Path:
@@ -649,7 +723,8 @@ def clean_json(obj):
 def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | None = None,
                  free=FREE_DEFAULT, subject_file=None, bias_correction=True,
                  variance='auto', criterion='spec', echo=print,
-                 hardware: Path | None = None) -> list[dict]:
+                 hardware: Path | None = None, bandwidth: float = wh.BANDWIDTH,
+                 remnant_family: str = wh.FAMILY) -> list[dict]:
     """``nms identify roll-tracking``: every configuration among ``paths``, each printed
     with :func:`summary_text`; results.json holds one result (or a list of them)."""
     out = _writable(out, '--out')
@@ -669,7 +744,8 @@ def run_identify(paths, out: Path, *, report: Path | None = None, table: Path | 
     for runs in groups.values():
         res = identify(runs, free=free, subject_file=subject_file,
                        bias_correction=bias_correction, variance=variance,
-                       criterion=criterion, hardware=hardware)
+                       criterion=criterion, hardware=hardware, bandwidth=bandwidth,
+                       remnant_family=remnant_family)
         res['skipped'] = skipped  # left out of every configuration, with the reason
         results.append(res)
     for sk in skipped:
@@ -729,17 +805,27 @@ def summary_text(res: dict) -> str:
              f'  fixed (hardware) values: {_hardware_text(res)}',
              f'  {_starts_text(res)}']
     has_cr = any('cramer_rao_sd' in p for p in res['parameters'].values())
-    lines.append(f'  {"param":8s} {"estimate":>10s} {"sd":>9s} {"true":>9s} {"z":>6s}'
+    nw = max(8, *(len(n) for n in res['parameters']))
+    lines.append(f'  {"param":{nw}s} {"estimate":>10s} {"sd":>9s} {"true":>9s} {"z":>6s}'
                  + (f' {"CR sd":>9s}' if has_cr else ''))
     for n, p in res['parameters'].items():
         t = p.get('true')
-        lines.append(f'  {n:8s} {p["value"]:10.4f} {p["sd"]:9.3g} '
+        lines.append(f'  {n:{nw}s} {p["value"]:10.4f} {p["sd"]:9.3g} '
                      + (f'{t:9.4f} {_z(p["value"], t, p["sd"], "{:+6.2f}"):>6s}'
                         if t is not None else '')
                      + (f' {p["cramer_rao_sd"]:9.4f}' if 'cramer_rao_sd' in p else ''))
     if has_cr:
         lines.append('  CR sd: the Cramer-Rao bound at the true values for these runs (the '
                      'least sd any unbiased estimator can have)')
+    wt = res.get('whittle')
+    if wt:
+        lines.append(f'  band: {wt["n_bins"]} bins of x_s from {wt["lowest_bin_rad_s"]:.2f} to '
+                     f'{wt["bandwidth_rad_s"]:.2f} rad/s ({wt["n_excited"]} excited, the rest '
+                     f'the remnant alone)')
+        lines.append('  two-input ml (the start): ' + ', '.join(
+            f'{n} {p["value"]:.4g} ({p["sd"]:.2g})' for n, p in wt['two_input_ml'].items()))
+        if wt['check']['agree']:  # a disagreement is a warning, printed below
+            lines.append(f'  check: {wt["check"]["verdict"]}')
     lines += [f'  note: {n}' for n in res.get('notes', [])]
     lines += [f'  warning: {w}' for w in res.get('warnings', [])]
     return '\n'.join(lines)

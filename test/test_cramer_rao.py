@@ -161,7 +161,8 @@ def test_design_with_one_free_parameter_or_a_zero_value():
     has no relative precision: both print (were an argmax of nothing, a division by 0)."""
     res = _nms('design', 'roll-tracking', '--free', 'K_p')
     assert res.returncode == 0, res.stderr
-    assert 'strongest correlation' not in res.stdout and 'K_p' in res.stdout
+    two_input = res.stdout.split('criterion whittle')[0]  # the all-bin table has the remnant's
+    assert 'strongest correlation' not in two_input and 'K_p' in two_input
     res = _nms('design', 'roll-tracking', '--free', 'tau_pL,K_p', '--set', 'subject=subject4')
     assert res.returncode == 0, res.stderr
     row = [ln for ln in res.stdout.splitlines() if ln.split()[:1] == ['tau_pL']][0]

@@ -18,15 +18,18 @@ from nms_nodes.identify import model_of
 from nms_nodes.science import params as P
 from nms_nodes.science.cramer_rao import bound
 from nms_nodes.science.identification import FITTABLE
+from nms_nodes.science import whittle as wh
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
 EXPERIMENT = config_dir() / 'experiments' / 'roll_tracking.yaml'
 
 
-def cr_sd(text: str) -> np.ndarray:
-    """The CR sd column of design's table, in its order."""
-    return np.array([float(ln.split()[2]) for ln in text.splitlines()
-                     if ln.split() and ln.split()[0] in FITTABLE])
+def cr_sd(text: str, table: int = 0) -> np.ndarray:
+    """The CR sd column of design's table (0: the two-input bound, 1: the all-bin one), in
+    its order."""
+    part = text.split('Cramer-Rao bound for')[table + 1]
+    return np.array([float(ln.split()[2]) for ln in part.splitlines()
+                     if ln.split() and ln.split()[0] in FITTABLE + wh.FAMILIES['lowpass']])
 
 
 def assert_printed(text: str, exact) -> None:
@@ -205,3 +208,22 @@ def test_design_bound_is_spec_s_default():
     stick = P.StickParams.from_table(1)
     b = bound(subj, stick, spec_i1(stick.lever), spec_i2(), 8, h=1 / 500.0)
     assert_printed(design_roll_tracking(), b.cr)
+
+
+def test_design_prints_the_all_bin_bound_beside_the_two_input_one():
+    """The second table is the all-bin bound (criterion whittle) of the same experiment:
+    the loop's parameters and the remnant family's, as whittle.bound gives them for
+    runs x periods, at the bandwidth and family asked for."""
+    exp = load_experiment(EXPERIMENT, [])
+    m = model_of(node_parameters(exp))
+    for family, bw in (('lowpass', 20.0), ('first-order', 10.0)):
+        text = design_roll_tracking(EXPERIMENT, [], bandwidth=bw, remnant_family=family)
+        b = wh.bound(m.subject, m.stick, m.i_1, m.i_2, 8, roll=m.roll, bandwidth=bw,
+                     family=family)
+        assert f'{b.n_bins} bins to {bw:g} rad/s, the {family} remnant' in text
+        assert_allclose(cr_sd(text, 1), b.cr, rtol=0, atol=5.01e-5)
+        assert np.all(cr_sd(text, 1)[:5] <= cr_sd(text, 0) + 1e-4)
+    with pytest.raises(ConfigError, match='--remnant-family'):
+        design_roll_tracking(EXPERIMENT, [], remnant_family='pink')
+    with pytest.raises(ConfigError, match='--bandwidth'):
+        design_roll_tracking(EXPERIMENT, [], bandwidth=0.0)

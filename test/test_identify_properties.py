@@ -5,10 +5,11 @@ Settings drawn: runs 1-3, remnant on or off, a measurement of 0.5, 1, 1.5 or 2 m
 periods, either disturbance off, a run-in of 0.2 s (the start-up transient fills the
 window) or 10 s, the criterion and the variance. The runs are written from the in-process
 reference simulation (helpers_bags) with a quarter-length multisine window (20.48 s,
-SPEC's bins over 4: see helpers_bags.QUARTER_WINDOW_S) so that two periods and a long
-run-in stay cheap; each configuration and seed is simulated once per session (at most 12
-simulations of 51 s, ~3 s each) and every shorter run is cut from it. The corner cases
-are given as examples; hypothesis adds 9 draws (derandomised: the same ones in CI).
+SPEC's bins over 4: see helpers_bags.QUARTER_WINDOW_S; criterion whittle then has 35
+remnant-only bins) so that two periods and a long run-in stay cheap; each configuration
+and seed is simulated once per session (at most 12 simulations of 51 s, ~3 s each) and
+every shorter run is cut from it. The corner cases are given as examples; hypothesis adds
+9 draws (derandomised: the same ones in CI).
 """
 
 import contextlib
@@ -50,7 +51,7 @@ def _check_results(r: dict) -> None:
 @given(runs=st.integers(1, 3), remnant=st.booleans(),
        periods=st.sampled_from([0.5, 1.0, 1.5, 2.0]),
        off=st.sampled_from([None, 'disturbance_i1', 'disturbance_i2']),
-       run_in=st.sampled_from(RUN_IN), criterion=st.sampled_from(['spec', 'ml']),
+       run_in=st.sampled_from(RUN_IN), criterion=st.sampled_from(['spec', 'ml', 'whittle']),
        variance=st.sampled_from(['auto', 'runs', 'noise', 'pooled']))
 @example(runs=1, remnant=False, periods=1.0, off=None, run_in=10.0, criterion='spec',
          variance='auto')
@@ -64,6 +65,10 @@ def _check_results(r: dict) -> None:
          variance='auto')
 @example(runs=1, remnant=True, periods=0.5, off=None, run_in=10.0, criterion='spec',
          variance='auto')
+@example(runs=1, remnant=True, periods=1.0, off=None, run_in=0.2, criterion='whittle',
+         variance='auto')
+@example(runs=2, remnant=False, periods=1.0, off=None, run_in=10.0, criterion='whittle',
+         variance='auto')
 @example(runs=2, remnant=True, periods=1.5, off='disturbance_i1', run_in=0.2,
          criterion='spec', variance='pooled')
 def test_identify_succeeds_or_fails_in_one_line(runs, remnant, periods, off, run_in,
@@ -74,6 +79,7 @@ def test_identify_succeeds_or_fails_in_one_line(runs, remnant, periods, off, run
         sets.append(f'{off}=false')
     whole = int(periods)
     expect = ('off' if off else 'too short' if whole < 1
+              else 'noise-free' if criterion == 'whittle' and not remnant
               else 'run-to-run' if variance == 'runs' and (runs * whole < 2 or not remnant)
               else None)
     with tempfile.TemporaryDirectory() as d:

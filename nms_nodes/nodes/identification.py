@@ -34,7 +34,12 @@ class IdentificationNode(Node):
             'free': (ParameterType.PARAMETER_STRING_ARRAY,
                      ['K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f'], 'free parameters'),
             'criterion': (ParameterType.PARAMETER_STRING, 'spec', 'fit criterion: spec (SPEC '
-                          "A6's J) or ml (likelihood of the stick responses)"),
+                          "A6's J), ml (likelihood of the stick responses) or whittle "
+                          '(all-bin likelihood, the remnant fitted too)'),
+            'bandwidth': (ParameterType.PARAMETER_DOUBLE, 20.0, 'whittle: top of the band '
+                          'of remnant-only bins, rad/s'),
+            'remnant_family': (ParameterType.PARAMETER_STRING, 'lowpass', 'whittle: the '
+                               'remnant spectrum fitted, lowpass or first-order'),
             'variance': (ParameterType.PARAMETER_STRING, 'auto', 'variance of the estimates: '
                          'auto, runs, noise or pooled (as nms identify --variance)'),
             'subject': (ParameterType.PARAMETER_STRING, '', 'subject YAML with the fixed '
@@ -59,12 +64,14 @@ class IdentificationNode(Node):
         from nms_nodes.identify import clean_json, run_identify
         p = {k: self.get_parameter(k).value
              for k in ('bags', 'out', 'free', 'criterion', 'variance', 'subject',
-                       'bias_correction', 'keep_alive')}
+                       'bias_correction', 'keep_alive', 'bandwidth', 'remnant_family')}
         try:
             results = run_identify(list(p['bags']), p['out'], free=tuple(p['free']),
                                    criterion=p['criterion'], variance=p['variance'],
                                    subject_file=p['subject'] or None,
                                    bias_correction=p['bias_correction'],
+                                   bandwidth=p['bandwidth'],
+                                   remnant_family=p['remnant_family'],
                                    echo=lambda s: self.get_logger().info(s))
             body = results[0] if len(results) == 1 else results
         except Exception as exc:  # reported as one line, like the CLI

@@ -228,22 +228,26 @@ def p_within(b: Bound, target: float) -> np.ndarray:
     return 2 * norm.cdf(target * np.abs(b.values) / b.cr) - 1
 
 
-def design_text(b: Bound, n_runs: int, target: float = 0.15, periods: int = 1) -> str:
+def design_text(b: Bound, n_runs: int, target: float = 0.15, periods: int = 1,
+                what: str = 'the ML criterion reaches it') -> str:
     """The bound as an experiment-design table (``nms design``); ``b`` is the bound for
-    ``n_runs`` runs of ``periods`` averaged multisine periods each, and the runs needed are
-    runs of as many periods."""
+    ``n_runs`` runs of ``periods`` averaged multisine periods each (or a
+    :class:`~nms_nodes.science.whittle.WhittleBound`, ``what`` saying whose it is), and the
+    runs needed are runs of as many periods."""
     need = runs_needed(b, n_runs, target)
     each = f' of {periods} periods each' if periods > 1 else ''
     lines = [f'Cramer-Rao bound for {n_runs} runs{each} (the least sd any unbiased estimator '
-             f'can have; the ML criterion reaches it):',
+             f'can have; {what}):',
              f'  {"param":8s} {"value":>9s} {"CR sd":>9s} {"sd %":>7s} '
              f'{f"P(within {100 * target:g} %)":>18s} {"runs for 95 %":>14s}']
+    nw = max(8, *(len(n) for n in b.names))
+    lines[-1] = lines[-1].replace(f'{"param":8s}', f'{"param":{nw}s}')
     for n, v, sd, p, k in zip(b.names, b.values, b.cr, p_within(b, target), need):
         if v == 0:  # no relative precision of a value that is zero
-            lines.append(f'  {n:8s} {v:9.4f} {sd:9.4f} {"n/a":>7s} {"n/a":>18s} '
+            lines.append(f'  {n:{nw}s} {v:9.4f} {sd:9.4f} {"n/a":>7s} {"n/a":>18s} '
                          f'{"n/a":>14s}')
             continue
-        lines.append(f'  {n:8s} {v:9.4f} {sd:9.4f} {100 * sd / abs(v):6.1f}% {p:18.2f} '
+        lines.append(f'  {n:{nw}s} {v:9.4f} {sd:9.4f} {100 * sd / abs(v):6.1f}% {p:18.2f} '
                      f'{k:14d}')
     if len(b.names) > 1:
         i, j = np.triu_indices(len(b.names), 1)
