@@ -34,6 +34,10 @@ if [ "${1:-}" != "--no-run" ]; then
     --out "$out/roll_tracking/results.json" --report "$out/roll_tracking/report"
   .venv/bin/nms identify roll-tracking "$out/roll_tracking" --hardware "$out/hardware/results.json" \
     --out "$out/roll_tracking/results_ml.json" --criterion ml --report "$out/roll_tracking/report_ml"
+  .venv/bin/nms identify roll-tracking "$out/roll_tracking" --hardware "$out/hardware/results.json" \
+    --out "$out/roll_tracking/results_whittle.json" --criterion whittle \
+    --report "$out/roll_tracking/report_whittle"
   echo "hardware: $out/hardware/results.json, table2.csv, report/  roll tracking:" \
-       "$out/roll_tracking/results.json (SPEC's J), results_ml.json (ML), report/summary.html"
+       "$out/roll_tracking/results.json (SPEC's J), results_ml.json (ML)," \
+       "results_whittle.json (all-bin ML), report/summary.html"
 fi

@@ -31,15 +31,8 @@ from nms_nodes.science.identification import fit_responses, FREE_DEFAULT
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
 N0, N = 7500, 40960
-# two subjects unlike SPEC's (every free parameter outside the table's range), as in
-# test/test_identification.py
-UNLIKE_HW = dict(I_a=0.07, B_m=0.4, K_pec=6.0, B_c=9.0, K_e=30.0, K_c=300.0)
-UNLIKE = {
-    'made-up-high': dict(K_p=1.3, dt_p=0.18, K_n=7.0, tau_nL=0.1, tau_nI=0.6, dt_n=0.02,
-                         K_f=1.2, tau_fL=0.1, tau_fI=0.4, tau_pL=0.0, tau_pI=0.0),
-    'made-up-low': dict(K_p=0.15, dt_p=0.34, K_n=0.8, tau_nL=0.1, tau_nI=0.04, dt_n=0.02,
-                        K_f=9.0, tau_fL=0.1, tau_fI=0.4, tau_pL=0.0, tau_pI=0.0),
-}
+# two subjects unlike SPEC's (every free parameter outside the table's range)
+UNLIKE = {'made-up-high': P.UNLIKE['high gains'], 'made-up-low': P.UNLIKE['low gains']}
 STABLE = [k for k in sorted(P.SOFTWARE) if k not in P.UNSTABLE_COLUMNS]
 
 
@@ -47,7 +40,7 @@ def subject_of(name: str, **kw) -> P.Subject:
     """'S,ST' (SPEC column) or 'made-up-high,ST'; kw: subject values to change."""
     who, _ = name.rsplit(',', 1)
     if who in UNLIKE:
-        values = dict(UNLIKE_HW, **UNLIKE[who])
+        values = dict(P.UNLIKE_HW, **UNLIKE[who])
     else:
         s, st = (int(v) for v in name.split(','))
         values = dict(P.HARDWARE[s], **P.SOFTWARE[(s, st)])

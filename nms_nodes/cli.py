@@ -295,8 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument('--bandwidth', type=float, default=20.0, metavar='RAD_S',
                     help='the all-bin bound (criterion whittle): top of the band of '
                     'remnant-only bins (default 20 rad/s)')
-    gr.add_argument('--remnant-family', choices=('lowpass', 'first-order'),
-                    default='lowpass',
+    gr.add_argument('--remnant-family', choices=('first-order', 'lowpass'),
+                    default='first-order',
                     help='the all-bin bound: the remnant family estimated beside the loop '
                     '(as nms identify roll-tracking --remnant-family)')
     gr.add_argument('--target', default='15%',
@@ -339,11 +339,11 @@ def build_parser() -> argparse.ArgumentParser:
                     'against ml)')
     rt.add_argument('--bandwidth', type=float, default=20.0, metavar='RAD_S',
                     help='whittle: top of the band of remnant-only bins (default 20 rad/s)')
-    rt.add_argument('--remnant-family', choices=('lowpass', 'first-order'),
-                    default='lowpass',
-                    help='whittle: the remnant spectrum fitted beside the loop: lowpass '
-                    '(std, corner and roll-off order; default) or first-order (SPEC A4: '
-                    'the order held at 1, tighter if it is right)')
+    rt.add_argument('--remnant-family', choices=('first-order', 'lowpass'),
+                    default='first-order',
+                    help='whittle: the remnant spectrum fitted beside the loop: first-order '
+                    "(SPEC A4's low-pass: std and corner; default) or lowpass (its roll-off "
+                    'order fitted too: robust to a steeper remnant, less precise)')
     rt.add_argument('--no-bias-correction', action='store_true',
                     help='compare with the closed form itself, not as seen by the estimator')
     rt.add_argument('--hardware', metavar='HW_RESULTS.json',

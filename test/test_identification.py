@@ -66,13 +66,7 @@ def _df_from_model(subj, stick, rel_sd=0.01):
 STABLE = [k for k in sorted(P.SOFTWARE) if k not in P.UNSTABLE_COLUMNS]
 #: Made-up subjects: hardware unlike any of SPEC's, and software values outside the range
 #: of SPEC A4's table (above its largest or below its smallest), stable on every stick.
-MADE_UP_HW = dict(I_a=0.07, B_m=0.4, K_pec=6.0, B_c=9.0, K_e=30.0, K_c=300.0)
-MADE_UP = {
-    'high gains': dict(K_p=1.3, dt_p=0.18, K_n=7.0, tau_nL=0.1, tau_nI=0.6, dt_n=0.02,
-                       K_f=1.2, tau_fL=0.1, tau_fI=0.4, tau_pL=0.0, tau_pI=0.0),
-    'low gains': dict(K_p=0.15, dt_p=0.34, K_n=0.8, tau_nL=0.1, tau_nI=0.04, dt_n=0.02,
-                      K_f=9.0, tau_fL=0.1, tau_fI=0.4, tau_pL=0.0, tau_pI=0.0),
-}
+MADE_UP_HW, MADE_UP = P.UNLIKE_HW, P.UNLIKE
 
 
 @pytest.mark.parametrize('key', STABLE, ids=[f'S{s}st{st}' for s, st in STABLE])

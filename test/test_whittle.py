@@ -15,14 +15,13 @@ from nms_nodes.science.cramer_rao import bound, remnant_to_signals
 from nms_nodes.science.identification import fit_responses, FREE_DEFAULT, START
 from nms_nodes.science.multisine import spec_i1, spec_i2
 
-from test_identification import MADE_UP, MADE_UP_HW
 
 N0, N = 7500, 40960
 
 
 def subject(key, **kw):
-    if key in MADE_UP:
-        return P.subject_from_values(key, dict(MADE_UP_HW, **MADE_UP[key], **kw))
+    if key in P.UNLIKE:
+        return P.subject_from_values(key, dict(P.UNLIKE_HW, **P.UNLIKE[key], **kw))
     return P.subject_from_values('s', dict(P.HARDWARE[key[0]], **P.SOFTWARE[key], **kw))
 
 
@@ -85,7 +84,7 @@ def test_the_all_bin_bound_adds_to_the_two_input_bound_where_the_remnant_carries
     subj, stick, i1, i2 = setup(key, stick_no)
     two = bound(subj, stick, i1, i2, 8).cr
     b = wh.bound(subj, stick, i1, i2, 8)
-    assert b.names == FREE_DEFAULT + wh.FAMILIES['lowpass']
+    assert b.names == FREE_DEFAULT + wh.FAMILIES['first-order'] == FREE_DEFAULT + wh.REMNANT
     assert np.all(b.cr[:5] <= two * (1 + 1e-6))
     for n in ('K_n', 'tau_nI'):
         i = FREE_DEFAULT.index(n)
@@ -104,7 +103,8 @@ def test_the_all_bin_bound_adds_to_the_two_input_bound_where_the_remnant_carries
 def test_the_fit_recovers_a_subject_from_starts_that_are_no_subject_s(key, stick_no):
     """Data as the likelihood sees them (8 runs, fixed seed), fitted from SPEC A4's
     population means (no start from the truth) with the remnant from the corner grid: every
-    parameter within 3 sd of the bound, the reported sd within 30 % of the bound."""
+    parameter within 3.5 sd of the bound (28 values at the bound's law: all within 3.5 sd
+    with probability 0.99), the reported sd near the bound at the estimate."""
     subj, stick, i1, i2 = setup(key, stick_no)
     b = wh.bound(subj, stick, i1, i2, 8)
     sp = wh.synthetic_spectra(subj, stick, i1, i2, 8, np.random.default_rng(7))
@@ -112,9 +112,11 @@ def test_the_fit_recovers_a_subject_from_starts_that_are_no_subject_s(key, stick
     assert res.converged and res.stability.stable
     assert res.starts[0][0][:5] == tuple(START[n] for n in FREE_DEFAULT)
     z = (res.values - b.values) / b.cr
-    assert np.all(np.abs(z) < 3), dict(zip(res.names, z.round(2)))
-    at_fit = wh.bound(res.subject, stick, i1, i2, 8)  # the bound there (order 1, not the fit's)
-    assert_allclose(res.sd[:5], at_fit.cr[:5], rtol=0.15)
+    assert np.all(np.abs(z) < 3.5), dict(zip(res.names, z.round(2)))
+    # the bound there (its excited bins above the band with the estimate's own spread, the
+    # data's with the truth's: within 25 %)
+    at_fit = wh.bound(res.subject, stick, i1, i2, 8)
+    assert_allclose(res.sd[:5], at_fit.cr[:5], rtol=0.25)
     mu, S = res.model
     assert mu.shape == S.shape == (b.n_bins,)
 
@@ -183,7 +185,8 @@ def test_the_bound_refuses_noise_it_does_not_cover():
 def test_nms_identify_whittle_on_bags_of_a_model_subject_and_of_a_person(tmp_path, capsys):
     """``nms identify roll-tracking --criterion whittle`` end to end: four runs of the
     shipped experiment (subject 3, stick 1) written as bags; every parameter within 3 of
-    its Cramer-Rao sd of the truth (the remnant's order against SPEC A4's 1), the band,
+    its Cramer-Rao sd of the truth (with the lowpass family, the remnant's order against
+    SPEC A4's 1 too), the band,
     the spectra, the two-input start and the check in results.json and the printout, the
     spectrum in the report. The same bags as a person's session (their manifest says so):
     the same estimates, labelled by participant, with no truth."""
@@ -198,11 +201,18 @@ def test_nms_identify_whittle_on_bags_of_a_model_subject_and_of_a_person(tmp_pat
     printed = capsys.readouterr()
     assert code == 0, printed.err
     r = json.loads(out.read_text())
-    assert r['method']['criterion'] == 'whittle' and r['method']['remnant_family'] == 'lowpass'
-    assert list(r['parameters']) == list(FREE_DEFAULT + wh.FAMILIES['lowpass'])
+    assert r['method']['criterion'] == 'whittle'
+    assert r['method']['remnant_family'] == 'first-order'
+    assert list(r['parameters']) == list(FREE_DEFAULT + wh.FAMILIES['first-order'])
     for n, p in r['parameters'].items():
         assert abs(p['value'] - p['true']) < 3 * p['cramer_rao_sd'], (n, p)
-    assert r['parameters']['remnant_order']['true'] == 1.0
+    # the lowpass family: the roll-off order too, its truth SPEC A4's 1
+    lp = tmp_path / 'lp.json'
+    assert main(['identify', 'roll-tracking', str(tmp_path / 'runs'), '--out', str(lp),
+                 '--criterion', 'whittle', '--remnant-family', 'lowpass']) == 0
+    order = json.loads(lp.read_text())['parameters']['remnant_order']
+    assert order['true'] == 1.0 and abs(order['value'] - 1.0) < 3 * order['cramer_rao_sd']
+    capsys.readouterr()
     wt = r['whittle']
     assert wt['n_bins'] == 267 and wt['n_excited'] == 30
     assert len(wt['periodogram']) == len(wt['spectrum_fit']) == len(wt['w_rad_s']) == 267

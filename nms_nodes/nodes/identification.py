@@ -38,8 +38,8 @@ class IdentificationNode(Node):
                           '(all-bin likelihood, the remnant fitted too)'),
             'bandwidth': (ParameterType.PARAMETER_DOUBLE, 20.0, 'whittle: top of the band '
                           'of remnant-only bins, rad/s'),
-            'remnant_family': (ParameterType.PARAMETER_STRING, 'lowpass', 'whittle: the '
-                               'remnant spectrum fitted, lowpass or first-order'),
+            'remnant_family': (ParameterType.PARAMETER_STRING, 'first-order', 'whittle: the '
+                               'remnant spectrum fitted, first-order or lowpass'),
             'variance': (ParameterType.PARAMETER_STRING, 'auto', 'variance of the estimates: '
                          'auto, runs, noise or pooled (as nms identify --variance)'),
             'subject': (ParameterType.PARAMETER_STRING, '', 'subject YAML with the fixed '

@@ -24,9 +24,10 @@ from nms_nodes.science.params import (RollParams, SOFTWARE, StickParams, Subject
                                       UNSTABLE_COLUMNS)
 from nms_nodes.science.stability import closed_loop, Stability
 
-__all__ = ['bounds', 'check_free', 'Fit', 'fit', 'fit_responses', 'fit_warnings', 'FITTABLE',
-           'FREE_DEFAULT', 'model_df', 'N_LHS', 'population_means', 'response_sets', 'SAME_J',
-           'SAME_VALUE', 'START', 'start_points', 'START_SEED', 'START_SPREAD', 'with_values']
+__all__ = ['bounds', 'check_free', 'covariance', 'Fit', 'fit', 'fit_responses', 'fit_warnings',
+           'FITTABLE', 'FREE_DEFAULT', 'model_df', 'N_LHS', 'population_means', 'response_sets',
+           'SAME_J', 'SAME_VALUE', 'START', 'start_points', 'START_SEED', 'START_SPREAD',
+           'with_values']
 
 FREE_DEFAULT = ('K_p', 'dt_p', 'K_n', 'tau_nI', 'K_f')
 FITTABLE = ('K_p', 'tau_pL', 'tau_pI', 'dt_p', 'K_n', 'tau_nL', 'tau_nI', 'dt_n', 'K_f',
@@ -168,6 +169,23 @@ def start_points(free, start: dict | None = None) -> np.ndarray:
     return np.exp(np.clip(xs, lo + 1e-9, hi - 1e-9))
 
 
+def covariance(fisher: np.ndarray, scale=None) -> tuple:
+    """(covariance, sd, correlation) from a Fisher information (``scale``: the parameters,
+    when the information is in their logarithms); IdentificationError where it is
+    singular."""
+    try:
+        cov = np.linalg.inv(fisher)
+    except np.linalg.LinAlgError:
+        raise IdentificationError('parameters are not identifiable from these data '
+                                  '(singular Fisher information)') from None
+    if scale is not None:
+        cov = cov * np.outer(scale, scale)
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    with np.errstate(invalid='ignore', divide='ignore'):
+        corr = cov / np.outer(sd, sd)
+    return cov, sd, corr
+
+
 def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, roll) -> Fit:
     """Multi-start trust-region Gauss-Newton of ``model(theta)`` against complex ``data``,
     each weighted by ``wts`` (parameters in log space); sd and correlations from the Fisher
@@ -209,15 +227,7 @@ def _minimise(data, wts, model, parts, free, start, max_nfev, subject, stick, ro
                  for x0, s in zip(starts, sols))
     # Fisher information in the natural parameters: d r / d theta = (d r / d x) / theta
     Jac = sol.jac / theta[None, :]
-    fisher = Jac.T @ Jac
-    try:
-        cov = np.linalg.inv(fisher)
-    except np.linalg.LinAlgError:
-        raise IdentificationError('parameters are not identifiable from these data '
-                                  '(singular Fisher information)')
-    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    with np.errstate(invalid='ignore', divide='ignore'):
-        corr = cov / np.outer(sd, sd)
+    _, sd, corr = covariance(Jac.T @ Jac)
     subj = with_values(subject, dict(zip(free, theta)))
     J = float(np.sum(sol.fun ** 2) / 2.0)  # |.|^2 / var, both parts
     return Fit(free, theta, sd, corr, J, sol.fun.size, int(sol.nfev), bool(sol.success),

@@ -12,7 +12,7 @@ import math
 __all__ = ['ArmParams', 'check_subject_values', 'ControllerParams', 'HARDWARE', 'LEVER_M',
            'PilotParams', 'RATE_HZ', 'REMNANT_KEYS', 'RollParams', 'SOFTWARE', 'STICK_NAMES',
            'StickParams', 'STICKS', 'Subject', 'subject_from_values', 'SUBJECT_KEYS',
-           'UNSTABLE_COLUMNS']
+           'UNSTABLE_COLUMNS', 'UNLIKE', 'UNLIKE_HW']
 
 #: Servo and simulation rate (SPEC A1).
 RATE_HZ = 500.0
@@ -200,3 +200,14 @@ SOFTWARE = {key: dict(zip(_SW_KEYS, vals), tau_pL=0.0, tau_pI=0.0)
             for key, vals in _SW_TABLE.items()}
 #: SPEC A4: these two columns give an unstable closed loop (kept as stability-check cases).
 UNSTABLE_COLUMNS = ((2, 3), (3, 2))
+
+#: Two subjects unlike SPEC A4's (every default free parameter outside the table's range),
+#: on the arm UNLIKE_HW: what an identification must find from starts that are no
+#: subject's (tests and benches).
+UNLIKE_HW = dict(I_a=0.07, B_m=0.4, K_pec=6.0, B_c=9.0, K_e=30.0, K_c=300.0)
+UNLIKE = {
+    'high gains': dict(K_p=1.3, dt_p=0.18, K_n=7.0, tau_nL=0.1, tau_nI=0.6, dt_n=0.02,
+                       K_f=1.2, tau_fL=0.1, tau_fI=0.4, tau_pL=0.0, tau_pI=0.0),
+    'low gains': dict(K_p=0.15, dt_p=0.34, K_n=0.8, tau_nL=0.1, tau_nI=0.04, dt_n=0.02,
+                      K_f=9.0, tau_fL=0.1, tau_fI=0.4, tau_pL=0.0, tau_pI=0.0),
+}

@@ -22,7 +22,11 @@ T_x's.
 
 The likelihood is the exact Gaussian (Whittle) one over the bins of a band: the excited
 bins of both disturbances (their mean the closed-form response times the disturbance, their
-spread S_x) and every other bin from ``k_lo`` up to ``bandwidth`` (mean zero). Each
+spread S_x) and every other bin from ``k_lo`` up to ``bandwidth`` (mean zero). Excited bins
+above the bandwidth enter by their mean alone, their spread the data's (the two-input ML's
+variance): there the remnant, not periodic in the window, leaks through the rectangular
+window by more than S_x itself (+50 % at 30-40 rad/s), and a model spread would read that
+leakage as loop dynamics. Each
 repetition r (a whole period of a run) gives at bin k a coefficient Z_rk, scaled so that a
 stationary signal's E|Z|^2 is its two-sided spectrum (rad^2 per rad/s); they are
 independent circular Gaussians across bins and repetitions, so
@@ -47,9 +51,9 @@ import numpy as np
 from nms_nodes.errors import IdentificationError
 from nms_nodes.science.closed_form import responses
 from nms_nodes.science.cramer_rao import remnant_to_signals
-from nms_nodes.science.describing import remove_drift, StickResponses
-from nms_nodes.science.identification import (bounds, Fit, FREE_DEFAULT, SAME_J, SAME_VALUE,
-                                              START, with_values)
+from nms_nodes.science.describing import remove_drift, stick_responses, StickResponses
+from nms_nodes.science.identification import (bounds, covariance, Fit, FREE_DEFAULT, SAME_J,
+                                              SAME_VALUE, START, with_values)
 from nms_nodes.science.multisine import Multisine
 from nms_nodes.science.params import RollParams, StickParams, Subject
 from nms_nodes.science.stability import closed_loop
@@ -60,14 +64,16 @@ __all__ = ['BANDWIDTH', 'Band', 'band_bins', 'bound', 'check', 'CHECK_P',
            'spectra_from_runs', 'stick_responses_of', 'subject_at', 'synthetic_spectra',
            'two_input_J', 'WhittleBound']
 
-#: The remnant families and their parameters [choice]. 'lowpass' (default): std, corner and
-#: roll-off order n of S_r ~ 1 / (1 + (w / corner)^2)^n, which holds SPEC A4's first-order
-#: low-pass (n = 1) and steeper ones; the free order costs K_f's bound 0-27 % on the shipped
-#: and unlike subjects and keeps a second-order remnant from reading as loop dynamics.
-#: 'first-order': n held at 1 (SPEC A4's own model), the tightest bound when it is right.
+#: The remnant families and their parameters [choice]. 'first-order' (default): SPEC A4's
+#: own model, a first-order low-pass of std and corner; the estimator reaches its bound
+#: (spread / bound <= 1.18 over the shipped and unlike subjects, bench/whittle.py).
+#: 'lowpass': std, corner and roll-off order n of S_r ~ 1 / (1 + (w / corner)^2)^n, which
+#: holds the first-order low-pass (n = 1) and steeper ones: a second-order remnant no longer
+#: reads as loop dynamics, at a cost: K_f's bound grows 0-27 %, and the corner-order ridge
+#: makes the estimator spread 1.1-2.5 times its bound at 8 runs (docs/methods.md).
 FAMILIES = {'lowpass': ('remnant_std', 'remnant_corner', 'remnant_order'),
             'first-order': ('remnant_std', 'remnant_corner')}
-FAMILY = 'lowpass'
+FAMILY = 'first-order'
 REMNANT = FAMILIES[FAMILY]
 #: SPEC A4's remnant (a model subject's): a first-order low-pass.
 SPEC_ORDER = 1.0
@@ -112,12 +118,15 @@ def true_value(subject: Subject, name: str) -> float:
 
 @dataclass(frozen=True)
 class Band:
-    """The bins of the likelihood: their frequencies (rad/s) and the disturbances' scaled
-    coefficients there (u1 at i_1's bins, u2 at i_2's, zero elsewhere)."""
+    """The bins of the likelihood: their frequencies (rad/s), the disturbances' scaled
+    coefficients there (u1 at i_1's bins, u2 at i_2's, zero elsewhere), and for the excited
+    bins above the bandwidth the spread of one repetition's coefficient, fixed (``fixed_S``;
+    NaN where the model's S_x applies)."""
 
     w: np.ndarray
     u1: np.ndarray
     u2: np.ndarray
+    fixed_S: np.ndarray | None = None
 
     @property
     def excited(self) -> np.ndarray:
@@ -136,8 +145,10 @@ def _scale(n: int, window: float) -> float:
     return math.sqrt(window / (2 * math.pi)) / n
 
 
-def _design_band(i_1: Multisine, i_2: Multisine, bandwidth: float, k_lo: int) -> Band:
-    """The band of an experiment from its disturbances (their exact coefficients)."""
+def _design_band(i_1: Multisine, i_2: Multisine, bandwidth: float, k_lo: int,
+                 S_true=None) -> Band:
+    """The band of an experiment from its disturbances (their exact coefficients); above
+    the bandwidth the excited bins' spread is fixed at ``S_true(w)`` (None: NaN, to fill)."""
     k = band_bins(i_1.k, i_2.k, i_1.window, bandwidth, k_lo)
     u1, u2 = np.zeros(len(k), complex), np.zeros(len(k), complex)
     amp = math.sqrt(i_1.window / (8 * math.pi))  # a sine of amplitude a: |u| = a sqrt(W/8pi)
@@ -145,7 +156,12 @@ def _design_band(i_1: Multisine, i_2: Multisine, bandwidth: float, k_lo: int) ->
         idx = np.searchsorted(k, sine.k)
         # rfft of a sin(w t + ph) over whole periods: (a N / 2) e^{i (ph - pi/2)}
         u[idx] = sine.scale * sine.amp * amp * np.exp(1j * (sine.phase - np.pi / 2))
-    return Band(2 * np.pi * k / i_1.window, u1, u2)
+    w = 2 * np.pi * k / i_1.window
+    fixed = np.full(len(k), np.nan)
+    above = w > bandwidth
+    if S_true is not None and above.any():
+        fixed[above] = S_true(w[above])
+    return Band(w, u1, u2, fixed)
 
 
 @dataclass(frozen=True)
@@ -179,7 +195,16 @@ def spectra_from_runs(segs: list[dict], k1, k2, window: float, *,
     for u, kk, name in ((u1, k1, 'i_1'), (u2, k2, 'i_2')):
         idx = np.searchsorted(k, kk)
         u[idx] = np.fft.rfft(np.mean([s[name] for s in segs], axis=0))[kk] * c
-    return Spectra(Band(2 * np.pi * k / window, u1, u2), Z)
+    w = 2 * np.pi * k / window
+    # above the bandwidth the excited bins' spread is the data's (the two-input ML's
+    # variances: run scatter pooled with the neighbouring bins), not the model's
+    sr = stick_responses(segs, k1, k2, window, detrend=detrend)
+    fixed = np.full(len(k), np.nan)
+    for u, kk, var in ((u1, k1, sr.var1), (u2, k2, sr.var2)):
+        idx = np.searchsorted(k, kk)
+        fixed[idx] = var * np.abs(u[idx]) ** 2 * len(segs)
+    fixed[w <= bandwidth] = np.nan
+    return Spectra(Band(w, u1, u2, fixed), Z)
 
 
 def stick_responses_of(sp: Spectra) -> StickResponses:
@@ -213,6 +238,9 @@ def _model(subject, names, p, band: Band, stick, roll):
     order = p[names.index('remnant_order')] if 'remnant_order' in names else SPEC_ORDER
     S = np.abs(T) ** 2 * remnant_psd(band.w, sub.pilot.remnant_std, sub.pilot.remnant_corner,
                                      order)
+    if band.fixed_S is not None:  # excited bins above the bandwidth: their mean alone
+        fixed = np.isfinite(band.fixed_S)
+        S = np.where(fixed, band.fixed_S, S)
     r = responses(band.w, sub, stick, roll)
     return np.log(S), r.xs_i1 * band.u1 + r.xs_i2 * band.u2
 
@@ -309,17 +337,21 @@ def _remnant_start(sp, subject, names, theta, stick, roll) -> np.ndarray:
     CORNER_GRID (and ORDER_GRID) and the std its profile likelihood gives in closed form
     (S is proportional to std^2)."""
     orders = ORDER_GRID if 'remnant_order' in names else (None,)
-    best = None
+    # the std scales the model's spectrum, not the fixed spread of bins above the band
+    model = (np.ones(len(sp.band.w), bool) if sp.band.fixed_S is None
+             else ~np.isfinite(sp.band.fixed_S))
+    best: tuple[float, list] | None = None
     for wc in CORNER_GRID:
         for n in orders:
             rem = [1.0, wc] + ([] if n is None else [n])
             p = np.concatenate([theta, rem])
             logS, mu = _model(subject, names, p, sp.band, stick, roll)
             Q = np.sum(np.abs(sp.Z - mu) ** 2, axis=0)
-            var = float(np.mean(Q * np.exp(-logS)) / sp.R)
-            f = _nll(sp, logS + math.log(var), mu)
+            var = float(np.mean((Q * np.exp(-logS))[model]) / sp.R)
+            f = _nll(sp, logS + math.log(var) * model, mu)
             if best is None or f < best[0]:
                 best = (f, [math.sqrt(var)] + rem[1:])
+    assert best is not None
     return np.array(best[1])
 
 
@@ -349,14 +381,7 @@ def fit(sp: Spectra, subject: Subject, stick: StickParams, *, free=FREE_DEFAULT,
     best = min(stable or ends, key=lambda e: e[2])
     p0, x, f, F, it, ok = best
     theta = np.exp(x)
-    try:
-        cov = np.linalg.inv(F) * np.outer(theta, theta)
-    except np.linalg.LinAlgError:
-        raise IdentificationError('parameters are not identifiable from these data '
-                                  '(singular Fisher information)')
-    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    with np.errstate(invalid='ignore', divide='ignore'):
-        corr = cov / np.outer(sd, sd)
+    _, sd, corr = covariance(F, theta)
     logS, mu = _model(subject, names, theta, sp.band, stick, roll)
     Q = np.sum(np.abs(sp.Z - mu) ** 2, axis=0)
     # deviance against the saturated spectrum S_k = Q_k / R
@@ -464,11 +489,21 @@ def bound(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
     free = tuple(free)
     names = free + family_names(family)
     theta = np.array([true_value(subject, n) for n in names], float)
-    band = _design_band(i_1, i_2, bandwidth, k_lo)
+    band = _design_band(i_1, i_2, bandwidth, k_lo, S_true=_true_S(subject, stick, roll))
     logS, _, g, M = _derivs(subject, names, theta, band, stick, roll)
     cov = np.linalg.inv(_information(n_runs, np.exp(logS), g, M))
     sd = np.sqrt(np.diag(cov))
     return WhittleBound(names, theta, sd, cov / np.outer(sd, sd), len(band.w))
+
+
+def _true_S(subject, stick, roll, psd=None):
+    """S_x(w) of ``subject``'s own remnant (or of ``psd``)."""
+    def S(w):
+        T = remnant_to_signals(w, subject, stick, roll)['x_s']
+        S_r = psd(w) if psd is not None else remnant_psd(
+            w, subject.pilot.remnant_std, subject.pilot.remnant_corner)
+        return np.abs(T) ** 2 * S_r
+    return S
 
 
 def synthetic_spectra(subject: Subject, stick: StickParams, i_1: Multisine, i_2: Multisine,
@@ -477,15 +512,14 @@ def synthetic_spectra(subject: Subject, stick: StickParams, i_1: Multisine, i_2:
                       k_lo: int = K_LO, psd=None) -> Spectra:
     """Coefficients as the likelihood sees them: the closed-form mean plus independent
     circular Gaussian noise of spectrum S_x (``psd(w)``: another remnant spectrum, for the
-    robustness study; default the subject's own family). For telling what the estimator
-    does from what the simulated data add."""
-    band = _design_band(i_1, i_2, bandwidth, k_lo)
-    T = remnant_to_signals(band.w, subject, stick, roll)['x_s']
-    S_r = psd(band.w) if psd is not None else remnant_psd(
-        band.w, subject.pilot.remnant_std, subject.pilot.remnant_corner)
+    robustness study; default the subject's own family), the excited bins above the
+    bandwidth with their true spread fixed. For telling what the estimator does from what
+    the simulated data add."""
+    S_true = _true_S(subject, stick, roll, psd)
+    band = _design_band(i_1, i_2, bandwidth, k_lo, S_true=S_true)
     r = responses(band.w, subject, stick, roll)
     mu = r.xs_i1 * band.u1 + r.xs_i2 * band.u2
-    sd = np.sqrt(np.abs(T) ** 2 * S_r / 2)
+    sd = np.sqrt(S_true(band.w) / 2)
     noise = sd * (rng.standard_normal((n_runs, len(band.w)))
                   + 1j * rng.standard_normal((n_runs, len(band.w))))
     return Spectra(band, mu + noise)
