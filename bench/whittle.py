@@ -117,7 +117,7 @@ def ideal(a, name, psd=None, label=''):
     b = wh.bound(subj, stick, i1, i2, a.runs, bandwidth=a.bandwidth, family=a.family)
     b2 = bound(subj, stick, i1, i2, a.runs)
     rng = np.random.default_rng(a.seed)
-    est, est_ml, flagged = [], [], 0
+    est, est_ml, flagged, rival = [], [], 0, []
     for _ in range(a.ideal):
         sp = wh.synthetic_spectra(subj, stick, i1, i2, a.runs, rng, bandwidth=a.bandwidth,
                                   psd=psd)
@@ -126,6 +126,7 @@ def ideal(a, name, psd=None, label=''):
         wf = wh.fit(sp, subj, stick, start=dict(zip(ml.names, ml.values)), family=a.family)
         est.append(wf.values)
         est_ml.append(ml.values)
+        rival.append(bool(wh.rivals(wf)))
         flagged += not wh.check(ml, wf, wh.two_input_J(sr, subj, stick, wf.names,
                                                       wf.values))['agree']
     est, est_ml = np.array(est), np.array(est_ml)
@@ -134,14 +135,17 @@ def ideal(a, name, psd=None, label=''):
     n = len(est)
     lo, hi = (np.sqrt((n - 1) / chi2.ppf(q, n - 1)) for q in (0.975, 0.025))
     eff = np.std(est, axis=0, ddof=1) / b.cr
+    one = ~np.array(rival)
+    eff1 = np.std(est[one], axis=0, ddof=1) / b.cr if one.sum() > 2 else eff * np.nan
     print(f'{name} {label} ({n} repetitions of {a.runs} runs, band to {a.bandwidth:g} rad/s; '
-          f'the check flagged {flagged} of {n})')
+          f'the check flagged {flagged} of {n}; a rival minimum warned in {n - one.sum()}, '
+          f'spread/CR without them in brackets after the interval)')
     for i, nm in enumerate(b.names):
         ml_text = (f'   ml bias {np.mean(z_ml[:, i]):+6.2f} sd '
                    f'(CR {100 * b2.cr[i] / b.values[i]:5.1f} %)' if i < 5 else '')
         print(f'  {nm:15s} bias {np.mean(z[:, i]):+6.2f} sd   spread/CR {eff[i]:5.2f} '
-              f'[{eff[i] * lo:.2f}, {eff[i] * hi:.2f}]   CR {100 * b.cr[i] / b.values[i]:5.1f} %'
-              + ml_text)
+              f'[{eff[i] * lo:.2f}, {eff[i] * hi:.2f}] ({eff1[i]:.2f})   '
+              f'CR {100 * b.cr[i] / b.values[i]:5.1f} %' + ml_text)
     return eff
 
 

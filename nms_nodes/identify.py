@@ -510,7 +510,8 @@ def identify(runs: list, *, free=FREE_DEFAULT, subject_file: str | None = None,
         'parameters': params,
         'correlation': {'names': list(res.names), 'matrix': res.corr.tolist()},
         'warnings': (fit_warnings(res) + _below_bound(res, cr_fit, criterion)
-                     + (extra['whittle']['check']['warnings'] if sp is not None else [])),
+                     + (extra['whittle']['check']['warnings'] + wh.rivals(res)
+                        if sp is not None else [])),
         'notes': notes,
         'J': res.J, 'n_residuals': res.n_residuals, 'iterations': res.iterations,
         'stability': res.stability.as_dict(),
@@ -639,12 +640,17 @@ def write_report(result: dict, out: Path) -> list[Path]:
         ax.loglog(w[~ex], per[~ex], '.', ms=3, color='0.55', label='remnant-only bins')
         ax.loglog(w[ex], per[ex], 'o', ms=4, mfc='none', label='excited bins (about the '
                   'model response)')
-        ax.loglog(w, S, 'k-', lw=1.2, label='fitted S_x = |T_x|^2 S_r')
+        inband = w <= wt['bandwidth_rad_s'] + 1e-9
+        ax.loglog(w[inband], S[inband], 'k-', lw=1.2, label='fitted S_x = |T_x|^2 S_r')
+        ax.loglog(w[~inband], S[~inband], 'k:', lw=1.0,
+                  label="above the band: the data's spread (the mean alone is fitted)")
         ax.set_xlabel('frequency (rad/s)')
         ax.set_ylabel('x_s spectrum (rad^2 per rad/s, two-sided)')
         reps = result['measurement']['repetitions']
-        ax.set_title(f'{label(result)}: x_s spectrum, mean over {reps} repetitions; '
-                     f'{wt["check"]["verdict"].split(":")[0]}', fontsize=8)
+        ck = wt['check']
+        ax.set_title(f'{label(result)}: x_s spectrum, mean of {reps} repetitions\n'
+                     f'check: the two-input data {"accept" if ck["agree"] else "REJECT"} the '
+                     f'all-bin estimate (p = {ck["p"]:.2g})', fontsize=9)
         ax.grid(True, which='both', alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()

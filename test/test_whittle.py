@@ -239,3 +239,22 @@ def test_nms_identify_whittle_on_bags_of_a_model_subject_and_of_a_person(tmp_pat
     for n, q in p['parameters'].items():
         assert 'true' not in q and 'cramer_rao_sd' not in q
         assert q['value'] == pytest.approx(r['parameters'][n]['value'], rel=1e-9)
+
+
+def test_a_rival_minimum_nearly_as_likely_is_reported():
+    """S2 st1 leaves K_p at 51 % in the two-input fit, and the all-bin likelihood has a
+    second basin there (a remnant corner of some 85 rad/s with a higher K_p): in this data
+    set the start from the two-input estimate ends there, 0.95 below the end near the
+    truth (K_f 0.30 there, 1.53 near the truth's 1.55: 10 sd apart), and the result says
+    that the data do not decide between the two; a data set with one basin says nothing."""
+    subj, stick, i1, i2 = setup((2, 1), 1)
+    rng = np.random.default_rng(1)
+    sets = [wh.synthetic_spectra(subj, stick, i1, i2, 8, rng) for _ in range(3)]
+    found = []
+    for sp in sets[1:]:
+        ml = fit_responses(wh.stick_responses_of(sp), subj, stick)
+        res = wh.fit(sp, subj, stick, start=dict(zip(ml.names, ml.values)))
+        found.append(wh.rivals(res))
+    assert found[0] == []
+    assert len(found[1]) == 1 and 'the data do not decide between them' in found[1][0]
+    assert 'only 0.95 above the best (K_f' in found[1][0]

@@ -60,17 +60,19 @@ from nms_nodes.science.stability import closed_loop
 
 __all__ = ['BANDWIDTH', 'Band', 'band_bins', 'bound', 'check', 'CHECK_P',
            'CORNER_GRID', 'FAMILIES', 'FAMILY', 'family_names', 'fit', 'K_LO',
-           'ORDER_GRID', 'REMNANT', 'remnant_psd', 'SPEC_ORDER', 'Spectra', 'true_value',
+           'ORDER_GRID', 'REMNANT', 'remnant_psd', 'RIVAL_NLL', 'RIVAL_SD', 'rivals',
+           'SPEC_ORDER', 'Spectra', 'true_value',
            'spectra_from_runs', 'stick_responses_of', 'subject_at', 'synthetic_spectra',
            'two_input_J', 'WhittleBound']
 
 #: The remnant families and their parameters [choice]. 'first-order' (default): SPEC A4's
-#: own model, a first-order low-pass of std and corner; the estimator reaches its bound
-#: (spread / bound <= 1.18 over the shipped and unlike subjects, bench/whittle.py).
-#: 'lowpass': std, corner and roll-off order n of S_r ~ 1 / (1 + (w / corner)^2)^n, which
-#: holds the first-order low-pass (n = 1) and steeper ones: a second-order remnant no longer
-#: reads as loop dynamics, at a cost: K_f's bound grows 0-27 %, and the corner-order ridge
-#: makes the estimator spread 1.1-2.5 times its bound at 8 runs (docs/methods.md).
+#: own model, a first-order low-pass of std and corner; the estimator reaches its bound on
+#: the loop's parameters (spread / bound 0.84-1.20 on eight of nine subjects,
+#: bench/whittle.py). 'lowpass': std, corner and roll-off order n of
+#: S_r ~ 1 / (1 + (w / corner)^2)^n, which holds the first-order low-pass (n = 1) and
+#: steeper ones: a second-order remnant no longer reads as loop dynamics, at a cost: K_f's
+#: bound grows (S4 st1: 6.8 -> 13.0 %), and the corner and order trade along a ridge
+#: (docs/methods.md).
 FAMILIES = {'lowpass': ('remnant_std', 'remnant_corner', 'remnant_order'),
             'first-order': ('remnant_std', 'remnant_corner')}
 FAMILY = 'first-order'
@@ -397,6 +399,31 @@ def fit(sp: Spectra, subject: Subject, stick: StickParams, *, free=FREE_DEFAULT,
                'converged' if ok else 'iteration limit or no descent', subj,
                closed_loop(subj, stick, roll), (mu, np.exp(logS)), runs,
                len(ends) - len(stable))
+
+
+#: Another start's end within this much of the best -log L (a likelihood ratio of 4) and
+#: more than RIVAL_SD of the best's sd away is a rival minimum the data do not rule out.
+RIVAL_NLL, RIVAL_SD = 2.0, 3.0
+
+
+def rivals(res: Fit) -> list[str]:
+    """Warnings for ends of other starts nearly as likely as the best and far from it: the
+    likelihood has two basins there (seen for S2 st1, where the two-input fit leaves K_p at
+    51 %: a remnant corner of 85 rad/s with a higher K_p against the true 10 rad/s), and the
+    reported sd, the curvature at the best, does not cover the other."""
+    best = min(e[2] for e in res.starts if e[2] is not None)
+    out = []
+    for _, end, f, same in res.starts:
+        if end is None or same or f - best > RIVAL_NLL:
+            continue
+        dz = (np.array(end) - res.values) / res.sd
+        i = int(np.argmax(np.abs(dz)))
+        if abs(dz[i]) > RIVAL_SD:
+            out.append(f'another minimum of the all-bin likelihood is only {f - best:.2f} '
+                       f'above the best ({res.names[i]} {end[i]:.4g} against '
+                       f'{res.values[i]:.4g}, {dz[i]:+.0f} sd): the data do not decide '
+                       f'between them, and the sd does not cover the other')
+    return out
 
 
 #: Below this p-value the two-input check says the remnant-only bins disagree with the
