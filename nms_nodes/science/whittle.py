@@ -26,10 +26,10 @@ spread S_x) and every other bin from ``k_lo`` up to ``bandwidth`` (mean zero). E
 above the bandwidth enter by their mean alone, their spread the data's (the two-input ML's
 variance): there the remnant, not periodic in the window, leaks through the rectangular
 window by more than S_x itself (+50 % at 30-40 rad/s), and a model spread would read that
-leakage as loop dynamics. Each
-repetition r (a whole period of a run) gives at bin k a coefficient Z_rk, scaled so that a
-stationary signal's E|Z|^2 is its two-sided spectrum (rad^2 per rad/s); they are
-independent circular Gaussians across bins and repetitions, so
+leakage as loop dynamics. Each repetition r (a whole period of a run) gives at bin k a
+coefficient Z_rk, scaled so that a stationary signal's E|Z|^2 is its two-sided spectrum
+(rad^2 per rad/s); they are independent circular Gaussians across bins and repetitions,
+so
 
     -log L = sum_k [ R log S_k + sum_r |Z_rk - mu_k|^2 / S_k ] + const.
 
@@ -37,8 +37,10 @@ Minimised by Fisher scoring (Levenberg-Marquardt control) in log parameters; the
 information F = sum_k R (g_k g_k^T + 2 Re(M_k^* M_k^T) / S_k) (g = d log S, M = d mu) gives
 the sd, and at the true values the Cramer-Rao bound (:func:`bound`).
 
-This rests on the remnant family: a remnant shaped otherwise, or a second noise source
-(motor noise on q_m), is read as loop dynamics. docs/methods.md has the robustness table.
+This rests on the remnant family: a remnant shaped otherwise is read as loop dynamics (a
+second-order one moves K_f by 15-36 % with the first-order family); motor noise on q_m of
+std 0.01 shows as remnant and moves the loop by at most 1.2 sd. docs/methods.md has the
+robustness table; :func:`check` and :func:`rivals` say what a user must know.
 """
 
 from __future__ import annotations
